@@ -1,0 +1,3 @@
+from carmcheck.cli import main
+
+main()

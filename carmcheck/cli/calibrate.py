@@ -1,0 +1,3 @@
+"""carmcheck calibrate (command module)."""
+
+from carmcheck.cli.app import app  # noqa: F401

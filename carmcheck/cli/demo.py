@@ -1,0 +1,3 @@
+"""carmcheck demo (command module)."""
+
+from carmcheck.cli.app import app  # noqa: F401

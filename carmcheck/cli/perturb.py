@@ -1,0 +1,3 @@
+"""carmcheck perturb (command module)."""
+
+from carmcheck.cli.app import app  # noqa: F401

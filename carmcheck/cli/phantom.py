@@ -1,0 +1,3 @@
+"""carmcheck phantom (command module)."""
+
+from carmcheck.cli.app import app  # noqa: F401

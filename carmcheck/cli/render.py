@@ -1,0 +1,3 @@
+"""carmcheck render (command module)."""
+
+from carmcheck.cli.app import app  # noqa: F401

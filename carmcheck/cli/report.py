@@ -1,0 +1,3 @@
+"""carmcheck report (command module)."""
+
+from carmcheck.cli.app import app  # noqa: F401

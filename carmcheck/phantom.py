@@ -1,0 +1,239 @@
+"""The phantom model: radiopaque BBs at known positions, and an optional radiolucent body.
+
+A phantom file (JSON or YAML) looks like::
+
+    name: carmcheck-default
+    description: ...
+    bbs:
+      - {id: B01, xyz_mm: [0.0, 0.0, 0.0], diameter_mm: 2.0}
+      ...
+    body: {shape: box, size_mm: [120, 120, 120], center_mm: [0, 0, 0], material: acrylic}
+
+Coordinates are the phantom frame in millimetres; the body is used only for rendering.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import warnings
+from functools import cached_property
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from carmcheck.errors import InputError
+
+__all__ = [
+    "BB",
+    "Body",
+    "Phantom",
+    "CoplanarPhantomWarning",
+    "MIN_BBS",
+    "load_phantom",
+    "parse_phantom",
+    "default_phantom",
+    "default_phantom_path",
+]
+
+MIN_BBS = 6  # PnP and DLT need at least six points in general position
+
+
+class CoplanarPhantomWarning(UserWarning):
+    """All BBs lie in one plane: one view of such a phantom cannot give the intrinsics."""
+
+
+class BB(BaseModel):
+    """One radiopaque bead (steel ball)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    id: str = Field(min_length=1)
+    xyz_mm: tuple[float, float, float]
+    diameter_mm: float
+    material: Literal["steel", "tungsten", "lead"] = "steel"
+
+    @field_validator("xyz_mm")
+    @classmethod
+    def _finite(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if not all(math.isfinite(c) for c in v):
+            raise ValueError("coordinates must be finite numbers")
+        return v
+
+    @field_validator("diameter_mm")
+    @classmethod
+    def _positive(cls, v: float) -> float:
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError("must be a positive number of millimetres")
+        return v
+
+
+class Body(BaseModel):
+    """The radiolucent housing that holds the BBs (rendering only)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    shape: Literal["box", "cylinder"] = "box"
+    #: box: full extents along x, y, z; cylinder: [diameter, diameter, height] with axis along z
+    size_mm: tuple[float, float, float]
+    center_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    material: Literal["acrylic", "polycarbonate", "foam"] = "acrylic"
+
+    @field_validator("size_mm")
+    @classmethod
+    def _positive_size(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if not all(math.isfinite(c) and c > 0 for c in v):
+            raise ValueError("sizes must be positive finite millimetres")
+        return v
+
+
+class Phantom(BaseModel):
+    """A calibration phantom: at least six BBs with unique ids."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    name: str = Field(min_length=1)
+    description: str = ""
+    bbs: list[BB]
+    body: Body | None = None
+
+    @model_validator(mode="after")
+    def _check(self) -> Phantom:
+        seen: set[str] = set()
+        for bb in self.bbs:
+            if bb.id in seen:
+                raise ValueError(f"duplicate BB id {bb.id!r}")
+            seen.add(bb.id)
+        if len(self.bbs) < MIN_BBS:
+            raise ValueError(f"has {len(self.bbs)} BBs; at least {MIN_BBS} are needed")
+        return self
+
+    @cached_property
+    def xyz_mm(self) -> np.ndarray:
+        """BB centres, (N, 3) ndarray, millimetres (read-only)."""
+        a = np.array([bb.xyz_mm for bb in self.bbs], dtype=float)
+        a.setflags(write=False)
+        return a
+
+    @cached_property
+    def diameters_mm(self) -> np.ndarray:
+        """BB diameters, (N,) ndarray, millimetres (read-only)."""
+        a = np.array([bb.diameter_mm for bb in self.bbs], dtype=float)
+        a.setflags(write=False)
+        return a
+
+    @property
+    def ids(self) -> list[str]:
+        """BB ids in file order."""
+        return [bb.id for bb in self.bbs]
+
+    def index(self, bb_id: str) -> int:
+        """Row of ``bb_id`` in :attr:`xyz_mm`."""
+        return self.ids.index(bb_id)
+
+    def is_coplanar(self, *, tol_mm: float = 1e-6) -> bool:
+        """True when every BB lies within ``tol_mm`` of one plane."""
+        X = self.xyz_mm - self.xyz_mm.mean(axis=0)
+        return bool(np.linalg.svd(X, compute_uv=False)[-1] / math.sqrt(len(X)) <= tol_mm)
+
+    def sha256(self) -> str:
+        """Hash of the canonical JSON of the model (identifies the geometry in the registry)."""
+        canon = json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(canon.encode()).hexdigest()
+
+
+def _describe(err: ValidationError, data: object) -> str:
+    """One line naming the BB and the field of the first validation error."""
+    e = err.errors()[0]
+    loc = list(e["loc"])
+    msg = e["msg"].removeprefix("Value error, ")
+    if len(loc) >= 2 and loc[0] == "bbs" and isinstance(loc[1], int):
+        idx = loc[1]
+        bb_id = None
+        if isinstance(data, dict) and isinstance(data.get("bbs"), list) and idx < len(data["bbs"]):
+            item = data["bbs"][idx]
+            if isinstance(item, dict):
+                bb_id = item.get("id")
+        where = f"BB #{idx + 1}" + (f" (id {bb_id!r})" if bb_id is not None else "")
+        field = ".".join(str(p) for p in loc[2:]) or "entry"
+        return f"{where}, field {field!r}: {msg}"
+    if loc:
+        return f"field {'.'.join(str(p) for p in loc)!r}: {msg}"
+    return msg
+
+
+def parse_phantom(text: str, *, fmt: Literal["json", "yaml"], source: str = "<phantom>") -> Phantom:
+    """Parse phantom text; errors are :class:`InputError` naming ``source``, the BB and the field.
+
+    Warns :class:`CoplanarPhantomWarning` when all BBs are coplanar.
+    """
+    try:
+        if fmt == "json":
+            data = json.loads(text)
+        else:
+            import yaml
+
+            data = yaml.safe_load(text)
+    except Exception as exc:  # json/yaml raise many types
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise InputError(
+            f"phantom file {source} is not valid {fmt.upper()}: {first}",
+            hint="fix the file or pass another with --phantom",
+        ) from exc
+    if not isinstance(data, dict):
+        raise InputError(
+            f"phantom file {source} must hold a mapping with 'name' and 'bbs'",
+            hint="see docs/phantom.md for the format",
+        )
+    try:
+        ph = Phantom.model_validate(data)
+    except ValidationError as exc:
+        raise InputError(
+            f"phantom file {source}: {_describe(exc, data)}", hint="fix the file (docs/phantom.md)"
+        ) from exc
+    if ph.is_coplanar():
+        warnings.warn(
+            f"phantom {ph.name!r}: all BBs are coplanar; one view of it cannot give intrinsics",
+            CoplanarPhantomWarning,
+            stacklevel=2,
+        )
+    return ph
+
+
+def load_phantom(path: str | Path) -> Phantom:
+    """Load a phantom from a ``.json``, ``.yaml`` or ``.yml`` file.
+
+    Raises
+    ------
+    InputError
+        The file is missing, unreadable, not JSON/YAML, or not a valid phantom.
+    """
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise InputError(
+            f"cannot read phantom file {p}: {exc.strerror or exc}", hint="check the path"
+        ) from exc
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(
+            f"phantom file {p} is not UTF-8 text", hint="pass a JSON or YAML phantom file"
+        ) from exc
+    fmt: Literal["json", "yaml"] = "yaml" if p.suffix.lower() in {".yaml", ".yml"} else "json"
+    return parse_phantom(text, fmt=fmt, source=str(p))
+
+
+def default_phantom_path() -> Path:
+    """Path of the bundled default phantom (package data)."""
+    return Path(str(resources.files("carmcheck") / "data" / "phantoms" / "default.json"))
+
+
+def default_phantom() -> Phantom:
+    """The bundled default phantom (see docs/phantom.md)."""
+    return load_phantom(default_phantom_path())
