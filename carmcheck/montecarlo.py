@@ -1,0 +1,536 @@
+"""The tolerance-study engine shared by ``carmcheck simulate`` and ``carmcheck perturb``.
+
+One trial of a level ``(focal_px = Df, pp_px = Dc)``, following the seed paper:
+
+1. perturb each view's intrinsics independently, ``f' = f + u0 Df``, ``cx' = cx + u1 Dc``,
+   ``cy' = cy + u2 Dc`` with ``u ~ U(-1, 1)`` (the draws, :func:`draw_perturbations`);
+2. re-estimate each view's pose by PnP (:func:`carmcheck.pnp.solve_pnp`, started from the view's
+   baseline pose ``R0, t0``) from that view's fit points and observations, with the perturbed K;
+3. triangulate the evaluation points (DLT) from their AP and LAT observations with the perturbed
+   intrinsics and the re-estimated poses;
+4. score: RMSE (mm) of the triangulated points after a rigid Procrustes fit (Kabsch, no scaling)
+   onto the true evaluation points; reprojection error (px) per view = mean distance between the
+   evaluation observations and the triangulated points reprojected with that view's perturbed K
+   and re-estimated pose ("observed vs back-projected from the reconstruction").
+
+A trial whose PnP (either view) or triangulation fails is marked failed with its reason, left out
+of the statistics and counted in the level's ``failed``; it is never averaged in.
+
+Random numbers (seeding scheme)
+-------------------------------
+:func:`study_rngs` splits ``np.random.SeedSequence(seed)`` into three independent child streams:
+``points`` (the simulated scene), ``perturbations`` and ``noise``. The perturbation draws
+``(trials, 2, 3)`` and the noise draws are made once per study and shared by every level: common
+random numbers, so a level's result depends only on ``(seed, trials, level)`` and never on which
+other levels were asked for, and differences between levels are not blurred by sampling noise.
+The first ``k`` trials of a study with ``trials >= k`` are the same trials.
+
+Engines
+-------
+``engine="opencv"`` is the reference loop here. ``engine="batched"`` dispatches to
+``carmcheck.batched.run_level_batched(pair, focal_px, pp_px, draws, *, noise=None)`` which must
+return the same :class:`TrialMetrics` within 1e-4 from the same draws.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from carmcheck.geometry import kabsch, project, triangulate
+from carmcheck.pnp import DEFAULT_MAX_ERR_PX, DEFAULT_MAX_RMS_PX, solve_pnp
+
+__all__ = [
+    "ViewData",
+    "PairData",
+    "ObservationNoise",
+    "TrialMetrics",
+    "StudyRngs",
+    "study_rngs",
+    "draw_perturbations",
+    "draw_noise",
+    "perturbed_intrinsics",
+    "run_level",
+    "run_levels",
+    "score_trial",
+    "Stats",
+    "MeanStd",
+    "ReprojStats",
+    "LevelResult",
+    "summarise_level",
+    "Engine",
+]
+
+Engine = Literal["opencv", "batched"]
+VIEWS = ("AP", "LAT")
+
+
+# --------------------------------------------------------------------------------------------
+# inputs
+
+
+@dataclass(frozen=True)
+class ViewData:
+    """One view of the study.
+
+    Attributes
+    ----------
+    K : (3, 3) ndarray
+        Baseline (unperturbed) intrinsics, pixels.
+    X_mm : (N, 3) ndarray
+        Fit points (phantom frame, millimetres) for this view's PnP.
+    points_px : (N, 2) ndarray
+        Their observations, pixels.
+    R0 : (3, 3) ndarray
+        Baseline pose rotation; the PnP starts here.
+    t0 : (3,) ndarray
+        Baseline pose translation, millimetres.
+    """
+
+    K: np.ndarray
+    X_mm: np.ndarray
+    points_px: np.ndarray
+    R0: np.ndarray
+    t0: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name, shape in (("K", (3, 3)), ("R0", (3, 3)), ("t0", (3,))):
+            v = np.asarray(getattr(self, name), dtype=float)
+            if v.shape != shape:
+                raise ValueError(f"ViewData.{name} must have shape {shape}, got {v.shape}")
+            object.__setattr__(self, name, v)
+        X = np.asarray(self.X_mm, dtype=float)
+        x = np.asarray(self.points_px, dtype=float)
+        if X.ndim != 2 or X.shape[1] != 3 or x.shape != (X.shape[0], 2):
+            raise ValueError(f"ViewData needs X_mm (N, 3) and points_px (N, 2), got {X.shape}, {x.shape}")
+        object.__setattr__(self, "X_mm", X)
+        object.__setattr__(self, "points_px", x)
+
+
+@dataclass(frozen=True)
+class PairData:
+    """An AP/LAT pair: each view's fit data and the evaluation points.
+
+    Attributes
+    ----------
+    ap, lat : ViewData
+    eval_X_mm : (M, 3) ndarray
+        True positions of the points that are triangulated and scored (by default the fit points;
+        held-out BBs when the caller keeps some out of the fit).
+    eval_ap_px, eval_lat_px : (M, 2) ndarray
+        Their observations in each view.
+    """
+
+    ap: ViewData
+    lat: ViewData
+    eval_X_mm: np.ndarray
+    eval_ap_px: np.ndarray
+    eval_lat_px: np.ndarray
+
+    def __post_init__(self) -> None:
+        X = np.asarray(self.eval_X_mm, dtype=float)
+        a = np.asarray(self.eval_ap_px, dtype=float)
+        b = np.asarray(self.eval_lat_px, dtype=float)
+        if X.ndim != 2 or X.shape[1] != 3 or a.shape != (X.shape[0], 2) or b.shape != a.shape:
+            raise ValueError("PairData needs eval_X_mm (M, 3), eval_ap_px and eval_lat_px (M, 2)")
+        if X.shape[0] < 3:
+            raise ValueError("at least 3 evaluation points are needed for the rigid alignment")
+        object.__setattr__(self, "eval_X_mm", X)
+        object.__setattr__(self, "eval_ap_px", a)
+        object.__setattr__(self, "eval_lat_px", b)
+
+    @classmethod
+    def same_points(cls, ap: ViewData, lat: ViewData) -> PairData:
+        """Evaluate on the fit points themselves (both views must fit the same points)."""
+        if ap.X_mm.shape != lat.X_mm.shape or not np.array_equal(ap.X_mm, lat.X_mm):
+            raise ValueError("same_points needs the same fit points in both views")
+        return cls(ap, lat, ap.X_mm, ap.points_px, lat.points_px)
+
+    def eval_is_fit(self, view: str) -> bool:
+        """True when the evaluation observations of ``view`` are that view's fit observations."""
+        v = self.ap if view == "AP" else self.lat
+        obs = self.eval_ap_px if view == "AP" else self.eval_lat_px
+        return v.X_mm.shape == self.eval_X_mm.shape and bool(
+            np.array_equal(v.X_mm, self.eval_X_mm) and np.array_equal(v.points_px, obs)
+        )
+
+
+@dataclass(frozen=True)
+class ObservationNoise:
+    """Per-trial pixel offsets added to the observations (Gaussian detection noise).
+
+    Attributes
+    ----------
+    fit_ap_px, fit_lat_px : (T, N_view, 2) ndarray
+        Added to each view's fit observations.
+    eval_ap_px, eval_lat_px : (T, M, 2) ndarray
+        Added to the evaluation observations. When the evaluation points are a view's fit points
+        these are the same offsets (the same detections), see :func:`draw_noise`.
+    """
+
+    fit_ap_px: np.ndarray
+    fit_lat_px: np.ndarray
+    eval_ap_px: np.ndarray
+    eval_lat_px: np.ndarray
+
+
+@dataclass(frozen=True)
+class StudyRngs:
+    """Independent random streams of one study (see the module docstring)."""
+
+    points: np.random.Generator
+    perturbations: np.random.Generator
+    noise: np.random.Generator
+
+
+def study_rngs(seed: int) -> StudyRngs:
+    """The three child generators of ``np.random.SeedSequence(seed)``: points, perturbations, noise.
+
+    Parameters
+    ----------
+    seed : int
+        Non-negative study seed.
+    """
+    if seed < 0:
+        raise ValueError("seed must be >= 0")
+    children = np.random.SeedSequence(int(seed)).spawn(3)
+    return StudyRngs(*(np.random.default_rng(c) for c in children))
+
+
+def draw_perturbations(rng: np.random.Generator, trials: int) -> np.ndarray:
+    """Unit perturbation draws ``U(-1, 1)``, shared by every level of a study.
+
+    Parameters
+    ----------
+    rng : numpy Generator
+    trials : int
+
+    Returns
+    -------
+    draws : (trials, 2, 3) ndarray
+        ``draws[i, v] = (u_f, u_cx, u_cy)`` of trial ``i``, view ``v`` (0 AP, 1 LAT).
+    """
+    if trials < 1:
+        raise ValueError("trials must be >= 1")
+    return rng.uniform(-1.0, 1.0, size=(int(trials), 2, 3))
+
+
+def draw_noise(
+    rng: np.random.Generator, trials: int, pair: PairData, sigma_px: float
+) -> ObservationNoise | None:
+    """Gaussian observation noise for every trial, or None when ``sigma_px == 0``.
+
+    Draw order (fixed, so another engine can reproduce it): AP fit ``(T, N_ap, 2)``, LAT fit
+    ``(T, N_lat, 2)``, then for each view whose evaluation points are not its fit points
+    (:meth:`PairData.eval_is_fit`) AP eval ``(T, M, 2)``, LAT eval ``(T, M, 2)``; all standard
+    normal, times ``sigma_px``.
+    """
+    if sigma_px < 0 or not np.isfinite(sigma_px):
+        raise ValueError("sigma_px must be finite and >= 0")
+    if sigma_px == 0:
+        return None
+    T, M = int(trials), pair.eval_X_mm.shape[0]
+    fit_ap = rng.standard_normal((T, pair.ap.X_mm.shape[0], 2)) * sigma_px
+    fit_lat = rng.standard_normal((T, pair.lat.X_mm.shape[0], 2)) * sigma_px
+    ev_ap = fit_ap if pair.eval_is_fit("AP") else rng.standard_normal((T, M, 2)) * sigma_px
+    ev_lat = fit_lat if pair.eval_is_fit("LAT") else rng.standard_normal((T, M, 2)) * sigma_px
+    return ObservationNoise(fit_ap, fit_lat, ev_ap, ev_lat)
+
+
+def perturbed_intrinsics(K: np.ndarray, u: np.ndarray, focal_px: float, pp_px: float) -> np.ndarray:
+    """``K`` with ``f += u[0] focal_px`` (both axes), ``cx += u[1] pp_px``, ``cy += u[2] pp_px``.
+
+    Parameters
+    ----------
+    K : (3, 3) ndarray
+    u : (3,) ndarray
+        Unit draws for (f, cx, cy).
+    focal_px, pp_px : float
+        Level scales, pixels.
+
+    Returns
+    -------
+    K_perturbed : (3, 3) ndarray
+    """
+    Kp = np.array(K, dtype=float, copy=True)
+    df = u[0] * focal_px
+    Kp[0, 0] += df
+    Kp[1, 1] += df
+    Kp[0, 2] += u[1] * pp_px
+    Kp[1, 2] += u[2] * pp_px
+    return Kp
+
+
+# --------------------------------------------------------------------------------------------
+# one level
+
+
+@dataclass(frozen=True)
+class TrialMetrics:
+    """Per-trial outcome of one level; failed trials hold NaN metrics.
+
+    Attributes
+    ----------
+    rmse_mm : (T,) ndarray
+    reproj_ap_px, reproj_lat_px : (T,) ndarray
+    failed : (T,) bool ndarray
+    reasons : tuple of (str or None), length T
+        Why each failed trial failed (None for good trials).
+    """
+
+    rmse_mm: np.ndarray
+    reproj_ap_px: np.ndarray
+    reproj_lat_px: np.ndarray
+    failed: np.ndarray
+    reasons: tuple[str | None, ...]
+
+    @property
+    def trials(self) -> int:
+        return int(self.failed.shape[0])
+
+    @property
+    def n_failed(self) -> int:
+        return int(np.count_nonzero(self.failed))
+
+
+def score_trial(
+    pair: PairData,
+    K_ap: np.ndarray,
+    R_ap: np.ndarray,
+    t_ap: np.ndarray,
+    K_lat: np.ndarray,
+    R_lat: np.ndarray,
+    t_lat: np.ndarray,
+    eval_ap_px: np.ndarray,
+    eval_lat_px: np.ndarray,
+) -> tuple[float, float, float, str | None]:
+    """Triangulate, align and score one trial from its intrinsics and re-estimated poses.
+
+    Returns
+    -------
+    rmse_mm, reproj_ap_px, reproj_lat_px : float
+        NaN when the reconstruction failed.
+    reason : str or None
+        Why it failed.
+    """
+    X_hat = triangulate([K_ap, K_lat], [R_ap, R_lat], [t_ap, t_lat], [eval_ap_px, eval_lat_px])
+    if not np.all(np.isfinite(X_hat)):
+        return np.nan, np.nan, np.nan, "triangulation gave non-finite points"
+    p_ap = project(K_ap, R_ap, t_ap, X_hat)
+    p_lat = project(K_lat, R_lat, t_lat, X_hat)
+    if not (np.all(np.isfinite(p_ap)) and np.all(np.isfinite(p_lat))):
+        return np.nan, np.nan, np.nan, "triangulated points lie behind a source"
+    R, t = kabsch(X_hat, pair.eval_X_mm)
+    d = X_hat @ R.T + t - pair.eval_X_mm
+    rmse = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+    e_ap = float(np.mean(np.linalg.norm(p_ap - eval_ap_px, axis=1)))
+    e_lat = float(np.mean(np.linalg.norm(p_lat - eval_lat_px, axis=1)))
+    return rmse, e_ap, e_lat, None
+
+
+def _check_level_args(focal_px: float, pp_px: float, draws: np.ndarray) -> np.ndarray:
+    draws = np.asarray(draws, dtype=float)
+    if draws.ndim != 3 or draws.shape[1:] != (2, 3) or draws.shape[0] < 1:
+        raise ValueError(f"draws must have shape (trials, 2, 3), got {draws.shape}")
+    for name, v in (("focal_px", focal_px), ("pp_px", pp_px)):
+        if not (np.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} must be finite and >= 0, got {v}")
+    return draws
+
+
+def _run_level_opencv(
+    pair: PairData,
+    focal_px: float,
+    pp_px: float,
+    draws: np.ndarray,
+    noise: ObservationNoise | None,
+    max_rms_px: float,
+    max_err_px: float,
+) -> TrialMetrics:
+    T = draws.shape[0]
+    rmse = np.full(T, np.nan)
+    e_ap = np.full(T, np.nan)
+    e_lat = np.full(T, np.nan)
+    failed = np.zeros(T, dtype=bool)
+    reasons: list[str | None] = [None] * T
+    views = (pair.ap, pair.lat)
+    for i in range(T):
+        Ks, poses, why = [], [], None
+        for v, (name, view) in enumerate(zip(VIEWS, views)):
+            K = perturbed_intrinsics(view.K, draws[i, v], focal_px, pp_px)
+            obs = view.points_px
+            if noise is not None:
+                obs = obs + (noise.fit_ap_px if v == 0 else noise.fit_lat_px)[i]
+            res = solve_pnp(
+                K, view.X_mm, obs, R0=view.R0, t0=view.t0, max_rms_px=max_rms_px, max_err_px=max_err_px
+            )
+            if not res.ok:
+                why = f"{name} PnP: {res.reason}"
+                break
+            Ks.append(K)
+            poses.append((res.R, res.t))
+        if why is None:
+            ev_ap, ev_lat = pair.eval_ap_px, pair.eval_lat_px
+            if noise is not None:
+                ev_ap = ev_ap + noise.eval_ap_px[i]
+                ev_lat = ev_lat + noise.eval_lat_px[i]
+            r, a, b, why = score_trial(
+                pair, Ks[0], *poses[0], Ks[1], *poses[1], ev_ap, ev_lat
+            )
+            if why is None:
+                rmse[i], e_ap[i], e_lat[i] = r, a, b
+        if why is not None:
+            failed[i] = True
+            reasons[i] = why
+    return TrialMetrics(rmse, e_ap, e_lat, failed, tuple(reasons))
+
+
+def run_level(
+    pair: PairData,
+    focal_px: float,
+    pp_px: float,
+    draws: np.ndarray,
+    *,
+    noise: ObservationNoise | None = None,
+    engine: Engine = "opencv",
+    max_rms_px: float = DEFAULT_MAX_RMS_PX,
+    max_err_px: float = DEFAULT_MAX_ERR_PX,
+) -> TrialMetrics:
+    """Run every trial of one perturbation level.
+
+    Parameters
+    ----------
+    pair : PairData
+    focal_px : float
+        Focal-length perturbation scale ``Df``, pixels (>= 0).
+    pp_px : float
+        Principal-point perturbation scale ``Dc``, pixels (>= 0).
+    draws : (T, 2, 3) ndarray
+        Unit draws from :func:`draw_perturbations`.
+    noise : ObservationNoise, optional
+        Per-trial observation offsets from :func:`draw_noise`.
+    engine : {"opencv", "batched"}
+        ``"opencv"``: the reference loop (one :func:`solve_pnp` per view and trial);
+        ``"batched"``: :mod:`carmcheck.batched`, all trials at once.
+    max_rms_px, max_err_px : float
+        PnP residual limits above which a trial is a failure (opencv engine).
+
+    Returns
+    -------
+    TrialMetrics
+    """
+    draws = _check_level_args(focal_px, pp_px, draws)
+    if engine == "opencv":
+        return _run_level_opencv(pair, float(focal_px), float(pp_px), draws, noise, max_rms_px, max_err_px)
+    if engine == "batched":
+        try:
+            from carmcheck.batched import run_level_batched
+        except ImportError as exc:  # the batched engine lives in its own module (issue 7)
+            raise NotImplementedError("the batched engine is not available in this build") from exc
+        return run_level_batched(pair, float(focal_px), float(pp_px), draws, noise=noise)
+    raise ValueError(f"unknown engine {engine!r}")
+
+
+def run_levels(
+    pair: PairData,
+    levels: Sequence[tuple[float, float]],
+    draws: np.ndarray,
+    *,
+    noise: ObservationNoise | None = None,
+    engine: Engine = "opencv",
+    on_level: Callable[[], None] | None = None,
+) -> list[LevelResult]:
+    """:func:`run_level` and :func:`summarise_level` for each ``(focal_px, pp_px)`` in order.
+
+    ``on_level`` is called after each level (progress reporting).
+    """
+    out = []
+    for focal_px, pp_px in levels:
+        metrics = run_level(pair, focal_px, pp_px, draws, noise=noise, engine=engine)
+        out.append(summarise_level(focal_px, pp_px, metrics))
+        if on_level is not None:
+            on_level()
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# result models (the JSON contract of docs/cli.md)
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class Stats(_Model):
+    """Summary of one metric over the successful trials; None when no trial succeeded.
+
+    ``std`` is the population standard deviation (``ddof=0``); ``p95`` is numpy's linear
+    interpolation percentile.
+    """
+
+    mean: float | None
+    std: float | None
+    p95: float | None
+    max: float | None
+
+    @classmethod
+    def of(cls, values: np.ndarray) -> Stats:
+        v = np.asarray(values, dtype=float)
+        v = v[np.isfinite(v)]
+        if v.size == 0:
+            return cls(mean=None, std=None, p95=None, max=None)
+        return cls(
+            mean=float(np.mean(v)),
+            std=float(np.std(v)),
+            p95=float(np.percentile(v, 95)),
+            max=float(np.max(v)),
+        )
+
+
+class MeanStd(_Model):
+    """Mean and population standard deviation over the successful trials (None if none)."""
+
+    mean: float | None
+    std: float | None
+
+    @classmethod
+    def of(cls, values: np.ndarray) -> MeanStd:
+        s = Stats.of(values)
+        return cls(mean=s.mean, std=s.std)
+
+
+class ReprojStats(_Model):
+    """Mean reprojection error per view, pixels."""
+
+    AP: MeanStd
+    LAT: MeanStd
+
+
+class LevelResult(_Model):
+    """One perturbation level: the ``levels`` items of ``simulate`` and ``perturb`` JSON."""
+
+    focal_px: float = Field(description="focal-length perturbation scale: f' = f + U(-1,1) * focal_px")
+    pp_px: float = Field(description="principal-point perturbation scale, per coordinate")
+    trials: int = Field(description="trials run, including failed ones")
+    failed: int = Field(description="trials whose PnP or triangulation failed (not in the statistics)")
+    rmse_mm: Stats
+    reproj_px: ReprojStats
+
+
+def summarise_level(focal_px: float, pp_px: float, metrics: TrialMetrics) -> LevelResult:
+    """The :class:`LevelResult` of one level's :class:`TrialMetrics` (failed trials excluded)."""
+    ok = ~np.asarray(metrics.failed, dtype=bool)
+    return LevelResult(
+        focal_px=float(focal_px),
+        pp_px=float(pp_px),
+        trials=metrics.trials,
+        failed=metrics.n_failed,
+        rmse_mm=Stats.of(metrics.rmse_mm[ok]),
+        reproj_px=ReprojStats(
+            AP=MeanStd.of(metrics.reproj_ap_px[ok]), LAT=MeanStd.of(metrics.reproj_lat_px[ok])
+        ),
+    )
