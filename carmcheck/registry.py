@@ -53,6 +53,7 @@ __all__ = [
     "ENV_VAR",
     "DEFAULT_FILENAME",
     "BUSY_TIMEOUT_S",
+    "BUSY_RETRIES",
     "Registry",
     "RegistryError",
     "PatientDataError",
@@ -76,6 +77,8 @@ ENV_VAR = "CARMCHECK_DB"
 DEFAULT_FILENAME = "registry.sqlite"
 #: how long a writer waits for another one before giving up (SQLite's busy handler)
 BUSY_TIMEOUT_S = 30.0
+#: then this many further attempts with exponential backoff (a safety net; see transaction())
+BUSY_RETRIES = 5
 VIEWS = ("AP", "LAT")
 
 # --------------------------------------------------------------------------------------------
@@ -784,7 +787,7 @@ class Registry:
         """Run ``fn``; on SQLITE_BUSY (after the busy timeout) back off and retry a few times."""
         import sqlite3
 
-        delay, attempts = 0.05, 6
+        delay, attempts = 0.05, BUSY_RETRIES + 1
         for attempt in range(attempts):
             try:
                 return fn()

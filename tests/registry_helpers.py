@@ -1,0 +1,283 @@
+"""Helpers for the registry's crash and concurrency tests (issue 8 items 2 and 3).
+
+Run as a script, this is the *worker* a test starts in a subprocess:
+
+    python tests/registry_helpers.py crash DB SEED        # calibrate-like transactions, forever
+    python tests/registry_helpers.py concurrent DB WORKER N GO_FILE
+
+It prints ``ready`` once the registry is open, ``begin <batch>`` before each transaction and
+``committed <batch>`` after each commit returns, so the parent knows which results must be in the file after it kills the worker.
+
+Imported, it offers what CLI-level versions of these tests reuse: :func:`kill_at_random_moments`
+(start any command, SIGKILL it at a seeded random moment, collect what it said it committed) and
+:func:`consistency_problems` (integrity, foreign keys and whole-or-nothing invariants, checked with
+plain sqlite3 so a registry bug cannot hide itself).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import random
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+HERE = Path(__file__).resolve()
+SERIALS = ("E0284", "E1272", "E1938", "E1090", "E2706")
+
+
+def worker_command(*args: str) -> list[str]:
+    """argv running this file as a worker with the current interpreter."""
+    return [sys.executable, str(HERE), *map(str, args)]
+
+
+# ---------------------------------------------------------------------------------------------
+# Workers
+# ---------------------------------------------------------------------------------------------
+
+
+def _detections(rng: random.Random, n: int = 32) -> list[dict]:
+    return [
+        {"id": f"B{i:02d}", "xy_px": [rng.uniform(0, 1024), rng.uniform(0, 1024)],
+         "sigma_px": rng.uniform(0.01, 0.1)}
+        for i in range(n)
+    ]
+
+
+def write_batch(reg, batch: str, rng: random.Random, *, pause_s: float = 0.0) -> None:
+    """One calibrate + perturb + check worth of rows in ONE transaction (a realistic command).
+
+    4 acquisitions (2 AP, 2 LAT), 2 calibrations with 2 join rows each, 1 study linked to both
+    calibrations, 1 check linked to the 4 acquisitions and 2 calibrations. Short pauses between
+    the writes widen the window in which a kill lands mid-transaction.
+    """
+    serial = rng.choice(SERIALS)
+
+    def pause() -> None:
+        if pause_s:
+            time.sleep(rng.uniform(0, pause_s))
+
+    with reg.transaction():
+        reg.upsert_device(serial, manufacturer="GE", model="OEC 9900 Elite")
+        acq = {"AP": [], "LAT": []}
+        for k, view in enumerate(("AP", "AP", "LAT", "LAT")):
+            sha = hashlib.sha256(f"{batch}/{k}".encode()).hexdigest()
+            aid, created = reg.add_acquisition(
+                serial, f"/exports/{batch}/{view}{k}.dcm", sha, view=view,
+                tags={"batch": batch, "Manufacturer": "GE", "DeviceSerialNumber": serial},
+                detections=_detections(rng),
+            )
+            assert created
+            acq[view].append(aid)
+            pause()
+        cal_ids = []
+        for view, f in (("AP", 4800.0), ("LAT", 4850.0)):
+            result = {
+                "batch": batch, "view": view, "f_px": f + rng.gauss(0, 3),
+                "cx_px": 512 + rng.gauss(0, 2), "cy_px": 512 + rng.gauss(0, 2),
+                "std": {"f_px": 2.0, "cx_px": 1.0, "cy_px": 1.0}, "rms_px": 0.2, "images": 2,
+                "residuals_px": [rng.gauss(0, 0.2) for _ in range(64)],
+            }
+            cal_ids.append(reg.add_calibration(
+                serial, view, result, acquisition_ids=acq[view],
+                phantom_name="carmcheck-default", phantom_sha256="ab" * 32,
+            ))
+            pause()
+        study_id = reg.add_study(
+            serial, {"batch": batch, "levels": [[100 * i, rng.random()] for i in range(1, 8)]},
+            verdict="PASS", bound_focal_px=500.0, criteria={"rmse_mm": 0.5},
+            calibration_ids=cal_ids,
+        )
+        pause()
+        reg.add_check(
+            serial, {"batch": batch}, verdict="PASS", rmse_mm=rng.uniform(0.05, 0.2),
+            acquisition_ids=acq["AP"] + acq["LAT"], calibration_ids=cal_ids, study_id=study_id,
+        )
+
+
+def _crash_worker(db: str, seed: int) -> None:
+    from carmcheck.registry import Registry
+
+    rng = random.Random(seed)
+    with Registry.open(db) as reg:
+        print("ready", flush=True)
+        n = 0
+        while True:
+            batch = f"s{seed}n{n}"
+            print(f"begin {batch}", flush=True)
+            write_batch(reg, batch, rng, pause_s=0.004)
+            print(f"committed {batch}", flush=True)
+            n += 1
+
+
+def _concurrent_worker(db: str, worker: int, n: int, go_file: str) -> None:
+    from carmcheck.registry import Registry
+
+    rng = random.Random(worker)
+    deadline = time.monotonic() + 60
+    while not os.path.exists(go_file):  # start together, to collide on purpose
+        if time.monotonic() > deadline:
+            raise SystemExit("go file never appeared")
+        time.sleep(0.005)
+    waits = []
+    with Registry.open(db) as reg:  # a fresh file: every worker races to create the schema
+        for i in range(n):
+            serial = SERIALS[(worker + i) % len(SERIALS)]
+            tag = f"w{worker}i{i}"
+            t0 = time.perf_counter()
+            with reg.transaction():
+                waited = time.perf_counter() - t0
+                if i % 2 == 0:  # a perturb-like transaction
+                    rid = reg.add_study(serial, {"tag": tag}, verdict="PASS",
+                                        bound_focal_px=500.0, criteria={"rmse_mm": 0.5})
+                    kind = "study"
+                else:  # a check-like transaction: ingest two images, then the check
+                    ids = []
+                    for view in ("AP", "LAT"):
+                        sha = hashlib.sha256(f"{tag}/{view}".encode()).hexdigest()
+                        aid, _ = reg.add_acquisition(serial, f"/x/{tag}{view}.dcm", sha,
+                                                     view=view, tags={"tag": tag})
+                        ids.append(aid)
+                    rid = reg.add_check(serial, {"tag": tag}, verdict="PASS",
+                                        rmse_mm=0.1, acquisition_ids=ids)
+                    kind = "check"
+                time.sleep(rng.uniform(0, 0.01))  # hold the write lock a little, as a command does
+            waits.append(waited)
+            print(json.dumps({"kind": kind, "id": rid, "tag": tag, "serial": serial,
+                              "waited_s": waited}), flush=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Parent side
+# ---------------------------------------------------------------------------------------------
+
+
+def kill_at_random_moments(
+    argv_for_run, db: Path, *, kills: int, seed: int, max_delay_s: float = 0.12,
+    wait_ready: bool = True, timeout_s: float = 30.0, env: dict | None = None,
+) -> list[dict]:
+    """Start ``argv_for_run(i)`` ``kills`` times; SIGKILL each run at a seeded random moment.
+
+    Parameters
+    ----------
+    argv_for_run : callable(int) -> list of str
+        The command of run ``i`` (a worker of this file, or a ``carmcheck`` command line).
+    db : Path
+        The registry every run writes (only used to report).
+    kills : int
+    seed : int
+        Seeds the moments: the same seed kills at the same delays.
+    max_delay_s : float
+        The kill comes uniform(0, max_delay_s) after the run printed ``ready`` (or after start
+        when ``wait_ready`` is False, or for every fourth run, to hit start-up and migration).
+
+    Returns
+    -------
+    list of dict
+        Per run: ``delay_s``, ``after_ready``, ``committed`` (lines ``committed X`` it printed),
+        ``in_transaction`` (its last line was ``begin X``), ``returncode``, ``stderr``.
+    """
+    rng = random.Random(seed)
+    runs = []
+    for i in range(kills):
+        delay = rng.uniform(0, max_delay_s)
+        after_ready = wait_ready and i % 4 != 0
+        proc = subprocess.Popen(
+            argv_for_run(i), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            env=env,
+        )
+        try:
+            if after_ready:
+                line = proc.stdout.readline()  # blocks until the worker opened the registry
+                if line.strip() != "ready":
+                    proc.kill()
+                    out, err = proc.communicate(timeout=timeout_s)
+                    raise AssertionError(f"worker did not get ready: {line!r} {err[-2000:]}")
+            time.sleep(delay)
+            proc.send_signal(signal.SIGKILL)
+            out, err = proc.communicate(timeout=timeout_s)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        lines = out.splitlines()
+        committed = [ln.split(None, 1)[1] for ln in lines if ln.startswith("committed ")]
+        # killed between "begin X" and "committed X": inside (or at the edge of) a transaction
+        in_transaction = bool(lines) and lines[-1].startswith("begin ")
+        runs.append({"delay_s": delay, "after_ready": after_ready, "committed": committed,
+                     "in_transaction": in_transaction, "returncode": proc.returncode,
+                     "stderr": err})
+    return runs
+
+
+def consistency_problems(db: Path, *, committed: list[str] = ()) -> tuple[list[str], dict]:
+    """Whole-or-nothing check of a registry written by :func:`write_batch`, with plain sqlite3.
+
+    Returns the problems (empty = consistent) and the row counts. Invariants: integrity_check
+    ok, no foreign-key violations, and every batch either absent or complete (4 acquisitions,
+    2 calibrations with 2 acquisitions each, 1 study with 2 calibrations, 1 check with 4
+    acquisitions and 2 calibrations); every batch in ``committed`` present.
+    """
+    conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        problems = [f"integrity: {r[0]}" for r in conn.execute("PRAGMA integrity_check")
+                    if r[0] != "ok"]
+        problems += [f"foreign key: {r}" for r in conn.execute("PRAGMA foreign_key_check")]
+        tables = [r[0] for r in conn.execute(
+            "SELECT name FROM sqlite_master WHERE type='table' AND name NOT LIKE 'sqlite_%'")]
+        counts = {t: conn.execute(f'SELECT count(*) FROM "{t}"').fetchone()[0] for t in tables}
+        if "checks" not in tables:  # killed before or during the schema creation
+            if any(counts.get(t) for t in ("devices", "acquisitions", "calibrations")):
+                problems.append(f"rows without a complete schema: {counts}")
+            if committed:
+                problems.append(f"committed batches missing: {committed}")
+            return problems, counts
+
+        def batches(sql: str, key: str = "batch") -> Counter:
+            return Counter(json.loads(r[0])[key] for r in conn.execute(sql))
+
+        acq = batches("SELECT tags FROM acquisitions")
+        cal = batches("SELECT result FROM calibrations")
+        stu = batches("SELECT result FROM studies")
+        chk = batches("SELECT result FROM checks")
+        for b in set(acq) | set(cal) | set(stu) | set(chk):
+            got = (acq[b], cal[b], stu[b], chk[b])
+            if got != (4, 2, 1, 1):
+                problems.append(f"batch {b} is partial: acq/cal/study/check = {got}")
+        for cal_id, n in conn.execute(
+            "SELECT c.id, count(j.acquisition_id) FROM calibrations c LEFT JOIN "
+            "calibration_acquisitions j ON j.calibration_id = c.id GROUP BY c.id"):
+            if n != 2:
+                problems.append(f"calibration {cal_id} has {n} acquisitions, not 2")
+        for sid, n in conn.execute(
+            "SELECT s.id, count(j.calibration_id) FROM studies s LEFT JOIN study_calibrations j "
+            "ON j.study_id = s.id GROUP BY s.id"):
+            if n != 2:
+                problems.append(f"study {sid} has {n} calibrations, not 2")
+        for cid, na, nc in conn.execute(
+            "SELECT k.id, (SELECT count(*) FROM check_acquisitions a WHERE a.check_id = k.id), "
+            "(SELECT count(*) FROM check_calibrations c WHERE c.check_id = k.id) FROM checks k"):
+            if (na, nc) != (4, 2):
+                problems.append(f"check {cid} links {na} acquisitions, {nc} calibrations")
+        missing = [b for b in committed if chk[b] != 1]
+        if missing:
+            problems.append(f"committed batches missing: {missing}")
+        return problems, counts
+    finally:
+        conn.close()
+
+
+if __name__ == "__main__":
+    mode = sys.argv[1]
+    if mode == "crash":
+        _crash_worker(sys.argv[2], int(sys.argv[3]))
+    elif mode == "concurrent":
+        _concurrent_worker(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5])
+    else:
+        raise SystemExit(f"unknown mode {mode!r}")

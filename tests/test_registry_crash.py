@@ -1,0 +1,86 @@
+"""Crash consistency (issue 8 item 2): a writer SIGKILLed at random moments loses nothing committed
+and leaves no half-written result; the registry still opens.
+
+The worker (tests/registry_helpers.py) writes a calibrate + perturb + check worth of rows per
+transaction in a loop. Set CARMCHECK_CRASH_KILLS to kill more often than the default (e.g. 200
+for a thorough run).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+from registry_helpers import consistency_problems, kill_at_random_moments, worker_command  # noqa: E402
+
+from carmcheck.registry import SCHEMA_VERSION, Registry  # noqa: E402
+
+KILLS = int(os.environ.get("CARMCHECK_CRASH_KILLS", "24"))
+
+
+def test_sigkill_at_random_moments_leaves_whole_results(tmp_path: Path) -> None:
+    db = tmp_path / "registry.sqlite"
+    runs = kill_at_random_moments(
+        lambda i: worker_command("crash", db, 1000 + i), db, kills=KILLS, seed=20261213,
+    )
+    committed = [b for r in runs for b in r["committed"]]
+    # every run was really killed, by us, and said nothing on stderr before
+    assert all(r["returncode"] == -9 for r in runs), [r["returncode"] for r in runs]
+    assert all("Traceback" not in r["stderr"] for r in runs), [r["stderr"] for r in runs]
+
+    problems, counts = consistency_problems(db, committed=committed)
+    assert problems == []
+    # the test means something only if kills landed after work was committed, and some batches
+    # died mid-transaction (more started than were kept is not observable; at least commits are)
+    assert committed, "no run committed anything before being killed: raise max_delay_s"
+    mid = sum(r["in_transaction"] for r in runs)
+    assert mid >= KILLS // 4, f"only {mid} of {KILLS} kills landed inside a transaction"
+    assert counts["checks"] >= len(committed)
+
+    with Registry.open(db) as reg:  # still opens read-write, and is sound by its own check too
+        assert reg.schema_version() == SCHEMA_VERSION
+        assert reg.verify() == []
+        assert reg.counts()["calibrations"] == 2 * counts["checks"]
+
+
+def test_kill_during_creation_of_a_new_registry(tmp_path: Path) -> None:
+    """Kills right after start, on fresh files: schema creation is atomic too."""
+    for i in range(4):
+        db = tmp_path / f"fresh{i}.sqlite"
+        runs = kill_at_random_moments(
+            lambda _i: worker_command("crash", db, 7 + i), db, kills=1, seed=i,
+            max_delay_s=0.4, wait_ready=False,
+        )
+        if db.exists():
+            problems, counts = consistency_problems(db, committed=runs[0]["committed"])
+            assert problems == []
+            # schema creation is one transaction: no tables at all, or every migration applied
+            assert not counts or counts["schema_migrations"] == SCHEMA_VERSION, counts
+        with Registry.open(db) as reg:
+            assert reg.schema_version() == SCHEMA_VERSION
+            assert reg.verify() == []
+
+
+def test_helper_detects_a_partial_result(tmp_path: Path) -> None:
+    """The checker itself can fail: a calibration without its join rows is reported."""
+    import sqlite3
+
+    db = tmp_path / "registry.sqlite"
+    runs = kill_at_random_moments(lambda i: worker_command("crash", db, i), db, kills=3,
+                                  seed=1, max_delay_s=0.3)
+    committed = [b for r in runs for b in r["committed"]]
+    assert committed
+    assert consistency_problems(db, committed=committed)[0] == []
+    conn = sqlite3.connect(db)
+    conn.execute("PRAGMA foreign_keys = OFF")
+    # delete one join row of the first calibration, as a non-atomic writer could leave it
+    cal_id, acq_id = conn.execute(
+        "SELECT calibration_id, acquisition_id FROM calibration_acquisitions LIMIT 1").fetchone()
+    conn.execute("DELETE FROM calibration_acquisitions WHERE calibration_id = ? AND "
+                 "acquisition_id = ?", (cal_id, acq_id))
+    conn.commit()
+    conn.close()
+    problems, _ = consistency_problems(db)
+    assert any(f"calibration {cal_id} has 1 acquisitions" in p for p in problems), problems
