@@ -20,6 +20,10 @@ def _bad(option: str, message: str) -> typer.BadParameter:
     return typer.BadParameter(message, param_hint=f"'{option}'")
 
 
+def _num(v: float) -> str:
+    return str(int(v)) if float(v).is_integer() else f"{v:g}"
+
+
 def parse_number(
     option: str,
     text: str,
@@ -34,9 +38,9 @@ def parse_number(
     unit_s = f" {unit}" if unit else ""
     parts = []
     if minimum is not None:
-        parts.append(f"{'>' if exclusive else '>='} {minimum:g}{unit_s}")
+        parts.append(f"{'>' if exclusive else '>='} {_num(minimum)}{unit_s}")
     if maximum is not None:
-        parts.append(f"<= {maximum:g}{unit_s}")
+        parts.append(f"<= {_num(maximum)}{unit_s}")
     valid = ("an integer " if integer else "a number ") + " and ".join(parts)
     try:
         value: Any = int(text) if integer else float(text)
@@ -53,7 +57,7 @@ def parse_number(
 
 def parse_levels(option: str, text: str, *, below: float | None = None) -> tuple[float, ...]:
     """A comma-separated list of distinct pixel levels >= 0 (and < ``below`` when given)."""
-    valid = "comma-separated numbers >= 0" + (f" and below {below:g} px" if below is not None else "")
+    valid = "comma-separated numbers >= 0" + (f" and below {_num(below)} px" if below is not None else "")
     items = [s.strip() for s in text.split(",")]
     if not text.strip() or any(not s for s in items):
         raise _bad(option, f"{text!r} has an empty item; valid: {valid}, e.g. 100,200,300")

@@ -1,0 +1,28 @@
+"""Shared fixtures (keep this small: module-specific fixtures belong in the test module)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    """A fresh seeded generator for each test."""
+    return np.random.default_rng(20260313)
+
+
+@pytest.fixture(scope="session")
+def default_scene():
+    """The paper's simulated scene with carmcheck's defaults (seed 0)."""
+    from carmcheck.simulation import SimulationParams, build_scene
+
+    return build_scene(SimulationParams())
+
+
+@pytest.fixture
+def runner():
+    """A typer CliRunner (stdout and stderr kept apart)."""
+    from typer.testing import CliRunner
+
+    return CliRunner()
