@@ -1,0 +1,921 @@
+"""Assign each detected BB a phantom BB id, or none: pose hypotheses, gating, optimal assignment.
+
+The method (docs/matching.md explains the why and the thresholds):
+
+1. **Size classes.** When the phantom is size-coded and diameters are given, the image
+   magnification (px per mm) is voted from ``diameter_px / diameter_mm`` and each detection is
+   marked compatible with the phantom BBs whose size it can be (ratios only: robust to an unknown
+   source distance and to a systematic bias in the detector's diameter estimate).
+2. **Minimal-set hypotheses.** Triples of detections, rarest size class first, are paired with
+   every size-compatible ordered triple of phantom BBs and solved by a vectorised P3P (Grunert's
+   quartic). Poses whose beam direction is outside the allowed tilt from the nominal AP/LAT view
+   (in-plane rotation is free) are dropped; the rest are scored by how many phantom BBs project
+   within a coarse gate of a detection.
+3. **Refinement.** The best hypotheses are refined by alternating optimal assignment
+   (``scipy.optimize.linear_sum_assignment`` with a gate) and a Levenberg-Marquardt fit of pose +
+   focal length, the gate shrinking to the final one.
+4. **Verification.** The result is refused (``ok=False``) when too few BBs match, the residual is
+   too large, or a substantially different assignment explains the detections almost as well.
+   Detections that two BBs (or BBs that two detections) could claim inside the gate are left
+   unassigned rather than guessed.
+
+Pure numpy/scipy/OpenCV; no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from carmcheck.errors import AnalysisError
+from carmcheck.phantom import MIN_BBS, Phantom
+
+__all__ = [
+    "MatchResult",
+    "match_bbs",
+    "p3p",
+    "DEFAULT_MAX_RMS_PX",
+    "DEFAULT_GATE_PX",
+    "DEFAULT_MAX_TILT_DEG",
+    "DEFAULT_MIN_FRACTION",
+    "DEFAULT_AMBIGUITY_RATIO",
+]
+
+#: refuse when the RMS residual of the matched set (pose + focal length fitted) exceeds this
+DEFAULT_MAX_RMS_PX = 1.5
+#: a detection further than this from a BB's projection (final pose) is not that BB
+DEFAULT_GATE_PX = 4.0
+#: largest angle between the beam and the nominal AP/LAT beam a pose may have
+DEFAULT_MAX_TILT_DEG = 35.0
+#: at least this fraction of the phantom's BBs (and never fewer than six) must match
+DEFAULT_MIN_FRACTION = 0.5
+#: a different assignment matching at least this fraction as many BBs makes the match ambiguous
+DEFAULT_AMBIGUITY_RATIO = 0.7
+
+#: nominal beam direction (phantom frame) of each view: the third row of R (docs/conventions.md)
+_BEAM = {"AP": np.array([0.0, 0.0, 1.0]), "LAT": np.array([1.0, 0.0, 0.0])}
+#: half-width (natural log) of the magnification window a size class may take: BB depth spread
+#: across the phantom (about +-12 % at 650 mm), f error and diameter measurement error
+_SIZE_LOG_TOL = math.log(1.3)
+_MAX_HYPOTHESES = 150_000  # phantom-triple pairings tried before giving up
+_BATCH = 4000
+
+
+class MatchResult(BaseModel):
+    """Outcome of :func:`match_bbs` (one image).
+
+    ``ids[k]`` is the phantom BB id of detection ``k`` or None (distractor, unmatched, or left
+    out because two candidates were equally close). When ``ok`` is False the ids are all None;
+    the pose and figures of the best attempt are kept for diagnosis.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    ok: bool
+    reason: str | None = None
+    hint: str | None = None
+    ids: list[str | None]
+    matched: int = 0
+    missing: list[str] = Field(default_factory=list)
+    #: RMS / largest reprojection residual of the matched set after the final refinement of
+    #: pose and focal length (K_guess's principal point kept), pixels
+    rms_px: float = math.nan
+    max_px: float = math.nan
+    #: RMS residual of the same set with K_guess held fixed (pose only), pixels
+    rms_px_fixed_k: float = math.nan
+    #: focal length of the matching model, pixels (a by-product, not a calibration)
+    f_px: float = math.nan
+    R: list[list[float]] = Field(default_factory=list)
+    t: list[float] = Field(default_factory=list)
+    view: Literal["AP", "LAT"] | None = None
+    tilt_deg: float = math.nan
+    source_distance_mm: float = math.nan
+    #: residual of each detection to its BB's projection (None when unassigned), pixels
+    residuals_px: list[float | None] = Field(default_factory=list)
+    #: projection of every phantom BB under the final pose, in phantom order, pixels
+    projected_px: list[list[float]] = Field(default_factory=list)
+    #: phantom BB ids left unassigned because two detections (or two BBs) fell inside the gate
+    conflicts: list[str] = Field(default_factory=list)
+    min_matched: int = 0
+    gate_px: float = DEFAULT_GATE_PX
+    hypotheses: int = 0
+    runner_up_matched: int = 0
+    runner_up_rms_px: float | None = None
+
+    def raise_for_failure(self) -> MatchResult:
+        """Return self when ok, else raise :class:`~carmcheck.errors.AnalysisError`."""
+        if not self.ok:
+            raise AnalysisError(
+                self.reason or "the BBs could not be matched to the phantom", hint=self.hint
+            )
+        return self
+
+
+# --------------------------------------------------------------------------------------------
+# P3P (vectorised)
+# --------------------------------------------------------------------------------------------
+
+
+def _polymul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Product of polynomials stored lowest degree first, batched over the first axis."""
+    out = np.zeros((p.shape[0], p.shape[1] + q.shape[1] - 1))
+    for i in range(p.shape[1]):
+        for j in range(q.shape[1]):
+            out[:, i + j] += p[:, i] * q[:, j]
+    return out
+
+
+def _frames(P: np.ndarray) -> np.ndarray:
+    """Orthonormal frames (B, 3, 3) (columns) built on triangles P (B, 3, 3)."""
+    e1 = P[:, 1] - P[:, 0]
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e3 = np.cross(e1, P[:, 2] - P[:, 0])
+    e3 /= np.linalg.norm(e3, axis=1, keepdims=True)
+    e2 = np.cross(e3, e1)
+    return np.stack([e1, e2, e3], axis=2)
+
+
+def _triangle_pose(Xw: np.ndarray, Pc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid transforms mapping congruent triangles Xw[b] onto Pc[b]: (B, 3, 3), (B, 3)."""
+    R = _frames(Pc) @ np.transpose(_frames(Xw), (0, 2, 1))
+    t = Pc[:, 0] - np.einsum("bij,bj->bi", R, Xw[:, 0])
+    return R, t
+
+
+def p3p(X_mm: np.ndarray, bearings: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """All poses putting three phantom points on three viewing rays (Grunert), batched.
+
+    Parameters
+    ----------
+    X_mm : (B, 3, 3) ndarray
+        Three phantom points per problem, millimetres.
+    bearings : (B, 3, 3) ndarray
+        Unit viewing rays (camera frame) of the three observations.
+
+    Returns
+    -------
+    R : (S, 3, 3) ndarray
+    t : (S, 3) ndarray
+        Up to four solutions per problem, ``x_cam = R @ X + t``.
+    problem : (S,) ndarray of int
+        Index of the problem each solution belongs to.
+    """
+    X = np.asarray(X_mm, float)
+    j = np.asarray(bearings, float)
+    B = X.shape[0]
+    a2 = np.sum((X[:, 1] - X[:, 2]) ** 2, axis=1)
+    b2 = np.sum((X[:, 0] - X[:, 2]) ** 2, axis=1)
+    c2 = np.sum((X[:, 0] - X[:, 1]) ** 2, axis=1)
+    ca = np.sum(j[:, 1] * j[:, 2], axis=1)
+    cb = np.sum(j[:, 0] * j[:, 2], axis=1)
+    cg = np.sum(j[:, 0] * j[:, 1], axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        A = a2 / b2
+        C = c2 / b2
+    one = np.ones(B)
+    # s2 = u s1, s3 = v s1; eliminating s1 gives two quadratics in u whose difference is linear:
+    # u = D(v) / E(v); substituting back gives a quartic in v
+    C1 = np.stack([1 - C, 2 * C * cb, -C], axis=1)
+    C2 = np.stack([-A, 2 * A * cb, 1 - A], axis=1)
+    Dp = C2 - C1
+    Ep = np.stack([-2 * cg, 2 * ca], axis=1)
+    quart = (
+        _polymul(Dp, Dp)
+        - 2 * cg[:, None] * _pad(_polymul(Dp, Ep), 5)
+        + _polymul(C1, _polymul(Ep, Ep))
+    )
+    good = np.all(np.isfinite(quart), axis=1) & (b2 > 0)
+    scale = np.max(np.abs(quart), axis=1)
+    good &= scale > 0
+    lead = quart[:, 4] / np.where(scale > 0, scale, 1.0)
+    good &= np.abs(lead) > 1e-12
+    idx = np.nonzero(good)[0]
+    if idx.size == 0:
+        return np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0, int)
+    q = quart[idx] / quart[idx, 4:5]
+    comp = np.zeros((idx.size, 4, 4))
+    comp[:, 1, 0] = comp[:, 2, 1] = comp[:, 3, 2] = 1.0
+    comp[:, :, 3] = -q[:, :4]
+    roots = np.linalg.eigvals(comp)  # (n, 4)
+    rr = roots.real
+    real = np.abs(roots.imag) <= 1e-6 * np.maximum(1.0, np.abs(rr))
+    prob = np.repeat(idx, 4)
+    v = rr.ravel()
+    keep = real.ravel() & (v > 0)
+    prob, v = prob[keep], v[keep]
+    Dv = Dp[prob, 0] + Dp[prob, 1] * v + Dp[prob, 2] * v * v
+    Ev = Ep[prob, 0] + Ep[prob, 1] * v
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = Dv / Ev
+        w = one[prob] + v * v - 2 * cb[prob] * v
+        s1 = np.sqrt(b2[prob] / w)
+    keep = np.isfinite(u) & (u > 0) & np.isfinite(s1) & (s1 > 0)
+    prob, u, v, s1 = prob[keep], u[keep], v[keep], s1[keep]
+    s = np.stack([s1, u * s1, v * s1], axis=1)
+    Pc = j[prob] * s[:, :, None]
+    # spurious roots (E(v) = 0 was divided out) and round-off: check the three side lengths
+    Xw = X[prob]
+    dc = np.stack(
+        [
+            np.linalg.norm(Pc[:, 1] - Pc[:, 2], axis=1),
+            np.linalg.norm(Pc[:, 0] - Pc[:, 2], axis=1),
+            np.linalg.norm(Pc[:, 0] - Pc[:, 1], axis=1),
+        ],
+        axis=1,
+    )
+    dw = np.sqrt(np.stack([a2[prob], b2[prob], c2[prob]], axis=1))
+    keep = np.all(np.abs(dc - dw) <= 1e-4 * np.maximum(dw, 1e-9), axis=1)
+    prob, Pc, Xw = prob[keep], Pc[keep], Xw[keep]
+    if prob.size == 0:
+        return np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0, int)
+    R, t = _triangle_pose(Xw, Pc)
+    return R, t, prob
+
+
+def _pad(p: np.ndarray, n: int) -> np.ndarray:
+    out = np.zeros((p.shape[0], n))
+    out[:, : p.shape[1]] = p
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Pose + focal length refinement (Levenberg-Marquardt, analytic Jacobian)
+# --------------------------------------------------------------------------------------------
+
+
+def _so3_exp(w: np.ndarray) -> np.ndarray:
+    th = float(np.linalg.norm(w))
+    Kx = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-12:
+        return np.eye(3) + Kx
+    return np.eye(3) + math.sin(th) / th * Kx + (1 - math.cos(th)) / th**2 * (Kx @ Kx)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (n, 3) arrays (np.cross is slow on small arrays)."""
+    return np.stack(
+        [
+            a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+            a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0],
+        ],
+        axis=1,
+    )
+
+
+def _project(R, t, f, c, X):
+    P = X @ R.T + t
+    return f * P[:, :2] / P[:, 2:3] + c, P
+
+
+def _refine(
+    R: np.ndarray,
+    t: np.ndarray,
+    f: float,
+    c: np.ndarray,
+    X: np.ndarray,
+    x: np.ndarray,
+    *,
+    free_f: bool,
+    iters: int = 30,
+) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """Least-squares pose (and focal length) of ``X`` -> ``x``; returns R, t, f, residual (n, 2)."""
+    lam = 1e-3
+    proj, P = _project(R, t, f, c, X)
+    r = (proj - x).ravel()
+    cost = float(r @ r)
+    n = X.shape[0]
+    for _ in range(iters):
+        if not np.all(P[:, 2] > 0):
+            break
+        Z = P[:, 2]
+        iz = 1.0 / Z
+        # d(proj)/d(x_cam): rows u, v
+        Ju = np.stack([f * iz, np.zeros(n), -f * P[:, 0] * iz * iz], axis=1)
+        Jv = np.stack([np.zeros(n), f * iz, -f * P[:, 1] * iz * iz], axis=1)
+        RX = P - t
+        # x_cam(w) = exp([w]x) R X + t, so d/dw of J . x_cam is J . (w x RX) = w . (RX x J)
+        Jw_u, Jw_v = _cross(RX, Ju), _cross(RX, Jv)
+        cols_u = [Jw_u, Ju]
+        cols_v = [Jw_v, Jv]
+        if free_f:
+            cols_u.append((proj[:, 0:1] - c[0]))
+            cols_v.append((proj[:, 1:2] - c[1]))
+        J = np.empty((2 * n, 7 if free_f else 6))
+        J[0::2] = np.hstack(cols_u)
+        J[1::2] = np.hstack(cols_v)
+        JtJ = J.T @ J
+        g = J.T @ r
+        improved = False
+        for _ in range(8):
+            A = JtJ + lam * np.diag(np.diag(JtJ) + 1e-9)
+            try:
+                step = -np.linalg.solve(A, g)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            R2 = _so3_exp(step[:3]) @ R
+            t2 = t + step[3:6]
+            f2 = f * math.exp(step[6]) if free_f else f
+            proj2, P2 = _project(R2, t2, f2, c, X)
+            r2 = (proj2 - x).ravel()
+            cost2 = float(r2 @ r2) if np.all(P2[:, 2] > 0) else math.inf
+            if cost2 < cost:
+                small = cost - cost2 <= 1e-8 * cost + 1e-12
+                R, t, f, proj, P, r, cost = R2, t2, f2, proj2, P2, r2, cost2
+                lam = max(lam / 10, 1e-9)
+                improved = True
+                break
+            lam *= 10
+        if not improved or small:
+            break
+    return R, t, f, (proj - x)
+
+
+# --------------------------------------------------------------------------------------------
+# Matching
+# --------------------------------------------------------------------------------------------
+
+
+class _Scene:
+    """Everything fixed for one call: detections, phantom, camera guess, size compatibility."""
+
+    def __init__(self, x, X, D, d, K, beams, max_tilt_rad, image_shape):
+        self.x = x
+        self.X = X
+        self.D = D
+        self.d = d
+        self.M, self.N = X.shape[0], x.shape[0]
+        self.f0 = float(0.5 * (K[0, 0] + K[1, 1]))
+        self.c = np.array([K[0, 2], K[1, 2]], float)
+        Kinv = np.linalg.inv(K)
+        rays = np.c_[x, np.ones(self.N)] @ Kinv.T
+        self.rays = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+        self.beams = beams
+        self.cos_tilt = math.cos(max_tilt_rad)
+        # the coarse gate for minimal-set hypotheses: a fraction of the typical BB spacing
+        if self.N >= 2:
+            dd = np.linalg.norm(x[:, None] - x[None], axis=2)
+            np.fill_diagonal(dd, np.inf)
+            nn = float(np.median(dd.min(axis=1)))
+            self.span = float(np.max(dd[np.isfinite(dd)]))
+        else:
+            nn, self.span = 50.0, 1.0
+        self.g_coarse = float(np.clip(0.3 * nn, 6.0, 25.0))
+        self._build_grid(image_shape)
+
+    def _build_grid(self, image_shape):
+        from scipy.ndimage import distance_transform_edt
+
+        cell = max(1.0, self.g_coarse / 4.0)
+        lo = self.x.min(axis=0) - 2 * self.g_coarse
+        hi = self.x.max(axis=0) + 2 * self.g_coarse
+        if image_shape is not None:
+            lo = np.minimum(lo, [-0.5, -0.5])
+            hi = np.maximum(hi, [image_shape[1] - 0.5, image_shape[0] - 0.5])
+        shape = (int(math.ceil((hi[1] - lo[1]) / cell)) + 1, int(math.ceil((hi[0] - lo[0]) / cell)) + 1)
+        owner = np.full(shape, -1, dtype=np.int32)
+        cx = np.clip(np.round((self.x[:, 0] - lo[0]) / cell).astype(int), 0, shape[1] - 1)
+        cy = np.clip(np.round((self.x[:, 1] - lo[1]) / cell).astype(int), 0, shape[0] - 1)
+        owner[cy, cx] = np.arange(self.N)
+        _, (iy, ix) = distance_transform_edt(owner < 0, return_indices=True)
+        self.grid = owner[iy, ix]
+        self.grid_lo, self.grid_cell = lo, cell
+
+    def nearest(self, pts: np.ndarray) -> np.ndarray:
+        """Index of (approximately) the nearest detection of each point, -1 off the grid."""
+        gx = np.round((pts[..., 0] - self.grid_lo[0]) / self.grid_cell)
+        gy = np.round((pts[..., 1] - self.grid_lo[1]) / self.grid_cell)
+        H, W = self.grid.shape
+        inside = np.isfinite(gx) & np.isfinite(gy) & (gx >= 0) & (gy >= 0) & (gx < W) & (gy < H)
+        out = np.full(pts.shape[:-1], -1, dtype=np.int64)
+        out[inside] = self.grid[gy[inside].astype(int), gx[inside].astype(int)]
+        return out
+
+    def project(self, R, t, f=None):
+        """Projections (M, 2) and depths (M,) of the phantom under one pose."""
+        f = self.f0 if f is None else f
+        P = self.X @ R.T + t
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = f * P[:, :2] / P[:, 2:3] + self.c
+        uv[P[:, 2] <= 0] = np.nan
+        return uv, P[:, 2]
+
+    def beam_ok(self, R: np.ndarray) -> np.ndarray:
+        """Poses (S, 3, 3) whose beam lies within the allowed tilt of a nominal beam."""
+        if self.beams is None:
+            return np.ones(R.shape[0], bool)
+        beam = R[:, 2, :]
+        return np.max(beam @ self.beams.T, axis=1) >= self.cos_tilt
+
+
+def _size_votes(d: np.ndarray, D: np.ndarray) -> list[float]:
+    """Candidate log-magnifications (log px per mm), best supported first."""
+    classes = np.unique(np.round(D, 6))
+    v = (np.log(d)[:, None] - np.log(classes)[None, :]).ravel()
+    owner = np.repeat(np.arange(d.size), classes.size)
+    order = np.argsort(v)
+    v, owner = v[order], owner[order]
+    cands = []
+    for k in range(v.size):
+        inside = np.abs(v - v[k]) <= _SIZE_LOG_TOL
+        cands.append((np.unique(owner[inside]).size, -float(np.ptp(v[inside])), float(np.median(v[inside]))))
+    cands.sort(key=lambda c: (-c[0], -c[1], c[2]))
+    out: list[float] = []
+    for n, _, mu in cands:
+        if all(abs(mu - o) > _SIZE_LOG_TOL for o in out):
+            out.append(mu)
+        if len(out) == 3:
+            break
+    return out
+
+
+def _compat(scene: _Scene, mu: float | None) -> np.ndarray:
+    if mu is None or scene.d is None:
+        return np.ones((scene.N, scene.M), bool)
+    return np.abs(np.log(scene.d)[:, None] - np.log(scene.D)[None, :] - mu) <= _SIZE_LOG_TOL
+
+
+def _detection_triples(scene: _Scene, compat: np.ndarray, rng, limit: int = 4000) -> np.ndarray:
+    """Detection triples worth a P3P, cheapest (fewest phantom pairings) and widest first."""
+    usable = np.nonzero(compat.any(axis=1))[0]
+    n = usable.size
+    if n < 3:
+        return np.zeros((0, 3), int)
+    total = n * (n - 1) * (n - 2) // 6
+    if total <= limit:
+        from itertools import combinations
+
+        tri = np.array(list(combinations(range(n), 3)))
+    else:
+        tri = np.sort(np.argsort(rng.random((limit, n)), axis=1)[:, :3], axis=1)
+        tri = np.unique(tri, axis=0)
+    tri = usable[tri]
+    p = scene.x[tri]
+    sides = np.stack(
+        [
+            np.linalg.norm(p[:, 0] - p[:, 1], axis=1),
+            np.linalg.norm(p[:, 0] - p[:, 2], axis=1),
+            np.linalg.norm(p[:, 1] - p[:, 2], axis=1),
+        ],
+        axis=1,
+    )
+    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    # well-conditioned: no short side, not flat (height relative to longest side)
+    quality = np.minimum(sides.min(axis=1), 2 * area / np.maximum(sides.max(axis=1), 1e-9)) / scene.span
+    keep = quality >= 0.12
+    if not np.any(keep):
+        keep = quality >= np.quantile(quality, 0.5)
+    tri, quality = tri[keep], quality[keep]
+    cnt = compat.sum(axis=1)
+    cost = np.log2(cnt[tri[:, 0]] * cnt[tri[:, 1]] * cnt[tri[:, 2]])
+    jitter = rng.random(tri.shape[0])
+    # cost in whole bits first, then prefer wide triangles with a seeded shuffle among equals
+    order = np.lexsort((jitter, -np.round(quality, 1), np.floor(cost)))
+    return tri[order]
+
+
+def _phantom_triples(compat: np.ndarray, tri: tuple) -> np.ndarray:
+    a, b, c = tri
+    ia, ib, ic = (np.nonzero(compat[k])[0] for k in (a, b, c))
+    g = np.stack(np.meshgrid(ia, ib, ic, indexing="ij"), axis=-1).reshape(-1, 3)
+    g = g[(g[:, 0] != g[:, 1]) & (g[:, 0] != g[:, 2]) & (g[:, 1] != g[:, 2])]
+    return g
+
+
+def _score(scene: _Scene, compat: np.ndarray, R: np.ndarray, t: np.ndarray, gate: float):
+    """Soft inlier score, inlier count and (S, M) detection index (-1 none) of each pose."""
+    P = np.einsum("sij,mj->smi", R, scene.X) + t[:, None, :]
+    z = P[..., 2]
+    front = np.all(z > 0, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = scene.f0 * P[..., :2] / z[..., None] + scene.c
+    near = scene.nearest(uv)
+    has = near >= 0
+    safe = np.where(has, near, 0)
+    dist = np.linalg.norm(uv - scene.x[safe], axis=2)
+    ok = has & (dist <= gate) & compat[safe, np.arange(scene.M)[None, :]]
+    ok &= front[:, None]
+    score = np.sum(np.where(ok, 1.0 - 0.5 * (dist / gate) ** 2, 0.0), axis=1)
+    return score, ok.sum(axis=1), np.where(ok, near, -1)
+
+
+class _Fit:
+    """A refined hypothesis: assignment (bb -> detection), pose, focal length, residuals."""
+
+    def __init__(self, pairs, R, t, f, res, conflicts=()):
+        self.pairs = pairs  # (n, 2) int: bb index, detection index
+        self.R, self.t, self.f = R, t, f
+        self.res = res  # (n,) px
+        self.conflicts = list(conflicts)
+
+    @property
+    def n(self) -> int:
+        return int(self.pairs.shape[0])
+
+    @property
+    def rms(self) -> float:
+        return float(np.sqrt(np.mean(self.res**2))) if self.n else math.inf
+
+    def key(self) -> set:
+        return {(int(i), int(j)) for i, j in self.pairs}
+
+
+def _assign(scene, compat, R, t, f, gate, size_scale):
+    """Optimal one-to-one assignment inside ``gate``; returns (pairs (n,2), dist (M,N))."""
+    from scipy.optimize import linear_sum_assignment
+
+    uv, z = scene.project(R, t, f)
+    dist = np.linalg.norm(uv[:, None, :] - scene.x[None, :, :], axis=2)
+    valid = np.isfinite(dist) & (dist <= gate) & compat.T
+    if scene.d is not None and size_scale is not None:
+        pred = scene.D * f / np.where(z > 0, z, np.nan)
+        ratio = np.log(scene.d[None, :] / (size_scale * pred[:, None]))
+        valid &= np.abs(ratio) <= _SIZE_LOG_TOL
+    if not np.any(valid):
+        return np.zeros((0, 2), int), dist, valid
+    cost = np.where(valid, dist * dist, 1e12)
+    rows, cols = linear_sum_assignment(cost)
+    keep = valid[rows, cols]
+    return np.stack([rows[keep], cols[keep]], axis=1), dist, valid
+
+
+def _refine_hypothesis(scene, compat, R, t, gate_px, *, iters: int = 10) -> _Fit | None:
+    f = scene.f0
+    gate = scene.g_coarse
+    size_scale = None
+    prev = None
+    pairs = np.zeros((0, 2), int)
+    for _ in range(iters):
+        pairs, dist, valid = _assign(scene, compat, R, t, f, gate, size_scale)
+        if pairs.shape[0] < 4:
+            return None
+        R, t, f, r = _refine(
+            R, t, f, scene.c, scene.X[pairs[:, 0]], scene.x[pairs[:, 1]], free_f=pairs.shape[0] >= 8
+        )
+        if not (math.isfinite(f) and f > 0):
+            return None
+        if scene.d is not None:
+            _, z = scene.project(R, t, f)
+            pred = scene.D[pairs[:, 0]] * f / z[pairs[:, 0]]
+            size_scale = float(np.exp(np.median(np.log(scene.d[pairs[:, 1]] / pred))))
+        key = pairs.tobytes()
+        if gate <= gate_px and key == prev:
+            break
+        prev = key
+        rms = float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
+        gate = max(gate_px, min(gate / 2, max(4 * rms, gate_px)))
+    # final assignment at the final gate, then leave out anything two candidates could claim
+    pairs, dist, valid = _assign(scene, compat, R, t, f, gate_px, size_scale)
+    conflicts = []
+    if pairs.shape[0]:
+        per_bb = valid.sum(axis=1)
+        per_det = valid.sum(axis=0)
+        clash = (per_bb[pairs[:, 0]] > 1) | (per_det[pairs[:, 1]] > 1)
+        conflicts = [int(i) for i in pairs[clash, 0]]
+        pairs = pairs[~clash]
+    if pairs.shape[0] < 4:
+        return None
+    R, t, f, r = _refine(
+        R, t, f, scene.c, scene.X[pairs[:, 0]], scene.x[pairs[:, 1]], free_f=pairs.shape[0] >= 8
+    )
+    res = np.hypot(r[:, 0], r[:, 1])
+    # the fit may have moved: drop any pair now outside the gate (never keep a doubtful id)
+    inside = res <= gate_px
+    if not np.all(inside):
+        pairs = pairs[inside]
+        if pairs.shape[0] < 4:
+            return None
+        R, t, f, r = _refine(
+            R, t, f, scene.c, scene.X[pairs[:, 0]], scene.x[pairs[:, 1]], free_f=pairs.shape[0] >= 8
+        )
+        res = np.hypot(r[:, 0], r[:, 1])
+    order = np.argsort(pairs[:, 0])
+    return _Fit(pairs[order], R, t, f, res[order], conflicts)
+
+
+def _fail_result(scene_or_none, n_det: int, reason: str, hint: str, **kw) -> MatchResult:
+    return MatchResult(ok=False, reason=reason, hint=hint, ids=[None] * n_det, **kw)
+
+
+def match_bbs(
+    points_px: np.ndarray,
+    phantom: Phantom,
+    K_guess: np.ndarray,
+    *,
+    diameters_px: np.ndarray | None = None,
+    view_hint: Literal["AP", "LAT"] | None = None,
+    image_shape: tuple[int, int] | None = None,
+    rng_seed: int = 0,
+    dist_coeffs: np.ndarray | None = None,
+    max_tilt_deg: float | None = DEFAULT_MAX_TILT_DEG,
+    min_matched: int | None = None,
+    min_fraction: float = DEFAULT_MIN_FRACTION,
+    max_rms_px: float = DEFAULT_MAX_RMS_PX,
+    gate_px: float = DEFAULT_GATE_PX,
+    ambiguity_ratio: float = DEFAULT_AMBIGUITY_RATIO,
+    max_hypotheses: int = _MAX_HYPOTHESES,
+) -> MatchResult:
+    """Assign each detected BB a phantom BB id, or None; refuse rather than guess.
+
+    Parameters
+    ----------
+    points_px : (N, 2) ndarray
+        Detected BB centres ``(x, y)``, pixels (docs/conventions.md).
+    phantom : Phantom
+        The phantom the image should show.
+    K_guess : (3, 3) ndarray
+        Approximate intrinsics (from SID and pixel spacing, or defaults). Its focal length may be
+        off by several per cent (the matching model fits it) and its principal point by tens of
+        pixels.
+    diameters_px : (N,) ndarray, optional
+        Detected BB diameters, pixels. Used through ratios only, to pair detections with the BBs
+        they can be on a size-coded phantom and to reject blobs of the wrong size.
+    view_hint : {"AP", "LAT"}, optional
+        Nominal view; None allows either. The in-plane rotation is always free.
+    image_shape : (rows, cols), optional
+        Image size, pixels (extends the search grid to the whole image).
+    rng_seed : int
+        Seed of the minimal-set sampling (the result is deterministic for a given seed).
+    dist_coeffs : (2,) or (5,) ndarray, optional
+        Radial distortion ``k1, k2`` (OpenCV order); detections are undistorted first.
+    max_tilt_deg : float or None
+        Largest angle between the beam and the nominal beam of the view; None: any orientation.
+    min_matched : int, optional
+        BBs that must match; default ``max(6, ceil(min_fraction * n_bbs))``.
+    min_fraction : float
+        See ``min_matched``.
+    max_rms_px : float
+        Largest RMS residual of the matched set (pose and focal length fitted), pixels.
+    gate_px : float
+        Largest distance between a detection and the projection of the BB it is assigned.
+    ambiguity_ratio : float
+        A different assignment matching at least this fraction of the winner's count within
+        ``max_rms_px`` makes the result ambiguous.
+    max_hypotheses : int
+        Minimal-set pairings tried before giving up.
+
+    Returns
+    -------
+    MatchResult
+        ``ok`` False with a ``reason`` and a ``hint`` when the match cannot be trusted.
+    """
+    x_in = np.asarray(points_px, dtype=float)
+    if x_in.ndim != 2 or x_in.shape[1] != 2:
+        raise ValueError(f"points_px must be (N, 2), got shape {x_in.shape}")
+    if not np.all(np.isfinite(x_in)):
+        raise ValueError("points_px must be finite")
+    N = x_in.shape[0]
+    K = np.asarray(K_guess, dtype=float)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError("K_guess must be a finite (3, 3) intrinsic matrix with positive focal length")
+    d_in = None
+    if diameters_px is not None:
+        d_in = np.asarray(diameters_px, dtype=float).reshape(-1)
+        if d_in.shape[0] != N:
+            raise ValueError(f"diameters_px has {d_in.shape[0]} values for {N} points")
+        if not np.all(np.isfinite(d_in) & (d_in > 0)):
+            raise ValueError("diameters_px must be positive and finite")
+    if view_hint not in (None, "AP", "LAT"):
+        raise ValueError(f"view_hint must be 'AP', 'LAT' or None, got {view_hint!r}")
+
+    M = len(phantom.bbs)
+    n_min = int(min_matched) if min_matched is not None else max(MIN_BBS, math.ceil(min_fraction * M))
+    base = dict(min_matched=n_min, gate_px=gate_px, missing=list(phantom.ids))
+    if N < n_min:
+        return _fail_result(
+            None,
+            N,
+            f"only {N} BB-like blobs were detected but {n_min} of the phantom's {M} BBs must match",
+            "check that the phantom is in the field and the detection size range (--bb-diameter-px)",
+            **base,
+        )
+
+    # canonical order (by position) so that the result cannot depend on the input order
+    perm = np.lexsort((x_in[:, 1], x_in[:, 0]))
+    x = x_in[perm]
+    d = None if d_in is None else d_in[perm]
+    if dist_coeffs is not None:
+        import cv2
+
+        dc = np.zeros(5)
+        dv = np.asarray(dist_coeffs, float).reshape(-1)
+        dc[: dv.size] = dv
+        x = cv2.undistortPoints(x.reshape(-1, 1, 2), K, dc, P=K).reshape(-1, 2)
+
+    if max_tilt_deg is None:
+        beams = None
+        tilt = math.pi
+    else:
+        beams = np.stack([_BEAM[v] for v in ((view_hint,) if view_hint else ("AP", "LAT"))])
+        tilt = math.radians(max_tilt_deg)
+    scene = _Scene(x, phantom.xyz_mm, phantom.diameters_mm, d, K, beams, tilt, image_shape)
+    rng = np.random.default_rng(rng_seed)
+
+    mus: list[float | None] = _size_votes(d, scene.D) if d is not None else [None]
+    best: _Fit | None = None
+    best_compat = None
+    pool: list[tuple] = []  # (score, count, R, t, serial) of the best hypotheses seen
+    serials = [0]
+    tried = 0
+    enumerated: set[tuple] = set()
+    early_count = math.ceil(0.7 * min(M, N))
+
+    def run(compat, triples, budget, stop_at):
+        """P3P + scoring over the triples' phantom pairings; returns the hypotheses tried."""
+        nonlocal pool
+        used = 0
+        queue_X, queue_j = [], []
+        queued = 0
+
+        def flush():
+            nonlocal pool, queue_X, queue_j, queued
+            if not queued:
+                return None
+            Xb = np.concatenate(queue_X)
+            jb = np.concatenate(queue_j)
+            queue_X, queue_j, queued = [], [], 0
+            R, t, _ = p3p(Xb, jb)
+            if R.shape[0] == 0:
+                return None
+            keep = scene.beam_ok(R)
+            R, t = R[keep], t[keep]
+            if R.shape[0] == 0:
+                return None
+            score, count, _ = _score(scene, compat, R, t, scene.g_coarse)
+            top = np.argsort(-score, kind="stable")[:32]
+            for k in top:
+                serials[0] += 1
+                pool.append((float(score[k]), int(count[k]), R[k], t[k], serials[0]))
+            pool.sort(key=lambda p: -p[0])
+            del pool[64:]
+            return int(count[top[0]])
+
+        for tri in triples:
+            if used >= budget:
+                break
+            ph = _phantom_triples(compat, tri)
+            if ph.shape[0] == 0:
+                continue
+            enumerated.add(tri)
+            queue_X.append(scene.X[ph])
+            queue_j.append(np.broadcast_to(scene.rays[list(tri)], (ph.shape[0], 3, 3)))
+            queued += ph.shape[0]
+            used += ph.shape[0]
+            if queued >= _BATCH:
+                top = flush()
+                if stop_at is not None and top is not None and top >= stop_at:
+                    break
+        flush()
+        return used
+
+    refined: dict[int, _Fit | None] = {}
+
+    def refine_pool(compat, limit=4, exclude=None, min_count=4):
+        """Refine the best distinct hypotheses of the pool (cached); returns the fits."""
+        fits: list[_Fit] = []
+        for score, count, R, t, serial in list(pool):
+            if len(fits) >= limit or count < min_count:
+                break
+            if serial not in refined:
+                _, _, near = _score(scene, compat, R[None], t[None], scene.g_coarse)
+                key = {(i, int(j)) for i, j in enumerate(near[0]) if j >= 0}
+                if any(len(key & f.key()) >= 0.5 * len(key) for f in fits):
+                    continue
+                if exclude is not None and len(key & exclude.key()) >= 0.5 * len(key):
+                    continue
+                refined[serial] = _refine_hypothesis(scene, compat, R, t, gate_px)
+            fit = refined[serial]
+            if fit is None:
+                continue
+            if exclude is not None and len(fit.key() & exclude.key()) >= 0.5 * fit.n:
+                continue
+            if any(len(fit.key() & f.key()) >= 0.5 * fit.n for f in fits):
+                continue
+            fits.append(fit)
+        return fits
+
+    def acceptable(fit: _Fit | None) -> bool:
+        return fit is not None and fit.n >= n_min and fit.rms <= max_rms_px
+
+    for mu in mus:
+        compat = _compat(scene, mu)
+        if int(compat.any(axis=1).sum()) < 3:
+            continue
+        pool = []
+        early = None
+        triples = _detection_triples(scene, compat, rng)
+        start, step = 0, 1
+        while start < len(triples) and tried < max_hypotheses:
+            # a growing slice of triples at a time; stop once a hypothesis explains most BBs
+            chunk = [tuple(int(v) for v in tri) for tri in triples[start : start + step]]
+            start += step
+            step = min(2 * step, 8)
+            tried += run(compat, chunk, max_hypotheses - tried, None)
+            if pool and pool[0][1] >= n_min:
+                fits = refine_pool(compat, limit=1)
+                if fits and acceptable(fits[0]) and fits[0].n >= early_count:
+                    early = fits[0]
+                    break
+        fits = [early] if early is not None else refine_pool(compat, limit=4)
+        for fit in fits:
+            if best is None or (acceptable(fit), fit.n, -fit.rms) > (acceptable(best), best.n, -best.rms):
+                best, best_compat, best_triples = fit, compat, triples
+        if acceptable(best):
+            break
+
+    if best is None:
+        return _fail_result(
+            scene,
+            N,
+            f"no pose of phantom {phantom.name!r} explains the {N} detections "
+            f"(need {n_min} of its {M} BBs)",
+            "is this the right phantom file and view? check the detections (carmcheck detect --overlay)",
+            hypotheses=tried,
+            **base,
+        )
+
+    # ambiguity: enumerate two more triples made of matched detections (every size-compatible
+    # pairing, so a symmetric alternative of the phantom cannot hide), then refine the best
+    # hypotheses that disagree with the winner
+    compat = best_compat
+    if acceptable(best):
+        inv = {int(j): int(i) for i, j in best.pairs}
+        extra = []
+        for tri in best_triples:
+            tri = tuple(int(v) for v in tri)
+            if all(k in inv for k in tri) and tri not in enumerated:
+                extra.append(tri)
+                if len(extra) == 2:
+                    break
+        tried += run(compat, extra, 10 * max_hypotheses, None)
+    rivals = refine_pool(compat, limit=3, exclude=best, min_count=max(4, int(0.5 * ambiguity_ratio * best.n)))
+    runner = None
+    for fit in rivals:
+        if len(fit.key() & best.key()) >= 0.5 * fit.n:
+            continue
+        if fit.rms <= max_rms_px and (runner is None or fit.n > runner.n):
+            runner = fit
+    return _result(scene, phantom, perm, K, best, runner, tried, n_min, max_rms_px, gate_px, ambiguity_ratio)
+
+
+def _result(scene, phantom, perm, K, fit, runner, tried, n_min, max_rms_px, gate_px, ratio) -> MatchResult:
+    M, N = scene.M, scene.N
+    ids_sorted: list[str | None] = [None] * N
+    res_sorted: list[float | None] = [None] * N
+    for (i, j), r in zip(fit.pairs, fit.res):
+        ids_sorted[j] = phantom.bbs[i].id
+        res_sorted[j] = float(r)
+    ids: list[str | None] = [None] * N
+    residuals: list[float | None] = [None] * N
+    for k_sorted, k_in in enumerate(perm):
+        ids[k_in] = ids_sorted[k_sorted]
+        residuals[k_in] = res_sorted[k_sorted]
+    matched_bbs = {int(i) for i in fit.pairs[:, 0]}
+    missing = [bb.id for i, bb in enumerate(phantom.bbs) if i not in matched_bbs]
+    X, x = scene.X[fit.pairs[:, 0]], scene.x[fit.pairs[:, 1]]
+    R0, t0, _, r0 = _refine(fit.R, fit.t, scene.f0, scene.c, X, x, free_f=False)
+    rms_fixed = float(np.sqrt(np.mean(np.sum(r0 * r0, axis=1))))
+    beam = fit.R[2]
+    cos = {v: float(beam @ b) for v, b in _BEAM.items()}
+    view = max(cos, key=cos.get)
+    uv, _ = scene.project(fit.R, fit.t, fit.f)
+    common = dict(
+        missing=missing,
+        rms_px=fit.rms,
+        max_px=float(fit.res.max()),
+        rms_px_fixed_k=rms_fixed,
+        f_px=float(fit.f),
+        R=fit.R.tolist(),
+        t=fit.t.tolist(),
+        view=view,
+        tilt_deg=math.degrees(math.acos(min(1.0, max(-1.0, cos[view])))),
+        source_distance_mm=float(np.linalg.norm(fit.R.T @ fit.t)),
+        projected_px=[[float(a), float(b)] for a, b in uv],
+        conflicts=[phantom.bbs[i].id for i in fit.conflicts],
+        min_matched=n_min,
+        gate_px=gate_px,
+        hypotheses=tried,
+        runner_up_matched=runner.n if runner else 0,
+        runner_up_rms_px=runner.rms if runner else None,
+    )
+    reason = hint = None
+    if fit.n < n_min:
+        reason = f"only {fit.n} of {M} phantom BBs matched (need {n_min})"
+        hint = "is this the right phantom file? is the whole phantom in the field?"
+    elif fit.rms > max_rms_px:
+        reason = f"residual {fit.rms:.2f} px RMS exceeds {max_rms_px:g} px"
+        hint = "the image may be distorted (pass distortion coefficients) or the phantom file wrong"
+    elif runner is not None and runner.n >= ratio * fit.n:
+        reason = (
+            f"ambiguous: two different assignments explain the detections ({fit.n} and "
+            f"{runner.n} BBs, {fit.rms:.2f} and {runner.rms:.2f} px RMS)"
+        )
+        hint = "the phantom looks symmetric in this view: check the phantom file or tilt the phantom"
+    if reason is not None:
+        return MatchResult(ok=False, reason=reason, hint=hint, ids=[None] * N, matched=0, **common)
+    return MatchResult(ok=True, ids=ids, matched=fit.n, residuals_px=residuals, **common)
