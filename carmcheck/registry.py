@@ -629,6 +629,15 @@ class Registry:
 
         path = resolve_db_path(db)
         hint_path = f"pass --db PATH or set {ENV_VAR} to a writable file"
+        try:
+            return cls._open(path, readonly=readonly, hint_path=hint_path)
+        except OSError as exc:  # e.g. a parent directory that cannot be searched
+            reason = exc.strerror or str(exc)
+            raise RegistryError(f"cannot open registry {path}: {reason}", hint=hint_path) from exc
+
+    @classmethod
+    def _open(cls, path: Path, *, readonly: bool, hint_path: str) -> Registry:
+        import sqlite3
 
         if path.is_dir():
             raise RegistryError(
@@ -664,12 +673,38 @@ class Registry:
             uri = "file:" + _uri_path(path) + "?mode=rwc"
 
         try:
+            return cls._connect(path, uri, readonly=readonly)
+        except RegistryError as exc:
+            cause = exc.__cause__
+            if not (readonly and isinstance(cause, sqlite3.OperationalError)
+                    and ("readonly" in str(cause) or "unable to open" in str(cause))):
+                raise
+        # A WAL file we may not write: SQLite cannot create the shared-memory (-shm) file it
+        # needs even to read. Read it as an immutable snapshot, which is exact only when no
+        # writes are pending in the -wal file; otherwise say so rather than show stale records.
+        wal = path.with_name(path.name + "-wal")
+        if wal.exists() and wal.stat().st_size > 0:
+            raise RegistryError(
+                f"registry {path} has pending writes in {wal.name} that cannot be read without "
+                "write access to its directory",
+                hint="run carmcheck once as a user who can write it, or copy the three files",
+            )
+        return cls._connect(path, uri + "&immutable=1", readonly=True)
+
+    @classmethod
+    def _connect(cls, path: Path, uri: str, *, readonly: bool) -> Registry:
+        import sqlite3
+
+        try:
             conn = sqlite3.connect(
                 uri, uri=True, timeout=BUSY_TIMEOUT_S, isolation_level=None,
                 check_same_thread=False,
             )
         except sqlite3.Error as exc:
-            raise RegistryError(f"cannot open registry {path}: {exc}", hint=hint_path) from exc
+            raise RegistryError(
+                f"cannot open registry {path}: {exc}",
+                hint=f"pass --db PATH or set {ENV_VAR} to a writable file",
+            ) from exc
         reg = cls(conn, path, readonly=readonly)
         try:
             reg._setup()
