@@ -28,8 +28,8 @@ The first ``k`` trials of a study with ``trials >= k`` are the same trials.
 Engines
 -------
 ``engine="opencv"`` is the reference loop here. ``engine="batched"`` dispatches to
-``carmcheck.batched.run_level_batched(pair, focal_px, pp_px, draws, *, noise=None)`` which must
-return the same :class:`TrialMetrics` within 1e-4 from the same draws.
+``carmcheck.batched.run_level_batched(pair, focal_px, pp_px, draws, *, noise=None, max_rms_px=...,
+max_err_px=...)`` which must return the same :class:`TrialMetrics` within 1e-4 from the same draws.
 """
 
 from __future__ import annotations
@@ -431,7 +431,9 @@ def run_level(
             from carmcheck.batched import run_level_batched
         except ImportError as exc:  # the batched engine lives in its own module (issue 7)
             raise NotImplementedError("the batched engine is not available in this build") from exc
-        return run_level_batched(pair, float(focal_px), float(pp_px), draws, noise=noise)
+        return run_level_batched(
+            pair, float(focal_px), float(pp_px), draws, noise=noise, max_rms_px=max_rms_px, max_err_px=max_err_px
+        )
     raise ValueError(f"unknown engine {engine!r}")
 
 
