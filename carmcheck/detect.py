@@ -1,0 +1,851 @@
+"""BB detection in a radiograph, refined to sub-pixel accuracy, with quality figures and rejections.
+
+Pure: arrays in, pydantic out. The pipeline (:func:`detect_bbs`):
+
+1. **Sanity**: a blank (constant) or saturated (>= 95 % of pixels at the minimum or maximum value)
+   image raises :class:`~carmcheck.errors.InputError` here, not in the loader.
+2. **Exposed field** (:func:`find_field`): on a ~256-pixel overview, a flat region at either end of
+   the grey range that touches the image border is the unexposed (collimated / shuttered) part;
+   the rest is the field, described as a circle when a circle fits its edge, else as a polygon.
+3. **Polarity** (``auto``): the sign of the strongest blob-sized extrema of a difference of
+   Gaussians inside the field (metal BBs are the most compact strong features of the image).
+4. **Candidates**: scikit-image ``blob_log`` on a block-mean downsampled, noise-normalised copy,
+   over the sigma range implied by ``diameter_px_range``.
+5. **Refinement** at full resolution, vectorised over candidates: a background plane fitted to an
+   annulus (one pass of 3-sigma outlier rejection), then an intensity-weighted centroid of the
+   background-subtracted signal inside a soft circular window re-centred on each estimate, iterated
+   to a fixed point (for a symmetric profile the fixed point is the profile's centre). The BB radius
+   used for the window is re-estimated at each pass from the half-maximum area.
+6. **Quality and rejection**: contrast, SNR, roundness (second moments), fit residual (against the
+   blob's own radially symmetric profile), saturation; blobs outside the field or at its edge,
+   of the wrong size, low contrast, saturated, elongated, touching another blob, or irregular
+   are returned in ``rejected`` with that reason and never in ``bbs``.
+
+The result is deterministic: no randomness, stable sorts, bbs ordered by (y, x).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from carmcheck.errors import InputError
+
+__all__ = [
+    "FieldMask",
+    "Detection",
+    "Rejection",
+    "DetectionResult",
+    "detect_bbs",
+    "find_field",
+    "expected_diameter_px",
+    "expected_diameter_range_px",
+    "REJECTION_REASONS",
+]
+
+Polarity = Literal["dark", "bright"]
+
+REJECTION_REASONS = (
+    "outside field",
+    "at field edge",
+    "did not converge",
+    "saturated",
+    "low contrast",
+    "wrong size",
+    "elongated",
+    "touching another blob",
+    "irregular",
+)
+
+#: half maximum of a sphere's chord profile sqrt(1 - s^2) is at s = sqrt(3)/2
+_HALF_MAX_S = math.sqrt(3.0) / 2.0
+
+
+# ---------------------------------------------------------------------------------------------
+# models
+
+
+class FieldMask(BaseModel):
+    """The exposed field: a circle, a polygon, or the whole image (no collimation found)."""
+
+    model_config = ConfigDict(frozen=True)
+
+    kind: Literal["circle", "polygon", "full"]
+    centre_xy: tuple[float, float] | None = None
+    radius_px: float | None = None
+    vertices_xy: list[tuple[float, float]] | None = None
+    #: where it came from: "detected", "dicom shutter", "given"
+    source: str = "detected"
+
+    @classmethod
+    def full(cls, shape: tuple[int, int], *, source: str = "detected") -> FieldMask:
+        h, w = shape
+        v = [(-0.5, -0.5), (w - 0.5, -0.5), (w - 0.5, h - 0.5), (-0.5, h - 0.5)]
+        return cls(kind="full", vertices_xy=v, source=source)
+
+    def inside_distance_px(self, points_xy: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        """Signed distance of points to the field edge (positive inside), (N,) ndarray.
+
+        The image border always bounds the field too.
+        """
+        p = np.asarray(points_xy, dtype=float).reshape(-1, 2)
+        h, w = shape
+        border = np.minimum.reduce([p[:, 0] + 0.5, w - 0.5 - p[:, 0], p[:, 1] + 0.5, h - 0.5 - p[:, 1]])
+        if self.kind == "circle":
+            c = np.asarray(self.centre_xy, dtype=float)
+            d = float(self.radius_px) - np.hypot(p[:, 0] - c[0], p[:, 1] - c[1])
+        elif self.kind == "polygon":
+            import cv2
+
+            poly = np.asarray(self.vertices_xy, dtype=np.float32).reshape(-1, 1, 2)
+            d = np.array([cv2.pointPolygonTest(poly, (float(x), float(y)), True) for x, y in p])
+        else:
+            d = border
+        return np.minimum(d, border)
+
+    def overview_mask(self, shape: tuple[int, int], s: int) -> np.ndarray:
+        """Which s x s blocks of a (H, W) image lie wholly inside the field, (H//s, W//s) bool."""
+        h, w = shape
+        oh, ow = h // s, w // s
+        if self.kind == "circle":
+            yy = _ds_to_full(np.arange(oh, dtype=float), s)[:, None]
+            xx = _ds_to_full(np.arange(ow, dtype=float), s)[None, :]
+            cx, cy = self.centre_xy  # type: ignore[misc]
+            # a block is inside when its farthest corner is
+            reach = float(self.radius_px) - s / math.sqrt(2.0)
+            return (xx - cx) ** 2 + (yy - cy) ** 2 <= max(reach, 0.0) ** 2
+        if self.kind == "full":
+            return np.ones((oh, ow), bool)
+        return _block_mean(self.mask(shape).astype(np.float32), s) > 0.999
+
+    def mask(self, shape: tuple[int, int]) -> np.ndarray:
+        """Boolean (H, W) mask of pixel centres inside the field."""
+        h, w = shape
+        if self.kind == "circle":
+            yy, xx = np.ogrid[:h, :w]
+            cx, cy = self.centre_xy  # type: ignore[misc]
+            return (xx - cx) ** 2 + (yy - cy) ** 2 <= float(self.radius_px) ** 2
+        if self.kind == "polygon":
+            import cv2
+
+            m = np.zeros((h, w), np.uint8)
+            pts = np.round((np.asarray(self.vertices_xy, dtype=float)) * 16).astype(np.int32)
+            cv2.fillPoly(m, [pts.reshape(-1, 1, 2)], 1, lineType=cv2.LINE_8, shift=4)
+            return m.astype(bool)
+        return np.ones((h, w), bool)
+
+
+class Detection(BaseModel):
+    """One accepted BB: sub-pixel centre and quality figures."""
+
+    model_config = ConfigDict(frozen=True)
+
+    x: float = Field(description="column of the centre, px (0 = centre of the first pixel)")
+    y: float = Field(description="row of the centre, px")
+    diameter_px: float = Field(description="from the half-maximum area, assuming a sphere's chord profile")
+    contrast: float = Field(description="background-subtracted signal at the centre, image units")
+    snr: float = Field(description="contrast / background noise (annulus, robust)")
+    roundness: float = Field(description="sqrt(minor/major) second moment, 1 = round")
+    fit_residual: float = Field(
+        description="RMS misfit to the blob's own radially symmetric profile, relative to contrast"
+    )
+    shape_excess: float = Field(
+        description="fit residual with the noise removed, relative to contrast (0 = perfectly round profile)"
+    )
+    field_distance_px: float = Field(description="distance of the centre inside the field edge")
+
+
+class Rejection(BaseModel):
+    """A blob that looked like a candidate but is not passed on."""
+
+    model_config = ConfigDict(frozen=True)
+
+    x: float
+    y: float
+    reason: str
+    diameter_px: float | None = None
+    snr: float | None = None
+
+
+class DetectionResult(BaseModel):
+    """Everything :func:`detect_bbs` found; ``bbs`` ordered by (y, x)."""
+
+    model_config = ConfigDict(frozen=True)
+
+    shape: tuple[int, int]
+    polarity: Polarity
+    polarity_source: Literal["auto", "given"]
+    field: FieldMask
+    diameter_px_range: tuple[float, float]
+    downsample: int
+    noise: float = Field(description="robust pixel noise inside the field, image units")
+    bbs: list[Detection]
+    rejected: list[Rejection]
+
+    def points_px(self) -> np.ndarray:
+        """Accepted centres, (N, 2) ndarray (x, y)."""
+        return np.array([[b.x, b.y] for b in self.bbs], dtype=float).reshape(-1, 2)
+
+    def diameters_px(self) -> np.ndarray:
+        """Accepted diameters, (N,) ndarray."""
+        return np.array([b.diameter_px for b in self.bbs], dtype=float)
+
+
+# ---------------------------------------------------------------------------------------------
+# size helpers
+
+
+def expected_diameter_px(diameter_mm: float | np.ndarray, f_px: float, source_object_mm: float | np.ndarray):
+    """Diameter of a BB's shadow on the detector, pixels: ``diameter_mm * f_px / source_object_mm``.
+
+    ``f_px`` is the source-to-detector distance in pixels; ``source_object_mm`` the distance from the
+    source to the BB. (The exact shadow of a sphere is an ellipse slightly larger than this off the
+    axis; at C-arm cone angles the difference is far below a pixel.)
+    """
+    return np.asarray(diameter_mm, dtype=float) * float(f_px) / np.asarray(source_object_mm, dtype=float)
+
+
+def expected_diameter_range_px(
+    diameters_mm: np.ndarray,
+    f_px: float,
+    *,
+    source_object_mm_range: tuple[float, float],
+    tolerance: float = 0.25,
+) -> tuple[float, float]:
+    """(min, max) shadow diameter for BBs of ``diameters_mm`` anywhere in ``source_object_mm_range``.
+
+    ``tolerance`` widens the range both ways (uncertain f, blur, the half-maximum estimate).
+    """
+    d = np.asarray(diameters_mm, dtype=float)
+    near, far = float(min(source_object_mm_range)), float(max(source_object_mm_range))
+    if near <= 0:
+        raise ValueError("source_object_mm_range must be positive")
+    lo = float(expected_diameter_px(d.min(), f_px, far)) * (1.0 - tolerance)
+    hi = float(expected_diameter_px(d.max(), f_px, near)) * (1.0 + tolerance)
+    return lo, hi
+
+
+# ---------------------------------------------------------------------------------------------
+# small array helpers
+
+
+def _block_mean(img: np.ndarray, s: int) -> np.ndarray:
+    """Mean over s x s blocks (the ragged last row/column of blocks is dropped), float32."""
+    import cv2
+
+    a = np.ascontiguousarray(img, dtype=np.float32)
+    if s == 1:
+        return a
+    h, w = a.shape
+    hh, ww = h // s * s, w // s * s
+    # INTER_AREA with an integer factor is exactly the block mean
+    return cv2.resize(a[:hh, :ww], (ww // s, hh // s), interpolation=cv2.INTER_AREA)
+
+
+def _ds_to_full(idx: np.ndarray, s: int) -> np.ndarray:
+    """Pixel index on an s-times block-mean overview -> full-resolution coordinate."""
+    return idx * s + (s - 1) / 2.0
+
+
+def _robust_noise(img: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Pixel noise from neighbour differences (insensitive to smooth structure), image units."""
+    d = np.diff(img.astype(np.float64), axis=1)
+    if mask is not None:
+        m = mask[:, 1:] & mask[:, :-1]
+        d = d[m]
+    d = d.ravel()
+    if d.size == 0:
+        return 0.0
+    return float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(2.0))
+
+
+# ---------------------------------------------------------------------------------------------
+# field
+
+
+def find_field(pixels: np.ndarray) -> FieldMask:
+    """Find the exposed field (circle or polygon) of a radiograph, or the whole image.
+
+    The unexposed part of an image (outside a collimator or shutter) is a flat region at one end of
+    the grey range that touches the image border; both ends are tried, so this does not depend on
+    the display polarity.
+
+    Parameters
+    ----------
+    pixels : (H, W) ndarray
+
+    Returns
+    -------
+    FieldMask
+    """
+    from scipy import ndimage as ndi
+
+    h, w = pixels.shape
+    s = max(1, int(round(max(h, w) / 256)))
+    ov = _block_mean(pixels, s).astype(np.float64)
+    sm = ndi.gaussian_filter(ov, 1.0, mode="nearest")
+    lo, hi = np.percentile(sm, [1.0, 99.0])
+    rng = hi - lo
+    if not rng > 0:
+        return FieldMask.full((h, w))
+    resid = np.abs(ov - sm)
+    outside = np.zeros(ov.shape, bool)
+    min_area = 0.01 * ov.size
+    for cand in (sm >= hi - 0.15 * rng, sm <= lo + 0.15 * rng):
+        lab, n = ndi.label(cand)
+        if n == 0:
+            continue
+        border_labels = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+        border_labels = border_labels[border_labels > 0]
+        if border_labels.size == 0:
+            continue
+        areas = ndi.sum_labels(np.ones_like(lab), lab, border_labels)
+        keep = border_labels[areas >= min_area]
+        if keep.size == 0:
+            continue
+        region = np.isin(lab, keep)
+        rest = ~region
+        if not rest.any():
+            continue
+        # the unexposed region is flat: much less pixel noise than the field
+        noise_out = float(np.median(resid[region]))
+        noise_in = float(np.median(resid[rest]))
+        if noise_out <= 0.5 * noise_in + 1e-3 * rng:
+            outside |= region
+    if not outside.any():
+        return FieldMask.full((h, w))
+    # the 15 % band above marks the region; its edge is where the grey level is halfway between
+    # the unexposed level and the field's
+    out_level = float(np.median(ov[outside]))
+    in_level = float(np.median(ov[~outside]))
+    halfway = 0.5 * (out_level + in_level)
+    near = ndi.binary_dilation(outside, iterations=3)
+    on_out_side = (ov >= halfway) if out_level > in_level else (ov <= halfway)
+    outside = outside | (near & on_out_side)
+    outside &= on_out_side | ~near  # the band pixels on the field side of halfway are inside
+    inside = ~outside
+    lab, n = ndi.label(inside)
+    if n == 0:
+        return FieldMask.full((h, w))
+    areas = ndi.sum_labels(np.ones_like(lab), lab, np.arange(1, n + 1))
+    inside = ndi.binary_fill_holes(lab == (1 + int(np.argmax(areas))))
+    return _describe_field(inside, s, (h, w))
+
+
+def _describe_field(inside: np.ndarray, s: int, shape: tuple[int, int]) -> FieldMask:
+    import cv2
+
+    from scipy import ndimage as ndi
+
+    hh, ww = inside.shape
+    edge = inside & ~ndi.binary_erosion(inside)
+    yy, xx = np.nonzero(edge)
+    on_border = (yy == 0) | (xx == 0) | (yy == hh - 1) | (xx == ww - 1)
+    # the boundary between an inside pixel and an outside pixel lies half a pixel outward
+    fx, fy = _ds_to_full(xx[~on_border].astype(float), s), _ds_to_full(yy[~on_border].astype(float), s)
+    if fx.size >= 20:
+        A = np.column_stack([fx, fy, np.ones_like(fx)])
+        b = fx**2 + fy**2
+        sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+        cx, cy = sol[0] / 2, sol[1] / 2
+        r2 = sol[2] + cx**2 + cy**2
+        if r2 > 0:
+            r = math.sqrt(r2)
+            dev = np.hypot(fx - cx, fy - cy) - r
+            if np.sqrt(np.mean(dev**2)) <= 1.0 * s and np.max(np.abs(dev)) <= 3.0 * s:
+                return FieldMask(kind="circle", centre_xy=(float(cx), float(cy)), radius_px=float(r + 0.5 * s))
+    contours, _ = cv2.findContours(inside.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return FieldMask.full(shape)
+    c = max(contours, key=cv2.contourArea)
+    approx = cv2.approxPolyDP(c, 1.5, True).reshape(-1, 2).astype(float)
+    verts = [(float(_ds_to_full(x, s)), float(_ds_to_full(y, s))) for x, y in approx]
+    return FieldMask(kind="polygon", vertices_xy=verts)
+
+
+# ---------------------------------------------------------------------------------------------
+# detection
+
+
+def _check_image(pixels: np.ndarray) -> None:
+    if pixels.ndim != 2:
+        raise InputError(f"expected a 2-D grey image, got an array of shape {pixels.shape}")
+    if not np.all(np.isfinite(pixels)):
+        raise InputError("the image has NaN or infinite pixel values", hint="export the image again")
+    vmin, vmax = float(pixels.min()), float(pixels.max())
+    if vmax == vmin:
+        raise InputError(
+            f"the image is blank (every pixel is {vmin:g})",
+            hint="check that the exposure reached the detector and that the right file was exported",
+        )
+    n = pixels.size
+    at_ends = (np.count_nonzero(pixels == vmin) + np.count_nonzero(pixels == vmax)) / n
+    if at_ends >= 0.95:
+        raise InputError(
+            f"the image is saturated ({100 * at_ends:.0f}% of pixels at its minimum or maximum value)",
+            hint="acquire again with lower dose, or export the unprocessed image",
+        )
+
+
+def _polarity_score(sig: np.ndarray, inside: np.ndarray, sigma: float, noise: float) -> tuple[float, float]:
+    """Strength of the strongest dark and bright blob-sized features, noise units."""
+    from scipy import ndimage as ndi
+
+    dog = ndi.gaussian_filter(sig, sigma, mode="nearest") - ndi.gaussian_filter(sig, 1.6 * sigma, mode="nearest")
+    dog = dog / max(noise, 1e-12)
+    out = []
+    for r in (-dog, dog):  # dark BBs are minima of the pixels
+        mx = ndi.maximum_filter(r, size=max(3, int(2 * sigma) | 1), mode="nearest")
+        peaks = r[(r == mx) & inside & (r > 0)]
+        top = np.sort(peaks)[::-1][:10]
+        out.append(float(top.sum()))
+    return out[0], out[1]
+
+
+def detect_bbs(
+    pixels: np.ndarray,
+    *,
+    diameter_px_range: tuple[float, float],
+    polarity: Literal["auto", "dark", "bright"] = "auto",
+    field: FieldMask | None = None,
+    snr_min: float = 3.0,
+    roundness_min: float = 0.8,
+    shape_excess_max: float = 0.15,
+    edge_margin_px: float = 4.0,
+    max_iter: int = 12,
+) -> DetectionResult:
+    """Detect BBs and refine their centres to sub-pixel accuracy.
+
+    Parameters
+    ----------
+    pixels : (H, W) ndarray
+        Grey image, MONOCHROME2 display order (see :mod:`carmcheck.imaging`).
+    diameter_px_range : (float, float)
+        Smallest and largest BB shadow diameter expected, pixels
+        (:func:`expected_diameter_range_px`, or ``--bb-diameter-px MIN,MAX``).
+    polarity : {"auto", "dark", "bright"}
+        ``dark``: BBs darker than the background (fluoroscopy display).
+    field : FieldMask, optional
+        The exposed field (e.g. from a DICOM shutter); found with :func:`find_field` when omitted.
+    snr_min : float
+        Blobs with contrast / noise below this are rejected as "low contrast".
+    roundness_min : float
+        Blobs with sqrt(minor/major) second moment below this are "elongated".
+    shape_excess_max : float
+        Blobs whose profile departs from radial symmetry by more than this fraction of their
+        contrast (noise removed) are "irregular".
+    edge_margin_px : float
+        Extra clearance from the field edge, beyond the BB radius, for a blob to be used.
+    max_iter : int
+        Centroid iterations (stops earlier when every centre moves less than 1e-4 px).
+
+    Returns
+    -------
+    DetectionResult
+
+    Raises
+    ------
+    InputError
+        Blank or saturated image, or an impossible diameter range.
+    """
+    from scipy import ndimage as ndi
+    from skimage.feature import blob_log
+
+    pixels = np.asarray(pixels)
+    _check_image(pixels)
+    dmin, dmax = (float(v) for v in diameter_px_range)
+    if not (math.isfinite(dmin) and math.isfinite(dmax) and 2.0 <= dmin <= dmax):
+        raise InputError(
+            f"BB diameter range {dmin:g}..{dmax:g} px is impossible",
+            hint="give MIN,MAX with 2 <= MIN <= MAX pixels (--bb-diameter-px)",
+        )
+    h, w = pixels.shape
+    if dmax > 0.5 * min(h, w):
+        raise InputError(
+            f"BB diameter up to {dmax:g} px does not fit a {w} x {h} image",
+            hint="check --bb-diameter-px, the pixel spacing and the phantom file",
+        )
+    img = pixels.astype(np.float32, copy=False)
+
+    if field is None:
+        field = find_field(img)
+
+    # overview for candidates: a BB stays >= ~3.5 overview pixels across
+    s = int(max(1, min(8, math.floor(dmin / 3.5))))
+    ov = _block_mean(img, s).astype(np.float64)
+    oh, ow = ov.shape
+    ov_inside = field.overview_mask((h, w), s)
+    if ov_inside.sum() < 16:
+        ov_inside = np.ones_like(ov_inside)
+    noise_ov = _robust_noise(ov, ov_inside)
+    spread = float(np.subtract(*np.percentile(ov[ov_inside], [99.0, 1.0])))
+    noise_ov = max(noise_ov, 1e-4 * max(spread, 1e-12))
+
+    sig_lo = max(0.8, 0.8 * dmin / 2.0 / math.sqrt(2.0) / s)
+    sig_hi = max(sig_lo * 1.01, 1.25 * dmax / 2.0 / math.sqrt(2.0) / s)
+
+    if polarity == "auto":
+        sig_mid = math.sqrt(sig_lo * sig_hi)
+        dark_score, bright_score = _polarity_score(ov, ov_inside, sig_mid, noise_ov)
+        pol: Polarity = "dark" if dark_score >= bright_score else "bright"
+        pol_source: Literal["auto", "given"] = "auto"
+    elif polarity in ("dark", "bright"):
+        pol, pol_source = polarity, "given"
+    else:
+        raise InputError(f"polarity {polarity!r} is not one of auto, dark, bright")
+
+    sign = -1.0 if pol == "dark" else 1.0
+    # noise-normalised, BB-positive overview; outside the field set to the field median so that
+    # the field edge does not look like a blob
+    med_in = float(np.median(ov[ov_inside]))
+    norm = sign * (ov - med_in) / noise_ov
+    # continue the field outward from its nearest pixels, so the field edge (and the partly
+    # exposed band along it) does not look like a ring of blobs
+    core = ndi.binary_erosion(ov_inside, iterations=int(math.ceil(6.0 / s)) + 1)
+    if core.any() and not core.all():
+        cm = core.astype(np.float64)
+        wide = 2.0 * sig_hi
+        smooth = ndi.gaussian_filter(norm * cm, wide, mode="nearest") / np.maximum(
+            ndi.gaussian_filter(cm, wide, mode="nearest"), 1e-6
+        )
+        idx = ndi.distance_transform_edt(~core, return_distances=False, return_indices=True)
+        norm = np.where(core, norm, smooth[idx[0], idx[1]])
+    num_sigma = int(min(12, max(4, math.ceil(math.log(sig_hi / sig_lo) / math.log(1.35)) + 1)))
+    # threshold on the scale-normalised LoG, in noise units of its response at the smallest scale
+    thr = _log_noise(sig_lo) * 5.0
+    blobs = blob_log(
+        norm.astype(np.float32), min_sigma=sig_lo, max_sigma=sig_hi, num_sigma=num_sigma,
+        threshold=thr, overlap=0.5, exclude_border=False,
+    )
+    sig_img = sign * img  # BB-positive full-resolution signal
+    if len(blobs) == 0:
+        return DetectionResult(
+            shape=(h, w), polarity=pol, polarity_source=pol_source, field=field,
+            diameter_px_range=(dmin, dmax), downsample=s, noise=float(noise_ov * s), bbs=[], rejected=[],
+        )
+    order = np.lexsort((blobs[:, 1], blobs[:, 0]))
+    blobs = blobs[order]
+    cy0 = _ds_to_full(blobs[:, 0], s)
+    cx0 = _ds_to_full(blobs[:, 1], s)
+    r0 = np.clip(blobs[:, 2] * math.sqrt(2.0) * s, dmin / 2.0, dmax / 2.0)
+
+    # blobs clearly outside the field are not BBs we could use (nor report): drop them here
+    keep = field.inside_distance_px(np.column_stack([cx0, cy0]), (h, w)) >= -r0
+    cx0, cy0, r0 = cx0[keep], cy0[keep], r0[keep]
+    if len(r0) == 0:
+        return DetectionResult(
+            shape=(h, w), polarity=pol, polarity_source=pol_source, field=field,
+            diameter_px_range=(dmin, dmax), downsample=s, noise=float(noise_ov * s), bbs=[], rejected=[],
+        )
+    ref = _refine(sig_img, np.column_stack([cx0, cy0]), r0, max_iter=max_iter)
+    return _classify(
+        ref, img, sig_img, field, (h, w), pol, pol_source, (dmin, dmax), s, noise_ov,
+        snr_min=snr_min, roundness_min=roundness_min, shape_excess_max=shape_excess_max,
+        edge_margin_px=edge_margin_px,
+    )
+
+
+def _log_noise(sigma: float) -> float:
+    """Std of sigma^2 * LoG of unit white noise at ``sigma`` (blob_log's response)."""
+    from scipy import ndimage as ndi
+
+    n = int(math.ceil(4 * sigma)) * 2 + 1
+    delta = np.zeros((n, n))
+    delta[n // 2, n // 2] = 1.0
+    k = ndi.gaussian_laplace(delta, sigma, mode="constant") * sigma**2
+    return float(np.sqrt(np.sum(k**2)))
+
+
+def _refine(sig: np.ndarray, c0: np.ndarray, r0: np.ndarray, *, max_iter: int) -> dict[str, np.ndarray]:
+    """Refine candidates in groups of similar size (patches sized to each group)."""
+    n = len(c0)
+    half_of = np.ceil(1.75 * np.asarray(r0) + 6.0).astype(int)
+    # round half sizes up to a few classes so that candidates share array shapes
+    cls = np.ceil(half_of / 6.0).astype(int) * 6
+    out: dict[str, np.ndarray] = {}
+    for hs in np.unique(cls):
+        idx = np.nonzero(cls == hs)[0]
+        part = _refine_group(sig, c0[idx], r0[idx], half=int(hs), max_iter=max_iter)
+        for k, v in part.items():
+            if k not in out:
+                out[k] = np.empty((n,) + v.shape[1:], dtype=v.dtype) if k not in ("patch", "rho") else [None] * n
+            if k in ("patch", "rho"):
+                for j, i in enumerate(idx):
+                    out[k][i] = v[j]
+            else:
+                out[k][idx] = v
+    return out
+
+
+def _refine_group(
+    sig: np.ndarray, c0: np.ndarray, r0: np.ndarray, *, half: int, max_iter: int
+) -> dict[str, np.ndarray]:
+    """Iterated background-plane + weighted-centroid refinement, vectorised over candidates.
+
+    Parameters
+    ----------
+    sig : (H, W) ndarray
+        BB-positive signal.
+    c0 : (N, 2) ndarray
+        Initial centres (x, y).
+    r0 : (N,) ndarray
+        Initial radii, px.
+    half : int
+        Patch half size, px (patches are (2 half + 1)^2 pixels around the rounded centre).
+    """
+    h, w = sig.shape
+    n = len(c0)
+    r_cap = (half - 6.0) / 1.75 * 1.3
+    off_i = np.arange(-half, half + 1)
+    P = off_i.size
+    gy, gx = np.meshgrid(off_i.astype(np.float64), off_i.astype(np.float64), indexing="ij")
+    gx, gy = gx.ravel(), gy.ravel()  # pixel offsets from the patch centre, (P*P,)
+    basis = np.stack([np.ones_like(gx), gx, gy], axis=1)  # (P*P, 3)
+    quad = np.stack([np.ones_like(gx), gx, gy, gx * gx, gx * gy, gy * gy], axis=1)
+    c = c0.astype(np.float64).copy()
+    R = np.minimum(r0.astype(np.float64), r_cap)
+    start = c.copy()
+
+    def extract(centres: np.ndarray):
+        ix = np.clip(np.rint(centres[:, 0]).astype(np.int64), 0, w - 1)
+        iy = np.clip(np.rint(centres[:, 1]).astype(np.int64), 0, h - 1)
+        rows = np.clip(iy[:, None] + off_i[None, :], 0, h - 1)  # edge padding
+        cols = np.clip(ix[:, None] + off_i[None, :], 0, w - 1)
+        patch = sig[rows[:, :, None], cols[:, None, :]].reshape(n, P * P).astype(np.float64)
+        return patch, ix, iy
+
+    def geometry(ix, iy, cen):
+        ox = (cen[:, 0] - ix)[:, None]
+        oy = (cen[:, 1] - iy)[:, None]
+        dx = gx[None, :] - ox
+        dy = gy[None, :] - oy
+        return dx, dy, np.hypot(dx, dy)
+
+    def plane(patch, m):
+        mf = m.astype(np.float64)
+        q = mf @ quad  # (N, 6): sums of 1, x, y, xx, xy, yy over the mask
+        A = np.empty((n, 3, 3))
+        A[:, 0, 0], A[:, 0, 1], A[:, 0, 2] = q[:, 0], q[:, 1], q[:, 2]
+        A[:, 1, 0], A[:, 1, 1], A[:, 1, 2] = q[:, 1], q[:, 3], q[:, 4]
+        A[:, 2, 0], A[:, 2, 1], A[:, 2, 2] = q[:, 2], q[:, 4], q[:, 5]
+        A += np.eye(3)[None] * 1e-9
+        bvec = (mf * patch) @ basis  # (N, 3)
+        coef = np.linalg.solve(A, bvec[..., None])[..., 0]
+        return coef @ basis.T  # (N, P*P)
+
+    def background(patch, rho, Rad):
+        r_in = 1.35 * Rad[:, None]
+        r_out = r_in + np.maximum(3.0, 0.45 * Rad)[:, None]
+        ann = (rho >= r_in) & (rho <= r_out)
+        res = patch - plane(patch, ann)
+        # one pass of 3-sigma outlier rejection (a neighbouring BB or an edge in the annulus)
+        cnt = np.maximum(ann.sum(axis=1), 1)
+        sd = np.sqrt(np.sum(np.where(ann, res, 0.0) ** 2, axis=1) / cnt)
+        m = ann & (np.abs(res) <= 3.0 * sd[:, None] + 1e-12)
+        return patch - plane(patch, m), m
+
+    patch, ix, iy = extract(c)
+    ok = np.ones(n, bool)
+    converged = np.zeros(n, bool)
+    res = None
+    for it in range(max_iter):
+        dx, dy, rho = geometry(ix, iy, c)
+        if it < 2 or res is None:  # the plane hardly changes once the centre is within ~1 px
+            res, _ = background(patch, rho, R)
+            peak = _central_mean(res, rho, R)
+            above = (res >= 0.5 * peak[:, None]) & (rho <= 1.3 * R[:, None])
+            r50 = np.sqrt(np.count_nonzero(above, axis=1) / math.pi)
+            R = np.where((peak > 0), np.clip(r50 / _HALF_MAX_S, 1.0, r_cap), R)
+        rw = res * _window(rho, R)
+        sums = rw @ basis  # (N, 3): sum w, sum w gx, sum w gy
+        ok = sums[:, 0] > 0
+        safe = np.where(ok, sums[:, 0], 1.0)
+        new = np.column_stack([ix + sums[:, 1] / safe, iy + sums[:, 2] / safe])
+        new[~ok] = c[~ok]
+        shift = np.hypot(*(new - c).T)
+        c = new
+        if np.any(shift > 1.0):  # re-centre the patches and refit the background
+            patch, ix, iy = extract(c)
+            res = None
+        converged = (shift < 1e-3) & ok
+        if it >= 2 and np.all(converged | ~ok):
+            break
+
+    # final figures at the final centre
+    patch, ix, iy = extract(c)
+    dx, dy, rho = geometry(ix, iy, c)
+    res, bg_mask = background(patch, rho, R)
+    sd = _masked_mad(res, bg_mask)
+    peak = _central_mean(res, rho, R)
+    ok = ok & ((res * _window(rho, R)).sum(axis=1) > 0)
+    # roundness from second moments of the positive signal inside 0.9 R (excludes a touching
+    # neighbour, keeps a screw crossing the blob)
+    wp = np.where(rho <= 0.9 * R[:, None], np.clip(res, 0, None), 0.0)
+    mom = wp @ quad  # sums of w, w x, w y, w xx, w xy, w yy (patch-centred)
+    m0 = np.maximum(mom[:, 0], 1e-12)
+    mx, my = mom[:, 1] / m0, mom[:, 2] / m0
+    sxx = mom[:, 3] / m0 - mx**2
+    syy = mom[:, 5] / m0 - my**2
+    sxy = mom[:, 4] / m0 - mx * my
+    tr = sxx + syy
+    det = sxx * syy - sxy**2
+    disc = np.sqrt(np.maximum(tr**2 / 4 - det, 0.0))
+    lmax, lmin = tr / 2 + disc, np.maximum(tr / 2 - disc, 0.0)
+    roundness = np.sqrt(lmin / np.maximum(lmax, 1e-12))
+    fit_rms = _radial_misfit(res, rho, R)
+    return {
+        "centre": c, "start": start, "radius": R, "peak": peak, "noise": sd, "ok": ok,
+        "converged": converged, "roundness": roundness, "fit_rms": fit_rms,
+        "patch": patch, "rho": rho,
+    }
+
+
+def _window(rho: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """1 inside 1.1 R, smooth (cubic) taper to 0 at 1.3 R; rho (N, M), R (N,)."""
+    a = 1.1 * R[:, None]
+    t = np.clip((rho - a) / (0.2 * R[:, None]), 0.0, 1.0)
+    return 1.0 - t * t * (3.0 - 2.0 * t)
+
+
+def _central_mean(res: np.ndarray, rho: np.ndarray, R: np.ndarray) -> np.ndarray:
+    m = rho <= np.maximum(0.35 * R, 1.0)[:, None]
+    return np.sum(res * m, axis=1) / np.maximum(m.sum(axis=1), 1)
+
+
+def _masked_mad(res: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Robust std (1.4826 MAD) of ``res`` over ``mask`` per candidate, (N,) ndarray."""
+    import warnings
+
+    v = np.where(mask, res, np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = np.nanmedian(v, axis=1)
+        mad = np.nanmedian(np.abs(v - med[:, None]), axis=1)
+    return np.nan_to_num(1.4826 * mad, nan=0.0)
+
+
+def _radial_misfit(res: np.ndarray, rho: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """RMS of the signal about its own azimuthal-mean profile inside 1.2 R (0.5 px bins)."""
+    n = len(res)
+    binw = 0.5
+    m = rho <= 1.2 * R[:, None]
+    nb = int(math.ceil(float((1.2 * R).max()) / binw)) + 2
+    b = np.minimum((rho / binw).astype(np.int64), nb - 1)
+    flat = np.arange(n)[:, None] * nb + b
+    cnt = np.bincount(flat[m], minlength=n * nb).reshape(n, nb)
+    tot = np.bincount(flat[m], weights=res[m], minlength=n * nb).reshape(n, nb)
+    prof = tot / np.maximum(cnt, 1)
+    for j in range(1, nb):  # empty bins take the previous bin's value
+        empty = cnt[:, j] == 0
+        prof[empty, j] = prof[empty, j - 1]
+    t = np.clip(rho / binw - 0.5, 0, nb - 1.000001)
+    i0 = np.floor(t).astype(np.int64)
+    fr = t - i0
+    rows = np.arange(n)[:, None]
+    model = prof[rows, i0] * (1 - fr) + prof[rows, np.minimum(i0 + 1, nb - 1)] * fr
+    model = np.where(rho < binw, prof[:, :1], model)
+    e = np.where(m, res - model, 0.0)
+    return np.sqrt(np.sum(e**2, axis=1) / np.maximum(m.sum(axis=1), 1))
+
+
+def _classify(
+    ref, img, sig_img, field, shape, pol, pol_source, drange, s, noise_ov, *,
+    snr_min, roundness_min, shape_excess_max, edge_margin_px,
+) -> DetectionResult:
+    h, w = shape
+    dmin, dmax = drange
+    c = ref["centre"]
+    R = ref["radius"]
+    peak = ref["peak"]
+    sd = np.maximum(ref["noise"], 1e-6 * np.abs(peak) + 1e-12)
+    snr = peak / sd
+    diam = 2.0 * R
+    fdist = field.inside_distance_px(c, shape)
+    fit = ref["fit_rms"] / np.maximum(np.abs(peak), 1e-12)
+    excess = np.sqrt(np.maximum(ref["fit_rms"] ** 2 - sd**2, 0.0)) / np.maximum(np.abs(peak), 1e-12)
+    moved = np.hypot(*(c - ref["start"]).T)
+    # saturation: the BB's core sits at the image's extreme value (clipped)
+    vext = float(sig_img.max())
+    sat_frac = np.array([
+        np.mean(p[r <= max(0.5 * Ri, 1.0)] >= vext) for p, r, Ri in zip(ref["patch"], ref["rho"], R)
+    ])
+
+    n = len(c)
+    reason: list[str | None] = [None] * n
+    finite = np.all(np.isfinite(c), axis=1)
+    # candidates with less than half the contrast a BB needs are noise, not blobs: not reported
+    noise_only = ~(np.isfinite(snr) & (snr >= 0.5 * snr_min))
+    for i in range(n):
+        if noise_only[i]:
+            reason[i] = "noise"
+        elif not finite[i] or not ref["ok"][i] or moved[i] > max(R[i], 3.0):
+            reason[i] = "did not converge"
+        elif fdist[i] < 0:
+            reason[i] = "outside field"
+        elif fdist[i] < R[i] + edge_margin_px:
+            reason[i] = "at field edge"
+        elif sat_frac[i] > 0.25:
+            reason[i] = "saturated"
+        elif snr[i] < snr_min:
+            reason[i] = "low contrast"
+        elif not (0.75 * dmin <= diam[i] <= 1.25 * dmax):
+            reason[i] = "wrong size"
+        elif ref["roundness"][i] < roundness_min:
+            reason[i] = "elongated"
+    # duplicates: two candidates that converged onto one blob
+    alive = [i for i in range(n) if reason[i] is None]
+    alive.sort(key=lambda i: (-snr[i], i))
+    kept: list[int] = []
+    dup: set[int] = set()
+    for i in alive:
+        if any(math.hypot(*(c[i] - c[j])) < 0.5 * max(R[i], R[j]) for j in kept):
+            dup.add(i)
+        else:
+            kept.append(i)
+    # touching: any other blob of real contrast (accepted or not) closer than the radii allow
+    strong = [i for i in range(n) if i not in dup and finite[i] and snr[i] >= snr_min and ref["ok"][i]
+              and moved[i] <= max(R[i], 3.0)]
+    touching = set()
+    for a in kept:
+        for b in strong:
+            if b == a:
+                continue
+            if math.hypot(*(c[a] - c[b])) < 1.2 * (R[a] + R[b]) + 2.0:
+                touching.add(a)
+                break
+    for i in kept:
+        if i in touching:
+            reason[i] = "touching another blob"
+        elif excess[i] > shape_excess_max:
+            reason[i] = "irregular"
+
+    bbs: list[Detection] = []
+    rejected: list[Rejection] = []
+    for i in range(n):
+        if i in dup or reason[i] == "noise":
+            continue
+        x, y = float(c[i, 0]), float(c[i, 1])
+        if reason[i] is None:
+            bbs.append(Detection(
+                x=x, y=y, diameter_px=float(diam[i]), contrast=float(peak[i]), snr=float(snr[i]),
+                roundness=float(ref["roundness"][i]), fit_residual=float(fit[i]),
+                shape_excess=float(excess[i]), field_distance_px=float(fdist[i]),
+            ))
+        else:
+            if not finite[i]:
+                x, y = float(ref["start"][i, 0]), float(ref["start"][i, 1])
+            rejected.append(Rejection(
+                x=x, y=y, reason=reason[i],
+                diameter_px=float(diam[i]) if math.isfinite(diam[i]) else None,
+                snr=float(snr[i]) if math.isfinite(snr[i]) else None,
+            ))
+    bbs.sort(key=lambda b: (b.y, b.x))
+    rejected.sort(key=lambda r: (r.y, r.x))
+    return DetectionResult(
+        shape=(h, w), polarity=pol, polarity_source=pol_source, field=field,
+        diameter_px_range=(float(dmin), float(dmax)), downsample=s, noise=float(noise_ov * s),
+        bbs=bbs, rejected=rejected,
+    )
