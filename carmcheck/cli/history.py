@@ -115,7 +115,7 @@ def _render(history: Any) -> None:
 
 @app.command("history")
 def history_command(
-    serial: str = typer.Argument(..., help="DeviceSerialNumber of the C-arm."),
+    serial: str = typer.Argument(..., metavar="SERIAL", help="DeviceSerialNumber of the C-arm."),
     db: Optional[Path] = db_option(),
     as_json: bool = typer.Option(False, "--json", help="Write the history as JSON to stdout."),
 ) -> None:
