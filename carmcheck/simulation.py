@@ -48,7 +48,10 @@ __all__ = [
     "ap_pose",
     "lat_pose",
     "build_scene",
+    "filter_points",
+    "levels_of",
     "run_simulation",
+    "TooFewPointsError",
 ]
 
 DEFAULT_FOCAL_LEVELS_PX = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0)
