@@ -71,19 +71,23 @@ def test_a_writer_waits_for_a_held_lock(tmp_path: Path) -> None:
     proc = subprocess.Popen(
         [sys.executable, "-c",
          "import sys, time; from carmcheck.registry import Registry\n"
-         "t = time.perf_counter()\n"
          "with Registry.open(sys.argv[1]) as r:\n"
+         "    print('ready', flush=True)\n"
+         "    t = time.perf_counter()\n"
          "    r.add_study('E1', {'a': 1}, verdict='PASS', bound_focal_px=1.0, criteria={})\n"
-         "print(round(time.perf_counter() - t, 3))", str(db)],
+         "    print(round(time.perf_counter() - t, 3))", str(db)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
-    time.sleep(0.8)
-    assert proc.poll() is None  # still waiting
-    holder.execute("COMMIT")
-    holder.close()
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        time.sleep(0.5)
+        assert proc.poll() is None  # still waiting for the lock
+    finally:
+        holder.execute("COMMIT")
+        holder.close()
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
-    assert float(out) >= 0.7
+    assert float(out) >= 0.45  # it waited for the holder, then wrote
     with Registry.open(db) as reg:
         assert len(reg.studies("E1")) == 1
 
