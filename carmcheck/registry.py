@@ -596,6 +596,9 @@ class Registry:
 
     Reads need no transaction. Every write method runs in :meth:`transaction`; group a
     command's writes into one ``with reg.transaction():`` block so they land whole or not at all.
+    Rows written in one transaction share one ``created_at`` (the moment it took the write lock)
+    unless ``created_at=`` is passed (importing older records; naive datetimes are UTC). Do not
+    use a Registry in a process forked after opening it: open one per process.
     """
 
     def __init__(self, conn: sqlite3.Connection, path: Path, *, readonly: bool) -> None:
@@ -603,6 +606,9 @@ class Registry:
         self.path = path
         self.readonly = readonly
         self._depth = 0
+        self._pid = os.getpid()
+        #: the time stamp of every row written in the current transaction (taken at BEGIN)
+        self._tx_time: datetime | None = None
 
     # ---- opening ---------------------------------------------------------------------------
 
@@ -795,16 +801,17 @@ class Registry:
                 self._conn.execute(
                     "INSERT INTO schema_migrations (version, applied_at, description) "
                     "VALUES (?, ?, ?)",
-                    (number, _utc_text(None), description),
+                    (number, self._stamp(), description),
                 )
             self._conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
 
     # ---- lifetime --------------------------------------------------------------------------
 
     def close(self) -> None:
-        """Close the connection (idempotent)."""
+        """Close the connection (idempotent; a forked child only drops its copy)."""
         if self._conn is not None:
-            self._conn.close()
+            if os.getpid() == self._pid:
+                self._conn.close()
             self._conn = None  # type: ignore[assignment]
 
     def __enter__(self) -> Registry:
@@ -855,6 +862,7 @@ class Registry:
             raise RegistryError(
                 f"registry {self.path} was opened read-only", hint="this is a carmcheck bug"
             )
+        self._check_process()
         conn = self._conn
         if self._depth:
             name = f"sp{self._depth}"
@@ -874,6 +882,7 @@ class Registry:
 
         self._retry_busy(lambda: conn.execute("BEGIN IMMEDIATE"), what="write lock")
         self._depth = 1
+        self._tx_time = datetime.now(timezone.utc)
         try:
             yield self
             self._retry_busy(lambda: conn.execute("COMMIT"), what="write lock")
@@ -885,12 +894,26 @@ class Registry:
             raise
         finally:
             self._depth = 0
+            self._tx_time = None
 
     # ---- small helpers ---------------------------------------------------------------------
+
+    def _check_process(self) -> None:
+        # SQLite connections must not be used across fork(); a worker process opens its own
+        if os.getpid() != self._pid:
+            raise RegistryError(
+                f"registry {self.path} was opened in another process",
+                hint="this is a carmcheck bug: open the registry in the worker process",
+            )
+
+    def _stamp(self, when: datetime | None = None) -> str:
+        """``when`` (an imported record's time) or the current transaction's time stamp."""
+        return _utc_text(when if when is not None else self._tx_time)
 
     def _q(self, sql: str, params: Sequence[Any] = ()) -> list[Any]:
         import sqlite3
 
+        self._check_process()
         try:
             return self._conn.execute(sql, params).fetchall()
         except sqlite3.Error as exc:
@@ -899,7 +922,7 @@ class Registry:
     def _ensure_device(self, serial: str) -> None:
         self._conn.execute(
             "INSERT OR IGNORE INTO devices (serial, first_seen) VALUES (?, ?)",
-            (serial, _utc_text(None)),
+            (serial, self._stamp()),
         )
 
     def _ids(self, sql: str, key: int) -> list[int]:
@@ -1014,7 +1037,7 @@ class Registry:
                 "pixel_spacing_mm, tags, detections, created_at) VALUES (?,?,?,?,?,?,?,?,?)",
                 (
                     serial, str(path), sha256, view, acquired_at, _opt_float(pixel_spacing_mm),
-                    tags_json, det_json, _utc_text(created_at),
+                    tags_json, det_json, self._stamp(created_at),
                 ),
             )
             return int(cur.lastrowid), True
@@ -1141,7 +1164,7 @@ class Registry:
                     _opt_float(pick(pixel_spacing_mm, res.get("pixel_spacing_mm"))),
                     _opt_float(pick(f_mm, res.get("f_mm"))),
                     str(phantom_name), str(phantom_sha256), int(bool(no_baseline)),
-                    _carmcheck_version(), _utc_text(created_at), payload,
+                    _carmcheck_version(), self._stamp(created_at), payload,
                 ),
             )
             cal_id = int(cur.lastrowid)
@@ -1260,7 +1283,7 @@ class Registry:
                 "carmcheck_version, created_at, result) VALUES (?,?,?,?,?,?,?,?)",
                 (
                     serial, str(verdict), _opt_float(bound_focal_px), _opt_float(bound_pp_px),
-                    crit, _carmcheck_version(), _utc_text(created_at), payload,
+                    crit, _carmcheck_version(), self._stamp(created_at), payload,
                 ),
             )
             study_id = int(cur.lastrowid)
@@ -1355,7 +1378,7 @@ class Registry:
                 (
                     serial, str(verdict), _opt_float(rmse_mm), _opt_float(reprojection_px),
                     _opt_float(drift_f_px), _opt_float(drift_pp_px), study_id,
-                    _carmcheck_version(), _utc_text(created_at), payload,
+                    _carmcheck_version(), self._stamp(created_at), payload,
                 ),
             )
             check_id = int(cur.lastrowid)

@@ -534,6 +534,35 @@ def test_other_connections_see_nothing_before_commit(reg: Registry, db: Path) ->
         assert len(other.calibrations("E0284")) == 1
 
 
+def test_one_time_stamp_per_transaction(reg: Registry) -> None:
+    with reg.transaction():
+        a = add_cal(reg, key="a")
+        b = add_cal(reg, view="LAT", key="b")
+        k = reg.add_check("E0284", {}, verdict="PASS", rmse_mm=0.1, calibration_ids=[a, b])
+    later = add_cal(reg, key="c")
+    stamps = {reg.calibration(a).created_at, reg.calibration(b).created_at,
+              reg.check(k).created_at, *(x.created_at for x in reg.acquisitions("E0284")[:4])}
+    assert len(stamps) == 1
+    assert reg.calibration(later).created_at > stamps.pop()
+
+
+def test_connection_refused_after_fork(reg: Registry) -> None:
+    add_cal(reg)
+    pid = os.fork()
+    if pid == 0:
+        code = 1
+        try:
+            reg.calibrations("E0284")
+        except RegistryError as exc:
+            code = 0 if "was opened in another process" in str(exc) else 2
+        finally:
+            reg.close()  # drops the child's copy without closing the parent's connection
+            os._exit(code)
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0
+    assert len(reg.calibrations("E0284")) == 1  # the parent's connection is fine
+
+
 def test_sqlite_error_becomes_registry_error(reg: Registry) -> None:
     with pytest.raises(RegistryError) as info:
         with reg.transaction():
