@@ -189,8 +189,8 @@ def _sub_seed(*parts: object) -> int:
 def fleet_spec(phantom: Phantom) -> FleetSpec:
     """The sample fleet's specification, entirely determined by the per-unit seeds.
 
-    Per unit (seed ``9900 * 100000 + serial number``): true AP/LAT focal lengths around
-    4800 / 4850 px (sd 25 px), principal points around the image centre (sd 12 px, the LAT one
+    Per unit (seed ``9900 * 100000 + serial number``): a true AP focal length around 4800 px
+    (sd 25 px) and a LAT one 50 px longer (sd 12 px), principal points around the image centre (sd 12 px, the LAT one
     further offset by the C's sag), a field centre a few px off; four pairs over five to eight
     weeks, each placement shifted up to ~8 mm and tilted up to ~4 deg; one pair per unit is placed
     off-centre enough that a few BBs fall outside the II field.
@@ -203,7 +203,8 @@ def fleet_spec(phantom: Phantom) -> FleetSpec:
         seed = _unit_seed(serial)
         rng = np.random.default_rng(seed)
         f_ap = NOMINAL_F_PX["AP"] + rng.normal(0.0, 25.0)
-        f_lat = NOMINAL_F_PX["LAT"] + rng.normal(0.0, 25.0)
+        # the LAT source sits a little further out (non-isocentric C): f_LAT - f_AP ~ 50 px
+        f_lat = f_ap + (NOMINAL_F_PX["LAT"] - NOMINAL_F_PX["AP"]) + rng.normal(0.0, 12.0)
         pp_ap = np.asarray(c0) + rng.normal(0.0, 12.0, 2)
         sag = rng.normal([0.0, 8.0], [4.0, 4.0])  # the LAT principal point sags along the rows
         pp_lat = np.asarray(c0) + rng.normal(0.0, 12.0, 2) + sag

@@ -41,6 +41,8 @@ __all__ = [
 ]
 
 MIN_BBS = 6  # PnP and DLT need at least six points in general position
+MAX_COORD_MM = 10_000.0  # a phantom is not ten metres across: larger values are typos
+MAX_DIAMETER_MM = 100.0
 
 
 class CoplanarPhantomWarning(UserWarning):
@@ -62,6 +64,8 @@ class BB(BaseModel):
     def _finite(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
         if not all(math.isfinite(c) for c in v):
             raise ValueError("coordinates must be finite numbers")
+        if not all(abs(c) <= MAX_COORD_MM for c in v):
+            raise ValueError(f"coordinates must be within +-{MAX_COORD_MM:g} mm")
         return v
 
     @field_validator("diameter_mm")
@@ -69,6 +73,8 @@ class BB(BaseModel):
     def _positive(cls, v: float) -> float:
         if not (math.isfinite(v) and v > 0):
             raise ValueError("must be a positive number of millimetres")
+        if v > MAX_DIAMETER_MM:
+            raise ValueError(f"must be at most {MAX_DIAMETER_MM:g} mm")
         return v
 
 
@@ -86,8 +92,15 @@ class Body(BaseModel):
     @field_validator("size_mm")
     @classmethod
     def _positive_size(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
-        if not all(math.isfinite(c) and c > 0 for c in v):
+        if not all(math.isfinite(c) and 0 < c <= MAX_COORD_MM for c in v):
             raise ValueError("sizes must be positive finite millimetres")
+        return v
+
+    @field_validator("center_mm")
+    @classmethod
+    def _finite_centre(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if not all(math.isfinite(c) and abs(c) <= MAX_COORD_MM for c in v):
+            raise ValueError(f"coordinates must be finite and within +-{MAX_COORD_MM:g} mm")
         return v
 
 
@@ -166,6 +179,28 @@ def _describe(err: ValidationError, data: object) -> str:
     return msg
 
 
+def _precheck(data: dict) -> str | None:
+    """Duplicate ids and too few BBs, named by BB and field (the model's own check has no location)."""
+    bbs = data.get("bbs")
+    if not isinstance(bbs, list):
+        return None  # the model reports a missing or mistyped 'bbs'
+    first: dict[str, int] = {}
+    for k, item in enumerate(bbs):
+        if not isinstance(item, dict):
+            continue
+        bb_id = item.get("id")
+        if not isinstance(bb_id, str):
+            continue
+        if bb_id in first:
+            return (
+                f"BB #{k + 1} (id {bb_id!r}), field 'id': duplicate of the id of BB #{first[bb_id] + 1}"
+            )
+        first[bb_id] = k
+    if len(bbs) < MIN_BBS:
+        return f"field 'bbs': has {len(bbs)} BBs; at least {MIN_BBS} are needed"
+    return None
+
+
 def parse_phantom(text: str, *, fmt: Literal["json", "yaml"], source: str = "<phantom>") -> Phantom:
     """Parse phantom text; errors are :class:`InputError` naming ``source``, the BB and the field.
 
@@ -189,6 +224,9 @@ def parse_phantom(text: str, *, fmt: Literal["json", "yaml"], source: str = "<ph
             f"phantom file {source} must hold a mapping with 'name' and 'bbs'",
             hint="see docs/phantom.md for the format",
         )
+    problem = _precheck(data)
+    if problem is not None:
+        raise InputError(f"phantom file {source}: {problem}", hint="fix the file (docs/phantom.md)")
     try:
         ph = Phantom.model_validate(data)
     except ValidationError as exc:

@@ -98,6 +98,8 @@ class BBTruth(BaseModel):
     id: str
     x: float | None  # projected centre (with distortion when it is on), pixels; None if behind
     y: float | None
+    x_pinhole: float | None = None  # the same without distortion (equal to x, y when k1 = 0)
+    y_pinhole: float | None = None
     diameter_px: float  # projected diameter at the BB's depth (small-angle), pixels
     inside_field: bool  # the whole shadow lies inside the circular II field
     occluded: bool = False  # a distractor's shadow covers part of the BB's shadow
@@ -464,6 +466,7 @@ def render(
     uv = centres @ K.T
     with np.errstate(divide="ignore", invalid="ignore"):
         proj = uv[:, :2] / uv[:, 2:3]
+    pinhole = proj
     proj = distort_points(proj, K, k1)
     ss = int(s.supersample)
     sub = (np.arange(ss) + 0.5) / ss - 0.5
@@ -568,6 +571,8 @@ def render(
             id=bb.id,
             x=float(proj[i, 0]) if finite[i] else None,
             y=float(proj[i, 1]) if finite[i] else None,
+            x_pinhole=float(pinhole[i, 0]) if finite[i] else None,
+            y_pinhole=float(pinhole[i, 1]) if finite[i] else None,
             diameter_px=float(diam_px[i]) if finite[i] else 0.0,
             inside_field=bool(in_field[i]),
             occluded=bool(occluded[i]),
