@@ -44,6 +44,7 @@ from carmcheck.phantom import Phantom
 __all__ = [
     "VIEWS",
     "MIN_COMMON_BBS",
+    "MIN_VIEW_ANGLE_DEG",
     "ViewObservation",
     "BaselineView",
     "StudyBound",
@@ -61,6 +62,8 @@ View = Literal["AP", "LAT"]
 VIEWS: tuple[View, View] = ("AP", "LAT")
 #: triangulation + Procrustes need points in general position; fewer would make a RMSE meaningless
 MIN_COMMON_BBS = 6
+#: AP and LAT beams are about 90 degrees apart; closer than this, the "pair" is one view twice
+MIN_VIEW_ANGLE_DEG = 30.0
 
 
 class ViewObservation(BaseModel):
@@ -102,8 +105,8 @@ class StudyBound(BaseModel):
     bound_focal_px: float | None
     max_pp_px: float
     verdict: Literal["PASS", "FAIL"]
-    study_at: dt.datetime | None = None
-    study_id: int | None = None
+    tolerance_study_at: dt.datetime | None = None
+    tolerance_study_id: int | None = None
 
 
 class CheckCriteria(BaseModel):
@@ -239,7 +242,7 @@ def verdict_for(
             f"3D RMSE {rmse_mm:.3f} mm exceeds the criterion {criteria.max_rmse_mm:g} mm"
         )
     judged: dict[str, ViewDrift] = {}
-    when = f" of {bound.study_at.date().isoformat()}" if bound.study_at else ""
+    when = f" of {bound.tolerance_study_at.date().isoformat()}" if bound.tolerance_study_at else ""
     for v in VIEWS:
         d = drift[v]
         if not d.ok:
@@ -303,7 +306,8 @@ def run_check(
     Raises
     ------
     AnalysisError
-        The observations are not an AP and a LAT view, or they share fewer than
+        The observations are not an AP and a LAT view, their beams are less than
+        :data:`MIN_VIEW_ANGLE_DEG` apart (one view twice), or they share fewer than
         :data:`MIN_COMMON_BBS` BBs.
     """
     criteria = criteria or CheckCriteria()
@@ -354,6 +358,14 @@ def run_check(
         )
     rmse = max_err = None
     if len(poses) == 2:
+        beams = [poses[v][0].T @ np.array([0.0, 0.0, 1.0]) for v in VIEWS]
+        angle = float(np.degrees(np.arccos(np.clip(beams[0] @ beams[1], -1.0, 1.0))))
+        if angle < MIN_VIEW_ANGLE_DEG:
+            raise AnalysisError(
+                f"the AP and LAT images look at the phantom from the same direction (beams "
+                f"{angle:.0f} degrees apart): the same view twice",
+                hint="give the AP image and the LAT image of one pair",
+            )
         pts = {
             v: undistort_points(
                 np.array([obs[v].points_px[obs[v].ids.index(i)] for i in common]), baseline[v]

@@ -156,6 +156,7 @@ class ToleranceStudy(BaseModel):
     phantom: str
     baseline: dict[str, dict[str, float | None]]
     per_pair: list[PairSummary]
+    notes: list[str] = []
 
 
 # --------------------------------------------------------------------------------------------
@@ -407,6 +408,7 @@ def run_study(
     engine: str = "opencv",
     map_fn: Callable[[Callable[[Any], Any], list[Any]], list[Any]] | None = None,
     on_pair: Callable[[], None] | None = None,
+    notes: Sequence[str] = (),
 ) -> ToleranceStudy:
     """Run the tolerance study of one serial.
 
@@ -432,6 +434,8 @@ def run_study(
         the built-in ``map``.
     on_pair : callable, optional
         Called after each pair (progress); only with the default ``map_fn``.
+    notes : sequence of str
+        Remarks of the caller kept with the result (e.g. stored images left out of the pairs).
 
     Returns
     -------
@@ -509,4 +513,5 @@ def run_study(
             for v in VIEWS
         },
         per_pair=per_pair,
+        notes=list(notes),
     )

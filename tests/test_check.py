@@ -24,7 +24,7 @@ from synthetic_pairs import observe, pose, random_phantom
 PH = random_phantom(32, seed=3)
 TRUE = {"AP": (4800.0, 515.0, 505.0), "LAT": (4850.0, 508.0, 520.0)}
 BOUND = StudyBound(bound_focal_px=500.0, max_pp_px=200.0, verdict="PASS",
-                   study_at=dt.datetime(2026, 1, 5))
+                   tolerance_study_at=dt.datetime(2026, 1, 5))
 
 
 def _obs(view, f, cx, cy, *, noise=0.05, seed=0, drop=()):
@@ -124,3 +124,10 @@ def test_verdict_rules_are_strict_about_failed_pnp():
                                       criteria=CheckCriteria())
     assert verdict == "FAIL"
     assert reasons == ["AP PnP with the baseline intrinsics failed: reprojection residual too large"]
+
+
+def test_the_same_view_twice_is_refused():
+    ap = _obs("AP", *TRUE["AP"])
+    lat_as_ap = ap.model_copy(update={"view": "LAT"})
+    with pytest.raises(AnalysisError, match="same direction .* the same view twice"):
+        run_check("E0284", ap, lat_as_ap, PH, _baseline(), BOUND)
