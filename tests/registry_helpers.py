@@ -273,6 +273,47 @@ def consistency_problems(db: Path, *, committed: list[str] = ()) -> tuple[list[s
         conn.close()
 
 
+def command_consistency_problems(db: Path) -> list[str]:
+    """Whole-or-nothing check of a registry written by carmcheck commands (CLI-level tests).
+
+    Needs no knowledge of what the runs wrote: rows of one transaction share ``created_at``, so
+    the calibrations of one ``calibrate`` are a complete AP + LAT pair, each with at least one
+    acquisition; a ``perturb`` study links an AP and a LAT baseline; a ``check`` links its AP
+    and LAT acquisitions and both baselines, and its acquisitions are stored with it.
+    """
+    conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        problems = [f"integrity: {r[0]}" for r in conn.execute("PRAGMA integrity_check")
+                    if r[0] != "ok"]
+        problems += [f"foreign key: {r}" for r in conn.execute("PRAGMA foreign_key_check")]
+        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        if "checks" not in tables:
+            return problems
+        for serial, at, views in conn.execute(
+                "SELECT serial, created_at, group_concat(view) FROM calibrations "
+                "GROUP BY serial, created_at"):
+            if sorted(views.split(",")) != ["AP", "LAT"]:
+                problems.append(f"calibrate of {serial} at {at} stored views {views}")
+        for (cid,) in conn.execute(
+                "SELECT id FROM calibrations WHERE id NOT IN "
+                "(SELECT calibration_id FROM calibration_acquisitions)"):
+            problems.append(f"calibration {cid} has no acquisitions")
+        for sid, views in conn.execute(
+                "SELECT s.id, (SELECT group_concat(c.view) FROM study_calibrations j JOIN "
+                "calibrations c ON c.id = j.calibration_id WHERE j.study_id = s.id) FROM studies s"):
+            if sorted((views or "").split(",")) != ["AP", "LAT"]:
+                problems.append(f"study {sid} links baselines {views}")
+        for kid, at, acq_views, n_cal in conn.execute(
+                "SELECT k.id, k.created_at, (SELECT group_concat(a.view) FROM check_acquisitions j "
+                "JOIN acquisitions a ON a.id = j.acquisition_id WHERE j.check_id = k.id), "
+                "(SELECT count(*) FROM check_calibrations j WHERE j.check_id = k.id) FROM checks k"):
+            if set((acq_views or "").split(",")) != {"AP", "LAT"} or n_cal != 2:
+                problems.append(f"check {kid} links acquisitions {acq_views}, {n_cal} baselines")
+        return problems
+    finally:
+        conn.close()
+
+
 if __name__ == "__main__":
     mode = sys.argv[1]
     if mode == "crash":

@@ -13,7 +13,12 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from registry_helpers import consistency_problems, kill_at_random_moments, worker_command  # noqa: E402
+from registry_helpers import (  # noqa: E402
+    command_consistency_problems,
+    consistency_problems,
+    kill_at_random_moments,
+    worker_command,
+)
 
 from carmcheck.registry import SCHEMA_VERSION, Registry  # noqa: E402
 
@@ -32,6 +37,7 @@ def test_sigkill_at_random_moments_leaves_whole_results(tmp_path: Path) -> None:
 
     problems, counts = consistency_problems(db, committed=committed)
     assert problems == []
+    assert command_consistency_problems(db) == []  # the generic (CLI-level) checker agrees
     # the test means something only if kills landed after work was committed, and some batches
     # died mid-transaction (more started than were kept is not observable; at least commits are)
     assert committed, "no run committed anything before being killed: raise max_delay_s"
@@ -84,3 +90,10 @@ def test_helper_detects_a_partial_result(tmp_path: Path) -> None:
     conn.close()
     problems, _ = consistency_problems(db)
     assert any(f"calibration {cal_id} has 1 acquisitions" in p for p in problems), problems
+    # and the generic checker catches a calibrate that kept one view only
+    conn = sqlite3.connect(db)
+    conn.execute("PRAGMA foreign_keys = OFF")
+    conn.execute("DELETE FROM calibrations WHERE id = ?", (cal_id,))
+    conn.commit()
+    conn.close()
+    assert any("stored views" in p for p in command_consistency_problems(db))
