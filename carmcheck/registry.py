@@ -1528,4 +1528,7 @@ def _rollback(conn: Any) -> None:
 def _uri_path(path: Path) -> str:
     from urllib.parse import quote
 
-    return quote(str(path.absolute()), safe="/:")
+    text = path.absolute().as_posix()
+    if not text.startswith("/"):  # Windows: file:/C:/dir/registry.sqlite
+        text = "/" + text
+    return quote(text, safe="/:")

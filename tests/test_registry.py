@@ -94,6 +94,15 @@ def test_open_without_db_uses_env(tmp_path: Path, monkeypatch) -> None:
     assert (tmp_path / "env" / "r.sqlite").is_file()
 
 
+def test_awkward_path_characters(tmp_path: Path) -> None:
+    db = tmp_path / "QA 2026 ?#%20 é" / "registry.sqlite"
+    with Registry.open(db) as reg:
+        add_cal(reg)
+    assert db.is_file()
+    with Registry.open(db, readonly=True) as reg:
+        assert len(reg.calibrations("E0284")) == 1
+
+
 def test_import_is_light() -> None:
     code = ("import sys, carmcheck.registry as r; "
             "bad = [m for m in ('sqlite3', 'platformdirs', 'numpy', 'typer', 'rich') "
