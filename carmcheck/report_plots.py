@@ -78,9 +78,12 @@ def study_png(study: StudySummary) -> bytes:
 
 def trend_png(checks: Sequence[CheckSummary]) -> bytes:
     """Focal drift per view with the ± bound each check was judged against, and the RMSE."""
+    import matplotlib.dates as mdates
+
     fig = _figure(9.0, 3.4)
     ax_d, ax_r = fig.subplots(1, 2)
-    t = [c.created_at for c in checks]
+    # the pair's acquisition time when the images carry one, else when the check ran
+    t = [(c.result.acquired_at or c.created_at).replace(tzinfo=None) for c in checks]
     for view, marker in (("AP", "o"), ("LAT", "s")):
         ax_d.plot(t, [_nan(c.result.drift[view].df_px) for c in checks], marker=marker,
                   label=f"{view} Δf")
@@ -100,7 +103,11 @@ def trend_png(checks: Sequence[CheckSummary]) -> bytes:
     for ax in (ax_d, ax_r):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-        ax.tick_params(axis="x", labelrotation=30, labelsize=7)
+        loc = mdates.AutoDateLocator()
+        ax.xaxis.set_major_locator(loc)
+        ax.xaxis.set_major_formatter(mdates.ConciseDateFormatter(loc))
+        ax.tick_params(axis="x", labelsize=7)
+        ax.set_xlabel("acquired")
     return _png(fig)
 
 

@@ -151,3 +151,22 @@ def copy_registry(src_root: Path, dst: Path) -> Path:
         if (src_root / name).exists():
             shutil.copy2(src_root / name, dst / name)
     return dst / "registry.sqlite"
+
+
+def cached_studied_registry(tmp_path_factory, *, trials: int = 30) -> Path:
+    """The calibrated registry plus a ``perturb --focal 500`` study of every serial."""
+    from typer.testing import CliRunner
+
+    from carmcheck.cli import app
+
+    key = f"studied-{trials}"
+    if key not in _CACHE:
+        base = cached_registry(tmp_path_factory)
+        root = tmp_path_factory.mktemp("fleet-studied")
+        db = copy_registry(base, root)
+        for serial in ("E0284", "E1272"):
+            res = CliRunner().invoke(app, ["perturb", "--db", str(db), "--serial", serial,
+                                           "--focal", "500", "--trials", str(trials)])
+            assert res.exit_code == 0, res.output
+        _CACHE[key] = root
+    return _CACHE[key]

@@ -118,9 +118,10 @@ def print_study(study: Any, *, stored_id: int | None = None) -> None:
 @app.command("perturb")
 def perturb_command(
     serial: str = typer.Option(..., "--serial", help="C-arm serial whose stored pairs to study."),
-    focal: str = typer.Option(
-        ..., "--focal", metavar="PX",
-        help="Largest focal-length perturbation, px (levels 100, 200, ... up to it).",
+    focal: Optional[str] = typer.Option(
+        None, "--focal", metavar="PX",
+        help="Largest focal-length perturbation, px (levels 100, 200, ... up to it); required "
+        "unless --focal-levels is given.",
     ),
     pp: str = typer.Option(
         "200", "--pp", metavar="PX",
@@ -175,7 +176,11 @@ def perturb_command(
     from carmcheck.cli.simulate import check_plot_path, parse_levels, parse_number
     from carmcheck.tolerance import default_focal_levels, default_pp_levels
 
-    focal_px = parse_number("--focal", focal, minimum=0, exclusive=True, maximum=5000, unit="px")
+    if focal is None and focal_levels is None:
+        raise typer.BadParameter("give the largest focal perturbation, e.g. --focal 500 (or "
+                                 "--focal-levels)", param_hint="'--focal'")
+    focal_px = (parse_number("--focal", focal, minimum=0, exclusive=True, maximum=5000, unit="px")
+                if focal is not None else None)
     pp_px = parse_number("--pp", pp, minimum=0, maximum=1000, unit="px")
     n_trials = parse_number("--trials", trials, integer=True, minimum=1, maximum=1_000_000)
     n_seed = parse_number("--seed", seed, integer=True, minimum=0, maximum=2**63 - 1)
