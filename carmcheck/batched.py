@@ -1,0 +1,1018 @@
+"""The batched Monte Carlo engine: every trial of a level at once, in numpy.
+
+The reference engine (:mod:`carmcheck.montecarlo`, ``engine="opencv"``) runs one OpenCV PnP per
+view and trial. This module computes the same quantities for a batch of trials with array
+operations over trials ``T`` and points ``N``:
+
+* :func:`project_batch` -- pinhole projection with per-trial intrinsics and poses;
+* :func:`solve_pnp_batch` -- the pose of one view for every trial: Levenberg-Marquardt on the
+  reprojection error (the objective of OpenCV's ``solvePnPRefineLM``) over the 6-dof pose, with
+  analytic Jacobians, per-trial damping and a per-trial convergence test, started from the
+  baseline pose (the solution moves continuously with K);
+* :func:`triangulate_batch` -- the DLT of :func:`carmcheck.geometry.triangulate` (unit-norm rows,
+  smallest right singular vector), in closed form for all trials and points;
+* :func:`kabsch_batch` -- rigid alignment without scaling or reflection (polar decomposition by
+  Newton's iteration; SVD with the reflection guard where that is not safe);
+* :func:`rmse_batch`, :func:`reprojection_batch` -- the scores;
+* :func:`run_level_batched` -- one level of the tolerance study, returning the reference engine's
+  :class:`~carmcheck.montecarlo.TrialMetrics`.
+
+Why the solve is cheap: with the camera-frame update ``R <- exp([dw]x) R``,
+``t <- exp([dw]x) t + d * dtau`` (``d`` the mean depth at the start) and normalised image
+coordinates ``a = x/z``, ``b = y/z``, a point's Jacobian depends on ``(a, b, d/z)`` only (the
+image Jacobian of visual servoing), so the 6x6 normal equations are 17 sums of short polynomials
+over the points: one matrix-vector product for the whole batch. With a trial's fixed focal length
+``f`` the pixel error ``f (a - m)`` has the same minimiser as the normalised error ``a - m``, whose
+targets ``m = (u - c) / f`` carry the trial's perturbed intrinsics. When every trial starts from
+the same baseline pose, the first Gauss-Newton step shares its Jacobian: one matrix product gives
+it for all trials.
+
+Everything is float64. :func:`run_level_batched` processes trials in chunks to bound memory.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+
+if TYPE_CHECKING:  # pragma: no cover
+    from carmcheck.montecarlo import ObservationNoise, PairData, TrialMetrics
+
+__all__ = [
+    "PoseBatch",
+    "project_batch",
+    "solve_pnp_batch",
+    "triangulate_batch",
+    "kabsch_batch",
+    "rmse_batch",
+    "reprojection_batch",
+    "run_level_batched",
+    "DEFAULT_MAX_ITER",
+    "DEFAULT_STEP_TOL",
+]
+
+#: Levenberg-Marquardt iterations after the shared first step (the paper's worst level needs ~4)
+DEFAULT_MAX_ITER = 30
+#: convergence: the scaled pose step (radians, and translation over depth) falls below this
+DEFAULT_STEP_TOL = 1e-9
+#: Marquardt damping (relative to diag(J^T J)): start, floor, and the ceiling past which a trial
+#: counts as stalled; small steps count as convergence only while the damping is below _MU_GN
+_MU0, _MU_MIN, _MU_MAX, _MU_GN = 1e-6, 1e-15, 1e8, 1e-2
+#: J^T J is reused (a chord step) after an accepted step shorter than this: J then is that close
+#: to its value at the solution, and the chord step converges about as fast as a fresh one
+_CHORD_FROM = 1e-3
+#: rounding allowance when comparing a trial's cost before and after a step (normalised units)
+_COST_RTOL, _COST_ATOL = 1e-10, 1e-28
+#: triangulation: Rayleigh-quotient updates until the points move less than this (mm)
+_TRI_MAX_ITER, _TRI_TOL_MM = 12, 1e-11
+#: trials x points per chunk, so the working arrays stay in cache
+_CHUNK_POINTS = 40000
+#: a 2D point set counts as possibly collinear below this singular-value ratio; the reference's
+#: own test (carmcheck.pnp, 1e-3) then decides, so this only has to be the looser of the two
+_COLLINEAR_SCREEN = 2e-3
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+
+
+def _as_batch(a: np.ndarray, T: int, shape: tuple[int, ...]) -> np.ndarray:
+    """``a`` of shape ``shape`` or ``(T, *shape)`` as ``(T, *shape)`` float64 (broadcast view)."""
+    a = np.asarray(a, dtype=float)
+    if a.shape == shape:
+        return np.broadcast_to(a, (T, *shape))
+    if a.shape != (T, *shape):
+        raise ValueError(f"expected shape {shape} or {(T, *shape)}, got {a.shape}")
+    return a
+
+
+def _camera_points(R: np.ndarray, t: np.ndarray, XT: np.ndarray) -> np.ndarray:
+    """``R @ X + t`` for every trial, (T, 3, N), from R (T, 3, 3), t (T, 3) and XT (3, N).
+
+    The object points are shared, so this is one matrix product for the whole batch.
+    """
+    T = R.shape[0]
+    P = (np.ascontiguousarray(R).reshape(3 * T, 3) @ XT).reshape(T, 3, -1)
+    P += t[:, :, None]
+    return P
+
+
+def _camera_points_any(R: np.ndarray, t: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """:func:`_camera_points` for X (N, 3) shared or (T, N, 3) per trial."""
+    if X.ndim == 2:
+        return _camera_points(R, t, np.ascontiguousarray(X.T))
+    return R @ np.swapaxes(X, 1, 2) + t[:, :, None]
+
+
+# --------------------------------------------------------------------------------------------
+# projection
+
+
+def project_batch(
+    f_px: np.ndarray,
+    cx_px: np.ndarray,
+    cy_px: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    X_mm: np.ndarray,
+) -> np.ndarray:
+    """Project points with per-trial intrinsics and poses.
+
+    Parameters
+    ----------
+    f_px, cx_px, cy_px : (T,) ndarray
+        Focal length and principal point of each trial, pixels.
+    R : (3, 3) or (T, 3, 3) ndarray
+        Rotations of ``T_cam_phantom``.
+    t : (3,) or (T, 3) ndarray
+        Translations, millimetres.
+    X_mm : (N, 3) or (T, N, 3) ndarray
+        Phantom points, shared by every trial or per trial.
+
+    Returns
+    -------
+    points_px : (T, N, 2) ndarray
+        Pixel positions; points at or behind the source are NaN (as :func:`geometry.project`).
+    """
+    f = np.asarray(f_px, float).reshape(-1)
+    T = f.shape[0]
+    cx = np.broadcast_to(np.asarray(cx_px, float), (T,))
+    cy = np.broadcast_to(np.asarray(cy_px, float), (T,))
+    P = _camera_points_any(
+        np.ascontiguousarray(_as_batch(R, T, (3, 3))), _as_batch(t, T, (3,)), np.asarray(X_mm, float)
+    )
+    z = P[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.stack(
+            [f[:, None] * (P[:, 0] / z) + cx[:, None], f[:, None] * (P[:, 1] / z) + cy[:, None]],
+            axis=-1,
+        )
+    out[~(z > 0)] = np.nan
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# PnP
+
+
+@dataclass(frozen=True)
+class PoseBatch:
+    """Outcome of :func:`solve_pnp_batch` for T trials.
+
+    Attributes
+    ----------
+    R : (T, 3, 3) ndarray
+        Rotations of ``T_cam_phantom`` (the last iterate, also for trials that are not ``ok``).
+    t : (T, 3) ndarray
+        Translations, millimetres.
+    rms_px, max_px : (T,) ndarray
+        RMS and largest reprojection residual of the fit points, pixels.
+    iterations : (T,) int ndarray
+        Iterations used (the shared first step counts as one).
+    converged : (T,) bool ndarray
+        The step fell below the tolerance within the iteration limit.
+    ok : (T,) bool ndarray
+        Converged and passed the checks of :func:`carmcheck.pnp.solve_pnp` (finite pose, every
+        point in front of the source, RMS and largest residual within the limits).
+    reasons : tuple of (str or None), length T
+        Why a trial is not ``ok``, in :func:`carmcheck.pnp.solve_pnp`'s words where it has them.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    rms_px: np.ndarray
+    max_px: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+    ok: np.ndarray
+    reasons: tuple[str | None, ...]
+
+
+class _Batch:
+    """The Levenberg-Marquardt state of a set of trials (arrays with the trials first)."""
+
+    #: per-trial arrays gathered and scattered together when only a few trials are still active
+    fields = (
+        "R", "t", "depth", "mu_t", "mv_t", "a", "b", "w", "eu", "ev", "cost", "damp", "prev",
+        "H", "refresh", "converged", "its",
+    )
+
+    def __init__(self, **kw: np.ndarray) -> None:
+        self.__dict__.update(kw)
+
+    def evaluate(self, R: np.ndarray, t: np.ndarray, XT: np.ndarray) -> dict[str, np.ndarray]:
+        """Normalised coordinates, residuals and cost of poses ``(R, t)`` for these trials."""
+        P = _camera_points(R, t, XT)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            inv = 1.0 / P[:, 2]
+            a = P[:, 0] * inv
+            b = P[:, 1] * inv
+            inv *= self.depth[:, None]
+            eu = a - self.mu_t
+            ev = b - self.mv_t
+            cost = np.einsum("tn,tn->t", eu, eu) + np.einsum("tn,tn->t", ev, ev)
+        # points behind the source are not tested here: a step through z = 0 has a huge cost
+        # and is rejected; the final check of solve_pnp_batch catches anything left
+        cost[~np.isfinite(cost)] = np.inf
+        return {"R": R, "t": t, "a": a, "b": b, "w": inv, "eu": eu, "ev": ev, "cost": cost}
+
+    def take(self, idx: np.ndarray) -> _Batch:
+        return _Batch(**{k: getattr(self, k)[idx] for k in self.fields})
+
+    def put(self, idx: np.ndarray, other: _Batch) -> None:
+        for k in self.fields:
+            getattr(self, k)[idx] = getattr(other, k)
+
+
+#: packed upper triangle of a symmetric 6x6 matrix, row by row: _PACK[i][j] is the column index
+_PACK = [[0] * 6 for _ in range(6)]
+for _i, _j in ((i, j) for i in range(6) for j in range(i, 6)):
+    _PACK[_i][_j] = _PACK[_j][_i] = sum(6 - k for k in range(_i)) + (_j - _i)
+del _i, _j
+#: J^T J entries as (row, col, sum index, sign) of the sums built in _normal_equations;
+#: the entries (2, 5) and (3, 4) are zero
+_H_ENTRIES = (
+    (0, 0, 0, 1), (1, 1, 1, 1), (0, 1, 2, -1), (0, 2, 3, -1), (1, 2, 4, -1), (2, 2, 5, 1),
+    (0, 3, 6, -1), (1, 4, 6, 1), (0, 4, 7, -1), (1, 3, 8, 1), (0, 5, 9, 1), (1, 5, 10, -1),
+    (2, 3, 11, -1), (2, 4, 12, 1), (3, 3, 13, 1), (4, 4, 13, 1), (3, 5, 14, -1),
+    (4, 5, 15, -1), (5, 5, 16, 1),
+)
+
+
+def _normal_equations(
+    a: np.ndarray, b: np.ndarray, w: np.ndarray, eu: np.ndarray, ev: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``J^T J`` packed (T, 21) and ``J^T e`` (T, 6) of the normalised residuals.
+
+    Columns of J: rotation (3, radians), translation over depth (3). Per point, with
+    ``c1 = 1 + a^2``, ``c2 = 1 + b^2``, ``w = d / z``:
+    ``J_u = [-ab, c1, -b, w, 0, -aw]``, ``J_v = [-c2, ab, a, 0, w, -bw]``. The 17 distinct sums
+    of ``J^T J`` and the 6 of ``J^T e`` are one matrix-vector product over the points.
+    """
+    T, N = a.shape
+    Q = np.empty((23, T, N))
+    Q[3] = a
+    Q[4] = b
+    ab = a * b
+    c1 = a * a
+    c2 = b * b
+    s = np.add(c1, c2, out=Q[5])
+    c1 += 1.0
+    c2 += 1.0
+    tmp = ab * ab
+    np.multiply(c2, c2, out=Q[0])
+    Q[0] += tmp
+    np.multiply(c1, c1, out=Q[1])
+    Q[1] += tmp
+    np.add(c1, c2, out=Q[2])
+    Q[2] *= ab
+    np.multiply(ab, w, out=Q[6])
+    np.multiply(c2, w, out=Q[7])
+    np.multiply(c1, w, out=Q[8])
+    bw = np.multiply(b, w, out=Q[11])
+    aw = np.multiply(a, w, out=Q[12])
+    np.add(s, 1.0, out=tmp)
+    np.multiply(bw, tmp, out=Q[9])
+    np.multiply(aw, tmp, out=Q[10])
+    ww = np.multiply(w, w, out=Q[13])
+    np.multiply(aw, w, out=Q[14])
+    np.multiply(bw, w, out=Q[15])
+    np.multiply(s, ww, out=Q[16])
+    _gradient_terms(a, b, w, ab, c1, c2, aw, bw, eu, ev, Q[17:], tmp)
+    S = (Q.reshape(23 * T, N) @ np.ones(N)).reshape(23, T)
+    Hp = np.zeros((T, 21))
+    for i, j, k, sign in _H_ENTRIES:
+        Hp[:, _PACK[i][j]] = S[k] if sign > 0 else -S[k]
+    return Hp, _gradient_from_sums(S[17:])
+
+
+def _gradient_terms(a, b, w, ab, c1, c2, aw, bw, eu, ev, out, tmp) -> None:
+    """The six per-point terms of ``J^T e`` into ``out`` (6, T, N) (``tmp`` is scratch)."""
+    np.multiply(ab, eu, out=out[0])
+    np.multiply(c2, ev, out=tmp)
+    out[0] += tmp
+    np.multiply(c1, eu, out=out[1])
+    np.multiply(ab, ev, out=tmp)
+    out[1] += tmp
+    np.multiply(a, ev, out=out[2])
+    np.multiply(b, eu, out=tmp)
+    out[2] -= tmp
+    np.multiply(w, eu, out=out[3])
+    np.multiply(w, ev, out=out[4])
+    np.multiply(aw, eu, out=out[5])
+    np.multiply(bw, ev, out=tmp)
+    out[5] += tmp
+
+
+def _gradient_from_sums(S: np.ndarray) -> np.ndarray:
+    """``J^T e`` (T, 6) from the six sums (6, T) of :func:`_gradient_terms`."""
+    return np.stack([-S[0], S[1], S[2], S[3], S[4], -S[5]], axis=1)
+
+
+def _gradient(
+    a: np.ndarray, b: np.ndarray, w: np.ndarray, eu: np.ndarray, ev: np.ndarray
+) -> np.ndarray:
+    """``J^T e`` (T, 6) alone (a chord step; see :func:`_normal_equations`)."""
+    T, N = a.shape
+    Q = np.empty((6, T, N))
+    tmp = np.empty((T, N))
+    ab = a * b
+    c1 = a * a
+    c1 += 1.0
+    c2 = b * b
+    c2 += 1.0
+    aw = a * w
+    bw = b * w
+    _gradient_terms(a, b, w, ab, c1, c2, aw, bw, eu, ev, Q, tmp)
+    S = (Q.reshape(6 * T, N) @ np.ones(N)).reshape(6, T)
+    return _gradient_from_sums(S)
+
+
+def _jacobian_rows(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """The (2N, 6) Jacobian of one pose (u rows, then v rows); see :func:`_normal_equations`."""
+    z = np.zeros_like(a)
+    Ju = np.stack([-a * b, 1 + a * a, -b, w, z, -a * w], axis=1)
+    Jv = np.stack([-(1 + b * b), a * b, a, z, w, -b * w], axis=1)
+    return np.concatenate([Ju, Jv], axis=0)
+
+
+def _exp_so3(w: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``exp([w]x)`` of (T, 3) axis-angle vectors (Rodrigues' formula).
+
+    ``cos(th) I + sin(th)/th [w]x + (1 - cos(th))/th^2 w w^T``, with the series of both
+    coefficients below 1e-4 rad (where the closed forms lose digits).
+    """
+    th2 = np.einsum("ti,ti->t", w, w)
+    th = np.sqrt(th2)
+    small = th < 1e-4
+    with np.errstate(divide="ignore", invalid="ignore"):
+        A = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
+        B = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(th)) / th2)
+    c = np.where(small, 1.0 - th2 / 2.0 + th2 * th2 / 24.0, np.cos(th))
+    x, y, z = w[:, 0], w[:, 1], w[:, 2]
+    E = np.empty((w.shape[0], 3, 3))
+    Bx, By = B * x, B * y
+    E[:, 0, 0] = c + Bx * x
+    E[:, 1, 1] = c + By * y
+    E[:, 2, 2] = c + B * z * z
+    Bxy, Bxz, Byz = Bx * y, Bx * z, By * z
+    Ax, Ay, Az = A * x, A * y, A * z
+    E[:, 0, 1] = Bxy - Az
+    E[:, 1, 0] = Bxy + Az
+    E[:, 0, 2] = Bxz + Ay
+    E[:, 2, 0] = Bxz - Ay
+    E[:, 1, 2] = Byz - Ax
+    E[:, 2, 1] = Byz + Ax
+    return E
+
+
+def _apply_step(
+    R: np.ndarray, t: np.ndarray, step: np.ndarray, depth: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``R <- exp([dw]x) R``, ``t <- exp([dw]x) t + depth * dtau`` for every trial."""
+    E = _exp_so3(step[:, :3])
+    R_new = E @ R
+    t_new = np.einsum("tij,tj->ti", E, t)
+    t_new += depth[:, None] * step[:, 3:]
+    return R_new, t_new
+
+
+def _solve_damped(Hp: np.ndarray, g: np.ndarray, damp: np.ndarray) -> np.ndarray:
+    """``-(H + damp diag(H))^-1 g`` per trial by Cholesky on the packed ``H`` (T, 21).
+
+    Written out over the trials (21 columns of length T) because LAPACK called per 6x6 matrix
+    costs more than the arithmetic. A system that is not positive definite, or not finite, gives
+    a NaN step (rejected by the caller, whose damping then grows).
+    """
+    L = [[None] * 6 for _ in range(6)]
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        for j in range(6):
+            d = Hp[:, _PACK[j][j]] * (1.0 + damp)
+            for k in range(j):
+                d = d - L[j][k] * L[j][k]
+            d = np.sqrt(np.where(d > 0, d, np.nan))
+            L[j][j] = d
+            inv = 1.0 / d
+            for i in range(j + 1, 6):
+                v = Hp[:, _PACK[i][j]]
+                for k in range(j):
+                    v = v - L[i][k] * L[j][k]
+                L[i][j] = v * inv
+        y = [None] * 6
+        for i in range(6):  # L y = -g
+            v = -g[:, i]
+            for k in range(i):
+                v = v - L[i][k] * y[k]
+            y[i] = v / L[i][i]
+        x = [None] * 6
+        for i in range(5, -1, -1):  # L^T x = y
+            v = y[i]
+            for k in range(i + 1, 6):
+                v = v - L[k][i] * x[k]
+            x[i] = v / L[i][i]
+    return np.stack(x, axis=1)
+
+
+def _try_step(st: _Batch, step: np.ndarray, XT: np.ndarray, step_tol: float,
+              active: np.ndarray | None = None) -> None:
+    """Apply ``step`` where it does not raise the cost; update damping, convergence (in place).
+
+    ``active`` marks the trials whose iteration counts and convergence this step decides (the
+    others -- already converged -- may ride along: a tiny step does them no harm).
+    """
+    finite = np.all(np.isfinite(step), axis=1)
+    step = np.where(finite[:, None], step, 0.0)
+    cand = st.evaluate(*_apply_step(st.R, st.t, step, st.depth), XT)
+    # "not worse" up to rounding: at the minimum a short step can leave the sum unchanged or a
+    # few ulps higher, and rejecting it would stall the trial at a needlessly high damping
+    better = finite & (cand["cost"] <= st.cost * (1.0 + _COST_RTOL) + _COST_ATOL)
+    if better.all():
+        for k, v in cand.items():
+            setattr(st, k, v)
+    elif better.any():
+        for k, v in cand.items():
+            getattr(st, k)[better] = v[better]
+    size = np.sqrt(np.einsum("ti,ti->t", step, step))
+    gn = finite & (st.damp <= _MU_GN)  # a Gauss-Newton-like step, not a damped crawl
+    # converged: the step is below the tolerance, or it was accepted and the linear rate seen
+    # over the last two steps says that what is left (size * rate / (1 - rate)) is below it
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rate = size / st.prev
+        left = size * rate / (1.0 - rate)
+    done = gn & (size <= step_tol)
+    done |= gn & better & np.isfinite(st.prev) & (rate < 0.5) & (left <= step_tol)
+    if active is None:
+        st.converged |= done
+        st.its += 1
+    else:
+        st.converged |= done & active
+        st.its += active
+    st.refresh = ~better | ~(size <= _CHORD_FROM)
+    st.prev = np.where(better, size, st.prev)
+    st.damp = np.where(better, np.maximum(st.damp * 0.1, _MU_MIN), st.damp * 10.0)
+
+
+def solve_pnp_batch(
+    X_mm: np.ndarray,
+    points_px: np.ndarray,
+    f_px: np.ndarray,
+    cx_px: np.ndarray,
+    cy_px: np.ndarray,
+    R0: np.ndarray,
+    t0: np.ndarray,
+    *,
+    max_iter: int = DEFAULT_MAX_ITER,
+    step_tol: float = DEFAULT_STEP_TOL,
+    max_rms_px: float | None = None,
+    max_err_px: float | None = None,
+) -> PoseBatch:
+    """The pose of one view for T trials: Levenberg-Marquardt from the starting pose.
+
+    Minimises the sum of squared reprojection errors (pixels) over ``(R, t)``, like
+    ``cv2.solvePnPRefineLM``, for every trial at once. Each iteration solves the Marquardt-damped
+    normal equations of each trial; a step that raises the trial's error is rejected and its
+    damping raised tenfold, an accepted one lowers it tenfold. Near the solution (after a step
+    shorter than 1e-3) ``J^T J`` is reused and only the gradient is recomputed. A trial has
+    converged when a Gauss-Newton-like step (damping <= 1e-2) is shorter than ``step_tol``, or
+    when the rate at which its steps shrink says the remaining distance is. The pixels are square
+    (one focal length per trial).
+
+    Parameters
+    ----------
+    X_mm : (N, 3) ndarray
+        Object points (shared by every trial), millimetres.
+    points_px : (N, 2) or (T, N, 2) ndarray
+        Observations, shared or per trial (noisy observations).
+    f_px, cx_px, cy_px : (T,) ndarray
+        Each trial's (perturbed) intrinsics, pixels; ``f_px > 0``.
+    R0 : (3, 3) or (T, 3, 3) ndarray
+        Starting rotation(s).
+    t0 : (3,) or (T, 3) ndarray
+        Starting translation(s), millimetres.
+    max_iter : int
+        Iteration limit; a trial not converged by then is not ``ok``.
+    step_tol : float
+        Convergence threshold on the scaled step (radians; translation over the mean depth).
+    max_rms_px, max_err_px : float, optional
+        Residual limits (defaults :data:`carmcheck.pnp.DEFAULT_MAX_RMS_PX` and
+        :data:`carmcheck.pnp.DEFAULT_MAX_ERR_PX`).
+
+    Returns
+    -------
+    PoseBatch
+    """
+    from carmcheck.pnp import DEFAULT_MAX_ERR_PX, DEFAULT_MAX_RMS_PX
+
+    max_rms_px = DEFAULT_MAX_RMS_PX if max_rms_px is None else float(max_rms_px)
+    max_err_px = DEFAULT_MAX_ERR_PX if max_err_px is None else float(max_err_px)
+    f = np.asarray(f_px, float).reshape(-1)
+    T = f.shape[0]
+    cx = np.broadcast_to(np.asarray(cx_px, float), (T,))
+    cy = np.broadcast_to(np.asarray(cy_px, float), (T,))
+    X = np.asarray(X_mm, float).reshape(-1, 3)
+    N = X.shape[0]
+    XT = np.ascontiguousarray(X.T)
+    obs = np.asarray(points_px, float)
+    if obs.shape == (N, 2):
+        obs = obs[None]
+    elif obs.shape != (T, N, 2):
+        raise ValueError(f"points_px must be (N, 2) or (T, N, 2), got {obs.shape}")
+    shared_start = np.asarray(R0).ndim == 2 and np.asarray(t0).ndim == 1
+    R = np.array(_as_batch(R0, T, (3, 3)))
+    t = np.array(_as_batch(t0, T, (3,)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mu_t = np.array(np.broadcast_to((obs[:, :, 0] - cx[:, None]) / f[:, None], (T, N)))
+        mv_t = np.array(np.broadcast_to((obs[:, :, 1] - cy[:, None]) / f[:, None], (T, N)))
+        depth = np.abs(_camera_points(R[:1] if shared_start else R, t[:1] if shared_start else t,
+                                      XT)[:, 2].mean(axis=1))
+    depth = np.array(np.broadcast_to(depth, (T,)))
+    depth[~(depth > 0) | ~np.isfinite(depth)] = 1.0
+
+    st = _Batch(
+        depth=depth, mu_t=mu_t, mv_t=mv_t, damp=np.full(T, _MU0), prev=np.full(T, np.inf),
+        H=np.zeros((T, 21)), refresh=np.ones(T, dtype=bool), converged=np.zeros(T, dtype=bool),
+        its=np.zeros(T, dtype=int),
+    )
+    for k, v in st.evaluate(R, t, XT).items():
+        setattr(st, k, v)
+
+    if shared_start and T > 1 and np.isfinite(st.cost[0]):
+        # same start for every trial: one Jacobian, the trials differ only in their residuals
+        J = _jacobian_rows(st.a[0], st.b[0], st.w[0])
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+            try:  # (2N, 6): the Gauss-Newton step is -[eu | ev] @ G
+                G = np.linalg.solve(J.T @ J, J.T).T
+            except np.linalg.LinAlgError:
+                G = np.linalg.pinv(J).T
+        step = -(np.concatenate([st.eu, st.ev], axis=1) @ G)
+        damp = st.damp.copy()
+        _try_step(st, step, XT, step_tol)
+        st.damp = damp  # the shared step is undamped: it says nothing about the damping
+        st.refresh[:] = True
+
+    for _ in range(max_iter):
+        active = ~st.converged & (st.damp <= _MU_MAX)
+        n_active = int(np.count_nonzero(active))
+        if n_active == 0:
+            break
+        # a few trials left: gather them; otherwise the converged ones ride along
+        idx = np.flatnonzero(active) if n_active < T // 2 else None
+        sub = st if idx is None else st.take(idx)
+        # J^T J is rebuilt only where the last step was rejected or long; elsewhere the last one
+        # is reused with the new gradient (a chord step: same fixed point, a third of the cost)
+        fresh = sub.refresh
+        if fresh.all():
+            sub.H, g = _normal_equations(sub.a, sub.b, sub.w, sub.eu, sub.ev)
+        else:
+            g = _gradient(sub.a, sub.b, sub.w, sub.eu, sub.ev)
+            if fresh.any():
+                sub.H[fresh] = _normal_equations(
+                    sub.a[fresh], sub.b[fresh], sub.w[fresh], sub.eu[fresh], sub.ev[fresh]
+                )[0]
+        step = _solve_damped(sub.H, g, sub.damp)
+        _try_step(sub, step, XT, step_tol, None if idx is not None else active)
+        if idx is not None:
+            st.put(idx, sub)
+
+    R, t, converged = st.R, st.t, st.converged
+    e2 = st.eu * st.eu + st.ev * st.ev
+    with np.errstate(invalid="ignore", over="ignore"):
+        rms = f * np.sqrt(e2.mean(axis=1))
+        mx = f * np.sqrt(e2.max(axis=1))
+    finite_pose = np.all(np.isfinite(R.reshape(T, 9)), axis=1) & np.all(np.isfinite(t), axis=1)
+    safe_R = np.where(finite_pose[:, None, None], R, np.eye(3))
+    safe_t = np.where(finite_pose[:, None], t, 0.0)
+    behind = np.sum(~(_camera_points(safe_R, safe_t, XT)[:, 2] > 0), axis=1)
+    with np.errstate(invalid="ignore"):
+        ok_rms = rms <= max_rms_px
+        ok_max = mx <= max_err_px
+    ok = converged & finite_pose & (behind == 0) & np.isfinite(rms) & ok_rms & ok_max
+    reasons: list[str | None] = [None] * T
+    for i in np.flatnonzero(~ok):
+        if not finite_pose[i]:
+            reasons[i] = "the solve returned a non-finite pose"
+        elif behind[i]:
+            reasons[i] = f"{behind[i]} of {N} points lie behind the source after the solve"
+        elif not np.isfinite(rms[i]):
+            reasons[i] = "non-finite reprojection residual"
+        elif not converged[i]:
+            reasons[i] = f"the batched Levenberg-Marquardt solve did not converge in {max_iter} iterations"
+        elif not ok_rms[i]:
+            reasons[i] = f"reprojection residual too large (RMS {rms[i]:.3g} px > {max_rms_px:g} px)"
+        else:
+            reasons[i] = f"reprojection residual too large (max {mx[i]:.3g} px > {max_err_px:g} px)"
+    return PoseBatch(R, t, rms, mx, st.its.copy(), converged.copy(), ok, tuple(reasons))
+
+
+# --------------------------------------------------------------------------------------------
+# triangulation
+
+
+def _solve_sym3(c00, c01, c02, c11, c12, c22, r0, r1, r2):
+    """Solve the symmetric 3x3 systems ``C x = r`` elementwise (arrays of any equal shape)."""
+    A00 = c11 * c22 - c12 * c12
+    A01 = c02 * c12 - c01 * c22
+    A02 = c01 * c12 - c02 * c11
+    A11 = c00 * c22 - c02 * c02
+    A12 = c01 * c02 - c00 * c12
+    A22 = c00 * c11 - c01 * c01
+    det = c00 * A00 + c01 * A01 + c02 * A02
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / det
+        x0 = (A00 * r0 + A01 * r1 + A02 * r2) * inv
+        x1 = (A01 * r0 + A11 * r1 + A12 * r2) * inv
+        x2 = (A02 * r0 + A12 * r1 + A22 * r2) * inv
+    return x0, x1, x2
+
+
+def triangulate_batch(P: list[np.ndarray], points_px: list[np.ndarray]) -> np.ndarray:
+    """Linear (DLT) triangulation of M points in V >= 2 views for T trials.
+
+    The same estimator as :func:`carmcheck.geometry.triangulate`: rows ``x P3 - P1`` and
+    ``y P3 - P2`` of every view scaled to unit norm, homogeneous solution = the eigenvector of the
+    smallest eigenvalue of ``A^T A`` (the smallest right singular vector of ``A``). It is found by
+    solving ``(C - lambda I) x = -c`` for the inhomogeneous point with ``lambda`` updated to the
+    Rayleigh quotient (``A^T A = [[C, c], [c^T, beta]]``) until the points stop moving (four or
+    five solves; the first, ``lambda = 0``, is plain inhomogeneous least squares, which differs
+    from the DLT's answer by up to ~0.5 mm when the rays do not meet).
+
+    Parameters
+    ----------
+    P : list of V (T, 3, 4) ndarray
+        Projection matrices ``K [R | t]`` of each view and trial.
+    points_px : list of V (M, 2) or (T, M, 2) ndarray
+        The observations in each view, shared or per trial.
+
+    Returns
+    -------
+    X_mm : (T, M, 3) ndarray
+        Non-finite where the system is degenerate.
+    """
+    if len(P) < 2 or len(P) != len(points_px):
+        raise ValueError("triangulation needs at least two views, one observation set each")
+    B = {}
+    for Pv, xv in zip(P, points_px):
+        Pv = np.asarray(Pv, float)
+        xv = np.asarray(xv, float)
+        if xv.ndim == 2:
+            xv = xv[None]
+        for coord, base in ((0, 0), (1, 1)):
+            x = xv[:, :, coord]
+            r = [x * Pv[:, 2, j, None] - Pv[:, base, j, None] for j in range(4)]
+            n2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2] + r[3] * r[3]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                inv = 1.0 / np.sqrt(n2)
+            r = [rj * inv for rj in r]
+            for i in range(4):
+                for j in range(i, 4):
+                    term = r[i] * r[j]
+                    if (i, j) in B:
+                        B[i, j] += term
+                    else:
+                        B[i, j] = term
+    c00, c01, c02, c03 = B[0, 0], B[0, 1], B[0, 2], B[0, 3]
+    c11, c12, c13 = B[1, 1], B[1, 2], B[1, 3]
+    c22, c23, c33 = B[2, 2], B[2, 3], B[3, 3]
+    lam = 0.0
+    x0 = x1 = x2 = None
+    with np.errstate(invalid="ignore", over="ignore"):
+        for _ in range(_TRI_MAX_ITER):
+            y0, y1, y2 = _solve_sym3(
+                c00 - lam, c01, c02, c11 - lam, c12, c22 - lam, -c03, -c13, -c23
+            )
+            nx = y0 * y0 + y1 * y1 + y2 * y2
+            lam = (lam * nx + c03 * y0 + c13 * y1 + c23 * y2 + c33) / (nx + 1.0)
+            if x0 is not None:
+                change = np.abs(y0 - x0) + np.abs(y1 - x1) + np.abs(y2 - x2)
+                if not np.any(change > _TRI_TOL_MM):  # NaN (degenerate) rows do not hold it up
+                    x0, x1, x2 = y0, y1, y2
+                    break
+            x0, x1, x2 = y0, y1, y2
+    return np.stack([x0, x1, x2], axis=-1)
+
+
+# --------------------------------------------------------------------------------------------
+# rigid alignment and scores
+
+
+def _kabsch_svd(H: np.ndarray) -> np.ndarray:
+    """Kabsch rotation from H = source^T target (K, 3, 3), with the reflection guard."""
+    U, _, Vt = np.linalg.svd(H)
+    V = np.swapaxes(Vt, 1, 2)
+    d = np.sign(np.linalg.det(V @ np.swapaxes(U, 1, 2)))
+    d[d == 0] = 1.0
+    U = U.copy()
+    V = V.copy()
+    V[:, :, 2] *= d[:, None]
+    return V @ np.swapaxes(U, 1, 2)
+
+
+def kabsch_batch(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid transforms (no scaling, no reflection) mapping each trial's ``source`` onto ``target``.
+
+    The batched :func:`carmcheck.geometry.kabsch`: ``R`` is the polar factor of ``H^T`` (with
+    ``H = sum (p - p_bar)(q - q_bar)^T``), computed by Newton's iteration with determinant
+    scaling; trials where ``det H <= 0`` (a reflection would fit better) or the iteration does not
+    settle take the SVD with the reflection guard instead.
+
+    Parameters
+    ----------
+    source : (T, M, 3) ndarray
+    target : (M, 3) or (T, M, 3) ndarray
+
+    Returns
+    -------
+    R : (T, 3, 3) ndarray
+        Proper rotations.
+    t : (T, 3) ndarray
+    """
+    S = np.asarray(source, float)
+    Qt = np.asarray(target, float)
+    T, M, _ = S.shape
+    p0 = S.mean(axis=1)
+    if Qt.ndim == 2:
+        q0 = np.broadcast_to(Qt.mean(axis=0), (T, 3))
+        Qc = Qt - Qt.mean(axis=0)
+        # sum_m p_m (q_m - q_bar)^T: the source centroid drops out because Qc sums to zero
+        H = (np.ascontiguousarray(np.swapaxes(S, 1, 2)).reshape(3 * T, M) @ Qc).reshape(T, 3, 3)
+        H -= p0[:, :, None] * Qc.sum(axis=0)[None, None, :]
+    else:
+        q0 = Qt.mean(axis=1)
+        H = np.einsum("tmi,tmj->tij", S - p0[:, None], Qt - q0[:, None])
+    R = _polar(np.swapaxes(H, 1, 2))
+    bad = ~np.all(np.isfinite(R.reshape(T, 9)), axis=1)
+    if bad.any():
+        Hb = H[bad]
+        ok_b = np.all(np.isfinite(Hb.reshape(-1, 9)), axis=1)
+        Rb = np.full((Hb.shape[0], 3, 3), np.nan)
+        if ok_b.any():
+            Rb[ok_b] = _kabsch_svd(Hb[ok_b])
+        R[bad] = Rb
+    t = q0 - np.einsum("tij,tj->ti", R, p0)
+    return R, t
+
+
+def _polar(Y: np.ndarray, *, max_iter: int = 30) -> np.ndarray:
+    """Orthogonal polar factor of each 3x3 ``Y`` (T, 3, 3) with ``det Y > 0``; NaN elsewhere.
+
+    Newton's iteration ``Y <- (z Y + Y^-T / z) / 2`` with ``z = |det Y|^(-1/3)`` (Higham), on the
+    nine entries as separate (T,) arrays (``Y^-T`` is the cofactor matrix over the determinant).
+    """
+    T = Y.shape[0]
+    y = [np.array(Y[:, i, j], dtype=float) for i in range(3) for j in range(3)]
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        det0 = _det9(y)
+        good = np.isfinite(det0) & (det0 > 0)
+        done = np.zeros(T, dtype=bool)
+        for k in range(max_iter + 1):
+            cof = _cofactors9(y)
+            det = y[0] * cof[0] + y[1] * cof[1] + y[2] * cof[2]
+            if k == max_iter or done.all():
+                # one unscaled step polishes the orthogonality to rounding
+                inv = 0.5 / det
+                y = [0.5 * a + c * inv for a, c in zip(y, cof)]
+                break
+            zeta = np.abs(det) ** (-1.0 / 3.0)
+            half_z = 0.5 * zeta
+            inv = 0.5 / (det * zeta)
+            new = [half_z * a + c * inv for a, c in zip(y, cof)]
+            change = np.max(np.abs(np.stack(new) - np.stack(y)), axis=0)
+            done = ~(change >= 1e-14)  # NaN rows (bad input) do not hold the loop up
+            y = new
+    R = np.stack(y, axis=1).reshape(T, 3, 3)
+    R[~(good & done)] = np.nan
+    return R
+
+
+def _cofactors9(y: list[np.ndarray]) -> list[np.ndarray]:
+    """Cofactor matrix (row-major, 9 arrays) of the row-major 3x3 entries ``y``."""
+    a, b, c, d, e, f, g, h, i = y
+    return [e * i - f * h, f * g - d * i, d * h - e * g,
+            c * h - b * i, a * i - c * g, b * g - a * h,
+            b * f - c * e, c * d - a * f, a * e - b * d]
+
+
+def _det9(y: list[np.ndarray]) -> np.ndarray:
+    a, b, c, d, e, f, g, h, i = y
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+
+
+def rmse_batch(estimate: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Root mean square distance per trial, (T,), of estimate (T, M, 3) to reference (M, 3)."""
+    d = np.asarray(estimate, float) - np.asarray(reference, float)
+    return np.sqrt(np.mean(np.sum(d * d, axis=-1), axis=-1))
+
+
+def reprojection_batch(
+    f_px: np.ndarray,
+    cx_px: np.ndarray,
+    cy_px: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    X_mm: np.ndarray,
+    points_px: np.ndarray,
+) -> np.ndarray:
+    """Mean distance per trial, (T,), between observations and reprojected points, pixels.
+
+    Parameters
+    ----------
+    f_px, cx_px, cy_px : (T,) ndarray
+    R : (T, 3, 3) ndarray
+    t : (T, 3) ndarray
+    X_mm : (T, M, 3) or (M, 3) ndarray
+    points_px : (M, 2) or (T, M, 2) ndarray
+
+    Returns
+    -------
+    mean_px : (T,) ndarray
+        NaN where a point lies at or behind the source.
+    """
+    p = project_batch(f_px, cx_px, cy_px, R, t, X_mm)
+    d = p - np.asarray(points_px, float)
+    return np.mean(np.hypot(d[..., 0], d[..., 1]), axis=-1)
+
+
+# --------------------------------------------------------------------------------------------
+# one level of the study
+
+
+def _screen_collinear_2d(obs: np.ndarray) -> np.ndarray:
+    """(T,) True where the (T, N, 2) point sets may be collinear (see :data:`_COLLINEAR_SCREEN`)."""
+    c = obs - obs.mean(axis=1, keepdims=True)
+    sxx = np.sum(c[..., 0] ** 2, axis=1)
+    syy = np.sum(c[..., 1] ** 2, axis=1)
+    sxy = np.sum(c[..., 0] * c[..., 1], axis=1)
+    half_tr = 0.5 * (sxx + syy)
+    disc = np.sqrt(np.maximum(0.25 * (sxx - syy) ** 2 + sxy * sxy, 0.0))
+    l0 = half_tr + disc
+    l1 = np.maximum(half_tr - disc, 0.0)
+    with np.errstate(invalid="ignore"):
+        return ~(np.sqrt(l0) > 1e-12) | ~(np.sqrt(l1) >= _COLLINEAR_SCREEN * np.sqrt(l0))
+
+
+def _view_intrinsics(K: np.ndarray, u: np.ndarray, focal_px: float, pp_px: float):
+    """Per-trial (f, cx, cy) of one view, (T,) each, as :func:`montecarlo.perturbed_intrinsics`."""
+    if not (K[0, 0] == K[1, 1] and K[0, 1] == 0 and K[1, 0] == 0):
+        raise ValueError("the batched engine needs square pixels and no skew (K[0,0] == K[1,1])")
+    return K[0, 0] + u[:, 0] * focal_px, K[0, 2] + u[:, 1] * pp_px, K[1, 2] + u[:, 2] * pp_px
+
+
+def run_level_batched(
+    pair: PairData,
+    focal_px: float,
+    pp_px: float,
+    draws: np.ndarray,
+    *,
+    noise: ObservationNoise | None = None,
+    max_rms_px: float | None = None,
+    max_err_px: float | None = None,
+    chunk: int | None = None,
+    fallback: bool = True,
+    max_iter: int = DEFAULT_MAX_ITER,
+    step_tol: float = DEFAULT_STEP_TOL,
+) -> TrialMetrics:
+    """Every trial of one level with the batched engine (``run_level(..., engine="batched")``).
+
+    Same inputs, draws, noise and outputs as the reference loop of :mod:`carmcheck.montecarlo`.
+    Trials the batched solve cannot vouch for -- not converged, residual over the limits, points
+    behind the source, or inputs the reference rejects before solving (non-positive focal length,
+    collinear points, non-finite values, too few points) -- are handed to the reference
+    :func:`carmcheck.pnp.solve_pnp` one by one when ``fallback`` is true (the default), so a
+    failure and its reason are exactly the reference's; with ``fallback=False`` they fail with the
+    batched solve's reason. Fallbacks are rare: none in the paper's study.
+
+    Parameters
+    ----------
+    pair : PairData
+    focal_px, pp_px : float
+        Level scales, pixels.
+    draws : (T, 2, 3) ndarray
+        Unit draws (:func:`carmcheck.montecarlo.draw_perturbations`).
+    noise : ObservationNoise, optional
+    max_rms_px, max_err_px : float, optional
+        PnP residual limits (the reference's defaults).
+    chunk : int, optional
+        Trials per batch (default: about 40 000 points per batch).
+    fallback : bool
+        Re-solve the trials the batch flags with the reference PnP.
+    max_iter, step_tol : see :func:`solve_pnp_batch`.
+
+    Returns
+    -------
+    TrialMetrics
+    """
+    from carmcheck.montecarlo import TrialMetrics
+    from carmcheck.pnp import DEFAULT_MAX_ERR_PX, DEFAULT_MAX_RMS_PX, MIN_POINTS, _collinear
+
+    max_rms_px = DEFAULT_MAX_RMS_PX if max_rms_px is None else float(max_rms_px)
+    max_err_px = DEFAULT_MAX_ERR_PX if max_err_px is None else float(max_err_px)
+    draws = np.asarray(draws, dtype=float)
+    T = draws.shape[0]
+    views = (pair.ap, pair.lat)
+    names = ("AP", "LAT")
+    n_max = max(pair.ap.X_mm.shape[0], pair.lat.X_mm.shape[0], pair.eval_X_mm.shape[0])
+    if chunk is None:
+        chunk = max(64, _CHUNK_POINTS // max(n_max, 1))
+    # per view, once: what the reference rejects for every trial alike
+    static_bad = []
+    for view in views:
+        X = view.X_mm
+        static_bad.append(
+            X.shape[0] < MIN_POINTS
+            or not (np.all(np.isfinite(X)) and np.all(np.isfinite(view.K)))
+            or bool(_collinear(X))
+        )
+
+    rmse = np.full(T, np.nan)
+    e_ap = np.full(T, np.nan)
+    e_lat = np.full(T, np.nan)
+    failed = np.zeros(T, dtype=bool)
+    reasons: list[str | None] = [None] * T
+    for lo in range(0, T, chunk):
+        hi = min(T, lo + chunk)
+        n = hi - lo
+        fail_why: list[str | None] = [None] * n
+        fs, cxs, cys, Rs, ts = [], [], [], [], []
+        for v, (name, view) in enumerate(zip(names, views)):
+            f, cx, cy = _view_intrinsics(view.K, draws[lo:hi, v], focal_px, pp_px)
+            obs = view.points_px
+            if noise is not None:
+                obs = obs + (noise.fit_ap_px if v == 0 else noise.fit_lat_px)[lo:hi]
+            obs_b = np.broadcast_to(obs, (n, *view.points_px.shape))
+            pre = np.full(n, static_bad[v]) | ~(f > 0) | ~np.isfinite(f)
+            pre |= ~np.all(np.isfinite(obs_b.reshape(n, -1)), axis=1) | ~np.isfinite(cx) | ~np.isfinite(cy)
+            pre |= _screen_collinear_2d(obs_b) if obs.ndim == 3 else _screen_collinear_2d(obs[None])[0]
+            f_safe = np.where(pre, 1.0, f)
+            pose = solve_pnp_batch(
+                view.X_mm, obs, f_safe, cx, cy, view.R0, view.t0,
+                max_iter=max_iter, step_tol=step_tol, max_rms_px=max_rms_px, max_err_px=max_err_px,
+            )
+            R, t = pose.R.copy(), pose.t.copy()
+            flagged = pre | ~pose.ok
+            for i in np.flatnonzero(flagged):
+                if fail_why[i] is not None:
+                    continue  # the AP view already failed this trial
+                if fallback:
+                    from carmcheck.montecarlo import perturbed_intrinsics
+                    from carmcheck.pnp import solve_pnp
+
+                    K = perturbed_intrinsics(view.K, draws[lo + i, v], focal_px, pp_px)
+                    res = solve_pnp(
+                        K, view.X_mm, obs_b[i], R0=view.R0, t0=view.t0,
+                        max_rms_px=max_rms_px, max_err_px=max_err_px,
+                    )
+                    if res.ok:
+                        R[i], t[i] = res.R, res.t
+                        continue
+                    fail_why[i] = f"{name} PnP: {res.reason}"
+                else:
+                    why = pose.reasons[i] if not pre[i] else "the input is rejected by the PnP checks"
+                    fail_why[i] = f"{name} PnP: {why}"
+            fs.append(f)
+            cxs.append(cx)
+            cys.append(cy)
+            Rs.append(R)
+            ts.append(t)
+
+        good = np.array([w is None for w in fail_why])
+        gi = np.flatnonzero(good)
+        if gi.size:
+            ev = [pair.eval_ap_px, pair.eval_lat_px]
+            if noise is not None:
+                ev = [ev[0] + noise.eval_ap_px[lo:hi][gi], ev[1] + noise.eval_lat_px[lo:hi][gi]]
+            Ps = []
+            for v in range(2):
+                K = np.zeros((gi.size, 3, 3))
+                K[:, 0, 0] = K[:, 1, 1] = fs[v][gi]
+                K[:, 0, 2] = cxs[v][gi]
+                K[:, 1, 2] = cys[v][gi]
+                K[:, 2, 2] = 1.0
+                Rt = np.concatenate([Rs[v][gi], ts[v][gi][:, :, None]], axis=2)
+                Ps.append(K @ Rt)
+            X_hat = triangulate_batch(Ps, ev)
+            finite = np.all(np.isfinite(X_hat.reshape(gi.size, -1)), axis=1)
+            r_ap = reprojection_batch(fs[0][gi], cxs[0][gi], cys[0][gi], Rs[0][gi], ts[0][gi], X_hat, ev[0])
+            r_lat = reprojection_batch(fs[1][gi], cxs[1][gi], cys[1][gi], Rs[1][gi], ts[1][gi], X_hat, ev[1])
+            in_front = np.isfinite(r_ap) & np.isfinite(r_lat)
+            scored = finite & in_front
+            X_safe = np.where(scored[:, None, None], X_hat, pair.eval_X_mm)
+            Ra, ta = kabsch_batch(X_safe, pair.eval_X_mm)
+            aligned = X_safe @ np.swapaxes(Ra, 1, 2) + ta[:, None, :]
+            r = rmse_batch(aligned, pair.eval_X_mm)
+            rmse[lo + gi[scored]] = r[scored]
+            e_ap[lo + gi[scored]] = r_ap[scored]
+            e_lat[lo + gi[scored]] = r_lat[scored]
+            for k in np.flatnonzero(~scored):
+                fail_why[gi[k]] = (
+                    "triangulation gave non-finite points"
+                    if not finite[k]
+                    else "triangulated points lie behind a source"
+                )
+        for i, why in enumerate(fail_why):
+            if why is not None:
+                failed[lo + i] = True
+                reasons[lo + i] = why
+    return TrialMetrics(rmse, e_ap, e_lat, failed, tuple(reasons))
