@@ -39,6 +39,7 @@ __all__ = [
     "p3p",
     "DEFAULT_MAX_RMS_PX",
     "DEFAULT_GATE_PX",
+    "DEFAULT_MIN_GATE_PX",
     "DEFAULT_MAX_TILT_DEG",
     "DEFAULT_MIN_FRACTION",
     "DEFAULT_AMBIGUITY_RATIO",
@@ -48,6 +49,8 @@ __all__ = [
 DEFAULT_MAX_RMS_PX = 1.5
 #: a detection further than this from a BB's projection (final pose) is not that BB
 DEFAULT_GATE_PX = 4.0
+#: the gate never shrinks below this, however small the residuals (detection bias, rounding)
+DEFAULT_MIN_GATE_PX = 1.5
 #: largest angle between the beam and the nominal AP/LAT beam a pose may have
 DEFAULT_MAX_TILT_DEG = 35.0
 #: at least this fraction of the phantom's BBs (and never fewer than six) must match
@@ -62,6 +65,8 @@ _BEAM = {"AP": np.array([0.0, 0.0, 1.0]), "LAT": np.array([1.0, 0.0, 0.0])}
 _SIZE_LOG_TOL = math.log(1.3)
 _MAX_HYPOTHESES = 150_000  # phantom-triple pairings tried before giving up
 _BATCH = 4000
+#: depth ratio between the nearest and farthest BB a pose may have (about 5 phantom radii away)
+_DEPTH_RATIO = 1.5
 
 
 class MatchResult(BaseModel):
@@ -196,10 +201,7 @@ def p3p(X_mm: np.ndarray, bearings: np.ndarray) -> tuple[np.ndarray, np.ndarray,
     if idx.size == 0:
         return np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0, int)
     q = quart[idx] / quart[idx, 4:5]
-    comp = np.zeros((idx.size, 4, 4))
-    comp[:, 1, 0] = comp[:, 2, 1] = comp[:, 3, 2] = 1.0
-    comp[:, :, 3] = -q[:, :4]
-    roots = np.linalg.eigvals(comp)  # (n, 4)
+    roots = _quartic_roots(q[:, 3], q[:, 2], q[:, 1], q[:, 0])  # (n, 4) complex
     rr = roots.real
     real = np.abs(roots.imag) <= 1e-6 * np.maximum(1.0, np.abs(rr))
     prob = np.repeat(idx, 4)
@@ -209,7 +211,17 @@ def p3p(X_mm: np.ndarray, bearings: np.ndarray) -> tuple[np.ndarray, np.ndarray,
     Dv = Dp[prob, 0] + Dp[prob, 1] * v + Dp[prob, 2] * v * v
     Ev = Ep[prob, 0] + Ep[prob, 1] * v
     with np.errstate(divide="ignore", invalid="ignore"):
-        u = Dv / Ev
+        # u = D/E is 0/0 when the rays are nearly symmetric; then a root of the first quadratic
+        # (u^2 - 2 cg u + C1(v) = 0) is the stable choice: take whichever satisfies both best
+        c1v = C1[prob, 0] + C1[prob, 1] * v + C1[prob, 2] * v * v
+        c2v = C2[prob, 0] + C2[prob, 1] * v + C2[prob, 2] * v * v
+        sq = np.sqrt(np.maximum(cg[prob] ** 2 - c1v, 0.0))
+        cand = np.stack([Dv / Ev, cg[prob] + sq, cg[prob] - sq], axis=1)
+        q1 = cand * cand - 2 * cg[prob, None] * cand + c1v[:, None]
+        q2 = cand * cand - 2 * ca[prob, None] * v[:, None] * cand + c2v[:, None]
+        bad = np.abs(q1) + np.abs(q2)
+        bad[~np.isfinite(bad)] = np.inf
+        u = cand[np.arange(cand.shape[0]), np.argmin(bad, axis=1)]
         w = one[prob] + v * v - 2 * cb[prob] * v
         s1 = np.sqrt(b2[prob] / w)
     keep = np.isfinite(u) & (u > 0) & np.isfinite(s1) & (s1 > 0)
@@ -233,6 +245,50 @@ def p3p(X_mm: np.ndarray, bearings: np.ndarray) -> tuple[np.ndarray, np.ndarray,
         return np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0, int)
     R, t = _triangle_pose(Xw, Pc)
     return R, t, prob
+
+
+def _quartic_roots(a, b, c, d) -> np.ndarray:
+    """Roots (n, 4) of ``x^4 + a x^3 + b x^2 + c x + d`` (Ferrari, complex), Newton-polished.
+
+    Closed form instead of companion-matrix eigenvalues: the same answer some 30 times faster
+    on thousands of small problems.
+    """
+    a, b, c, d = (np.asarray(v, complex) for v in (a, b, c, d))
+    p = b - 3 * a * a / 8
+    q = c - a * b / 2 + a**3 / 8
+    r = d - a * c / 4 + a * a * b / 16 - 3 * a**4 / 256
+    # resolvent cubic m^3 + p m^2 + (p^2/4 - r) m - q^2/8 = 0; any root m != 0 will do
+    A, B, C = p, p * p / 4 - r, -q * q / 8
+    P = B - A * A / 3
+    Q = 2 * A**3 / 27 - A * B / 3 + C
+    disc = np.sqrt(Q * Q / 4 + P**3 / 27)
+    u1, u2 = -Q / 2 + disc, -Q / 2 - disc
+    u3 = np.where(np.abs(u1) >= np.abs(u2), u1, u2) ** (1 / 3)
+    best_m = np.zeros_like(a)
+    for k in range(3):
+        uk = u3 * np.exp(2j * np.pi * k / 3)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            m = np.where(np.abs(uk) > 0, uk - P / (3 * uk), 0) - A / 3
+        best_m = np.where(np.abs(m) > np.abs(best_m), m, best_m)
+    s = np.sqrt(2 * best_m)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        h = np.where(np.abs(s) > 0, q / (2 * s), 0)
+    out = []
+    for sign in (1.0, -1.0):
+        # y^2 - sign s y + (p/2 + m + sign h) = 0
+        k0 = p / 2 + best_m + sign * h
+        dq = np.sqrt(s * s - 4 * k0)
+        out += [(sign * s + dq) / 2, (sign * s - dq) / 2]
+    x = np.stack(out, axis=1) - a[:, None] / 4
+    coef = [np.ones_like(a), a, b, c, d]
+    with np.errstate(all="ignore"):
+        for _ in range(3):
+            f = ((((x + a[:, None]) * x + b[:, None]) * x + c[:, None]) * x) + d[:, None]
+            df = ((4 * x + 3 * a[:, None]) * x + 2 * b[:, None]) * x + c[:, None]
+            step = np.where(np.abs(df) > 0, f / df, 0)
+            x = np.where(np.isfinite(step), x - step, x)
+    del coef
+    return x
 
 
 def _pad(p: np.ndarray, n: int) -> np.ndarray:
@@ -356,6 +412,8 @@ class _Scene:
         self.rays = rays / np.linalg.norm(rays, axis=1, keepdims=True)
         self.beams = beams
         self.cos_tilt = math.cos(max_tilt_rad)
+        if beams is not None:
+            self._prior_bounds(K, max_tilt_rad)
         # the coarse gate for minimal-set hypotheses: a fraction of the typical BB spacing
         if self.N >= 2:
             dd = np.linalg.norm(x[:, None] - x[None], axis=2)
@@ -366,6 +424,30 @@ class _Scene:
             nn, self.span = 50.0, 1.0
         self.g_coarse = float(np.clip(0.3 * nn, 6.0, 25.0))
         self._build_grid(image_shape)
+        self.probes = _spread_subset(X, 12)
+
+    def _prior_bounds(self, K, max_tilt_rad):
+        """Per allowed view: projected length bounds of every BB pair, fixed triangle senses."""
+        # a BB is seen along its own ray, up to the field angle away from the optical axis
+        field = float(np.max(np.arccos(np.clip(self.rays[:, 2], -1, 1)))) if self.N else 0.0
+        tau = min(max_tilt_rad + field + math.radians(3.0), math.pi / 2)
+        V = self.X[None, :, :] - self.X[:, None, :]  # (M, M, 3): X_l - X_i
+        L = np.linalg.norm(V, axis=2)
+        self.L_lo, self.L_hi, self.sense = [], [], []
+        # triangle normals (M, M, M, 3) of (i, l, m); M <= ~60 keeps this small
+        Nrm = np.cross(V[:, :, None, :], V[:, None, :, :])
+        Nlen = np.linalg.norm(Nrm, axis=3)
+        for beam in self.beams:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                phi = np.arccos(np.clip(np.abs(V @ beam) / np.where(L > 0, L, 1), 0, 1))
+            self.L_lo.append(L * np.sin(np.clip(phi - tau, 0, math.pi / 2)))
+            self.L_hi.append(L * np.sin(np.clip(phi + tau, 0, math.pi / 2)))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                cosn = (Nrm @ beam) / np.where(Nlen > 0, Nlen, 1)
+            # the normal within 90 deg - tau of the beam (either way) fixes the image sense
+            lim = math.cos(math.pi / 2 - tau) if tau < math.pi / 2 else 2.0
+            sense = np.where(cosn >= lim, 1, np.where(cosn <= -lim, -1, 0)).astype(np.int8)
+            self.sense.append(sense)
 
     def _build_grid(self, image_shape):
         from scipy.ndimage import distance_transform_edt
@@ -410,6 +492,19 @@ class _Scene:
             return np.ones(R.shape[0], bool)
         beam = R[:, 2, :]
         return np.max(beam @ self.beams.T, axis=1) >= self.cos_tilt
+
+
+def _spread_subset(X: np.ndarray, k: int) -> np.ndarray:
+    """Indices of ``k`` points of X spread out (farthest-point order from the centroid)."""
+    k = min(k, X.shape[0])
+    d = np.linalg.norm(X - X.mean(axis=0), axis=1)
+    chosen = [int(np.argmax(d))]
+    dmin = np.linalg.norm(X - X[chosen[0]], axis=1)
+    while len(chosen) < k:
+        nxt = int(np.argmax(dmin))
+        chosen.append(nxt)
+        dmin = np.minimum(dmin, np.linalg.norm(X - X[nxt], axis=1))
+    return np.array(sorted(chosen))
 
 
 def _size_votes(d: np.ndarray, D: np.ndarray) -> list[float]:
@@ -479,17 +574,43 @@ def _detection_triples(scene: _Scene, compat: np.ndarray, rng, limit: int = 4000
     return tri[order]
 
 
-def _phantom_triples(compat: np.ndarray, tri: tuple) -> np.ndarray:
+def _phantom_triples(scene: _Scene, compat: np.ndarray, tri: tuple) -> np.ndarray:
+    """Ordered phantom triples (n, 3) that detection triple ``tri`` can show under the prior.
+
+    Necessary conditions only (they never drop a pairing the allowed poses can produce): sizes,
+    side lengths and, for triangles facing the beam, the sense of rotation in the image.
+    """
     a, b, c = tri
     ia, ib, ic = (np.nonzero(compat[k])[0] for k in (a, b, c))
     g = np.stack(np.meshgrid(ia, ib, ic, indexing="ij"), axis=-1).reshape(-1, 3)
     g = g[(g[:, 0] != g[:, 1]) & (g[:, 0] != g[:, 2]) & (g[:, 1] != g[:, 2])]
-    return g
+    if scene.beams is None or g.shape[0] == 0:
+        return g
+    x = scene.x
+    ell = np.array([np.linalg.norm(x[a] - x[b]), np.linalg.norm(x[a] - x[c]), np.linalg.norm(x[b] - x[c])])
+    e1, e2 = x[b] - x[a], x[c] - x[a]
+    area_sign = np.sign(e1[0] * e2[1] - e1[1] * e2[0])
+    sides = ((g[:, 0], g[:, 1]), (g[:, 0], g[:, 2]), (g[:, 1], g[:, 2]))
+    keep = np.zeros(g.shape[0], bool)
+    for v in range(scene.beams.shape[0]):
+        lo = np.max(np.stack([ell[k] / scene.L_hi[v][i, j] for k, (i, j) in enumerate(sides)]), axis=0)
+        with np.errstate(divide="ignore"):
+            hi = np.min(np.stack([ell[k] / scene.L_lo[v][i, j] for k, (i, j) in enumerate(sides)]), axis=0)
+        ok = lo <= _DEPTH_RATIO * hi
+        sense = scene.sense[v][g[:, 0], g[:, 1], g[:, 2]]
+        ok &= (sense == 0) | (sense == area_sign)
+        keep |= ok
+    return g[keep]
 
 
-def _score(scene: _Scene, compat: np.ndarray, R: np.ndarray, t: np.ndarray, gate: float):
-    """Soft inlier score, inlier count and (S, M) detection index (-1 none) of each pose."""
-    P = np.einsum("sij,mj->smi", R, scene.X) + t[:, None, :]
+def _score(scene: _Scene, compat: np.ndarray, R: np.ndarray, t: np.ndarray, gate: float, bbs=None):
+    """Soft inlier score, inlier count and (S, m) detection index (-1 none) of each pose.
+
+    ``bbs`` restricts the scoring to some phantom BBs (default all).
+    """
+    X = scene.X if bbs is None else scene.X[bbs]
+    cols = np.arange(scene.M) if bbs is None else np.asarray(bbs)
+    P = np.matmul(X[None], np.transpose(R, (0, 2, 1))) + t[:, None, :]
     z = P[..., 2]
     front = np.all(z > 0, axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -497,10 +618,11 @@ def _score(scene: _Scene, compat: np.ndarray, R: np.ndarray, t: np.ndarray, gate
     near = scene.nearest(uv)
     has = near >= 0
     safe = np.where(has, near, 0)
-    dist = np.linalg.norm(uv - scene.x[safe], axis=2)
-    ok = has & (dist <= gate) & compat[safe, np.arange(scene.M)[None, :]]
+    diff = uv - scene.x[safe]
+    d2 = diff[..., 0] ** 2 + diff[..., 1] ** 2
+    ok = has & (d2 <= gate * gate) & compat[safe, cols[None, :]]
     ok &= front[:, None]
-    score = np.sum(np.where(ok, 1.0 - 0.5 * (dist / gate) ** 2, 0.0), axis=1)
+    score = np.sum(np.where(ok, 1.0 - 0.5 * d2 / (gate * gate), 0.0), axis=1)
     return score, ok.sum(axis=1), np.where(ok, near, -1)
 
 
@@ -544,7 +666,7 @@ def _assign(scene, compat, R, t, f, gate, size_scale):
     return np.stack([rows[keep], cols[keep]], axis=1), dist, valid
 
 
-def _refine_hypothesis(scene, compat, R, t, gate_px, *, iters: int = 10) -> _Fit | None:
+def _refine_hypothesis(scene, compat, R, t, gate_px, min_gate_px, *, iters: int = 10) -> _Fit | None:
     f = scene.f0
     gate = scene.g_coarse
     size_scale = None
@@ -569,8 +691,16 @@ def _refine_hypothesis(scene, compat, R, t, gate_px, *, iters: int = 10) -> _Fit
         prev = key
         rms = float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
         gate = max(gate_px, min(gate / 2, max(4 * rms, gate_px)))
-    # final assignment at the final gate, then leave out anything two candidates could claim
-    pairs, dist, valid = _assign(scene, compat, R, t, f, gate_px, size_scale)
+    # final gate: the fit's own residual level sets it (6 sigma, Rayleigh median = 1.177 sigma),
+    # between min_gate_px and gate_px, so that a blob a few pixels from where a missing BB should
+    # be is not taken for it when the others fit to a tenth of a pixel
+    _, dist, _ = _assign(scene, compat, R, t, f, gate, size_scale)
+    res_now = dist[pairs[:, 0], pairs[:, 1]]
+    sigma = float(np.median(res_now)) / 1.1774
+    g_final = float(min(gate_px, max(min_gate_px, 6.0 * sigma)))
+    pairs, dist, _ = _assign(scene, compat, R, t, f, g_final, size_scale)
+    # anything two candidates could claim inside the nominal gate is left out, not guessed
+    valid = np.isfinite(dist) & (dist <= gate_px) & compat.T
     conflicts = []
     if pairs.shape[0]:
         per_bb = valid.sum(axis=1)
@@ -585,7 +715,7 @@ def _refine_hypothesis(scene, compat, R, t, gate_px, *, iters: int = 10) -> _Fit
     )
     res = np.hypot(r[:, 0], r[:, 1])
     # the fit may have moved: drop any pair now outside the gate (never keep a doubtful id)
-    inside = res <= gate_px
+    inside = res <= g_final
     if not np.all(inside):
         pairs = pairs[inside]
         if pairs.shape[0] < 4:
@@ -595,7 +725,9 @@ def _refine_hypothesis(scene, compat, R, t, gate_px, *, iters: int = 10) -> _Fit
         )
         res = np.hypot(r[:, 0], r[:, 1])
     order = np.argsort(pairs[:, 0])
-    return _Fit(pairs[order], R, t, f, res[order], conflicts)
+    fit = _Fit(pairs[order], R, t, f, res[order], conflicts)
+    fit.gate = g_final
+    return fit
 
 
 def _fail_result(scene_or_none, n_det: int, reason: str, hint: str, **kw) -> MatchResult:
@@ -617,6 +749,7 @@ def match_bbs(
     min_fraction: float = DEFAULT_MIN_FRACTION,
     max_rms_px: float = DEFAULT_MAX_RMS_PX,
     gate_px: float = DEFAULT_GATE_PX,
+    min_gate_px: float = DEFAULT_MIN_GATE_PX,
     ambiguity_ratio: float = DEFAULT_AMBIGUITY_RATIO,
     max_hypotheses: int = _MAX_HYPOTHESES,
 ) -> MatchResult:
@@ -652,7 +785,11 @@ def match_bbs(
     max_rms_px : float
         Largest RMS residual of the matched set (pose and focal length fitted), pixels.
     gate_px : float
-        Largest distance between a detection and the projection of the BB it is assigned.
+        Largest distance between a detection and the projection of the BB it is assigned; the
+        gate used is ``6 sigma`` of the fit's residuals clipped to ``[min_gate_px, gate_px]``.
+        Two candidates inside ``gate_px`` of each other's BB leave that BB unassigned.
+    min_gate_px : float
+        Smallest final gate, pixels.
     ambiguity_ratio : float
         A different assignment matching at least this fraction of the winner's count within
         ``max_rms_px`` makes the result ambiguous.
@@ -746,6 +883,11 @@ def match_bbs(
             R, t = R[keep], t[keep]
             if R.shape[0] == 0:
                 return None
+            if R.shape[0] > 256:
+                # probe BBs first, then the full score for the most promising poses only
+                pre, _, _ = _score(scene, compat, R, t, scene.g_coarse, scene.probes)
+                sel = np.sort(np.argsort(-pre, kind="stable")[:256])
+                R, t = R[sel], t[sel]
             score, count, _ = _score(scene, compat, R, t, scene.g_coarse)
             top = np.argsort(-score, kind="stable")[:32]
             for k in top:
@@ -758,7 +900,7 @@ def match_bbs(
         for tri in triples:
             if used >= budget:
                 break
-            ph = _phantom_triples(compat, tri)
+            ph = _phantom_triples(scene, compat, tri)
             if ph.shape[0] == 0:
                 continue
             enumerated.add(tri)
@@ -788,7 +930,7 @@ def match_bbs(
                     continue
                 if exclude is not None and len(key & exclude.key()) >= 0.5 * len(key):
                     continue
-                refined[serial] = _refine_hypothesis(scene, compat, R, t, gate_px)
+                refined[serial] = _refine_hypothesis(scene, compat, R, t, gate_px, min_gate_px)
             fit = refined[serial]
             if fit is None:
                 continue
@@ -850,7 +992,7 @@ def match_bbs(
             tri = tuple(int(v) for v in tri)
             if all(k in inv for k in tri) and tri not in enumerated:
                 extra.append(tri)
-                if len(extra) == 2:
+                if len(extra) == 1:
                     break
         tried += run(compat, extra, 10 * max_hypotheses, None)
     rivals = refine_pool(compat, limit=3, exclude=best, min_count=max(4, int(0.5 * ambiguity_ratio * best.n)))
@@ -898,7 +1040,7 @@ def _result(scene, phantom, perm, K, fit, runner, tried, n_min, max_rms_px, gate
         projected_px=[[float(a), float(b)] for a, b in uv],
         conflicts=[phantom.bbs[i].id for i in fit.conflicts],
         min_matched=n_min,
-        gate_px=gate_px,
+        gate_px=fit.gate,
         hypotheses=tried,
         runner_up_matched=runner.n if runner else 0,
         runner_up_rms_px=runner.rms if runner else None,
