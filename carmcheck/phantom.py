@@ -125,6 +125,16 @@ class Phantom(BaseModel):
             raise ValueError(f"has {len(self.bbs)} BBs; at least {MIN_BBS} are needed")
         return self
 
+    def __eq__(self, other: object) -> bool:
+        # the cached arrays live in __dict__, where pydantic's own __eq__ would compare them
+        if not isinstance(other, Phantom):
+            return NotImplemented
+        return (self.name, self.description, self.bbs, self.body) == (
+            other.name, other.description, other.bbs, other.body
+        )
+
+    __hash__ = None  # type: ignore[assignment]  # bbs is a list: phantoms are not hashable
+
     @cached_property
     def xyz_mm(self) -> np.ndarray:
         """BB centres, (N, 3) ndarray, millimetres (read-only)."""

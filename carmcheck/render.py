@@ -6,7 +6,7 @@ radiolucent body (analytic chord through a box or cylinder) and of every BB (ana
 a sphere), applies Beer-Lambert, and then models the imaging chain of an image-intensifier C-arm:
 
 1. line integrals ``A = mu_body * L_body + sum_i mu_bb * L_i`` (+ distractors, + smooth anatomy);
-2. transmission ``T = exp(-A)``, supersampled at BB edges;
+2. transmission ``T = exp(-A)``, supersampled over every BB's shadow (steep at the rim);
 3. focal-spot (geometric) blur, Gaussian, scaled by the magnification at the phantom;
 4. the circular II field with vignetting: fluence ``dose * T * v(r)`` inside, a faint leak outside;
 5. Poisson quantum noise at that fluence, then the II / camera blur (so the noise is correlated);
@@ -42,6 +42,7 @@ __all__ = [
 ]
 
 MAX_LEVEL = 4095  # 12-bit output
+EDGE_BAND = 1.5  # supersample pixels whose ray passes within this many footprints of a BB
 
 #: linear attenuation relative to steel / acrylic (effective energy of a ~70 kVp C-arm beam)
 _BB_MU_SCALE = {"steel": 1.0, "tungsten": 3.5, "lead": 3.2}
@@ -191,14 +192,20 @@ def distort_points(points_px: np.ndarray, K: np.ndarray, k1: float) -> np.ndarra
 
 
 def undistort_normalised(xd: np.ndarray, yd: np.ndarray, k1: float) -> tuple[np.ndarray, np.ndarray]:
-    """Invert ``x_d = x_n (1 + k1 r_n^2)`` by fixed-point iteration (normalised coordinates)."""
+    """Invert ``x_d = x_n (1 + k1 r_n^2)`` on normalised coordinates (Newton on the radius).
+
+    Solves ``r + k1 r^3 = r_d`` per point; converges to machine precision in a few steps while
+    ``1 + 3 k1 r^2 > 0`` (any realistic image-intensifier distortion).
+    """
     if k1 == 0:
         return xd, yd
-    xn, yn = xd.copy(), yd.copy()
-    for _ in range(8):  # |k1 r^2| << 1 in any realistic II: converges to machine precision
-        s = 1.0 + k1 * (xn * xn + yn * yn)
-        xn, yn = xd / s, yd / s
-    return xn, yn
+    rd = np.hypot(xd, yd)
+    r = rd.copy()
+    for _ in range(8):
+        r = r - (r + k1 * r**3 - rd) / (1.0 + 3.0 * k1 * r * r)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.where(rd > 0, r / np.where(rd > 0, rd, 1.0), 1.0)
+    return xd * scale, yd * scale
 
 
 # --- ray geometry -------------------------------------------------------------------------------
@@ -483,9 +490,11 @@ def render(
         gy, gx = np.mgrid[y0 : y1 + 1, x0 : x1 + 1].astype(np.float64)
         L, q = _sphere_chord(C, rays.directions(gx, gy), X[i], r)
         trans = np.exp(-mu * L)
-        # a pixel's footprint at the BB's distance, mm; pixels within ~1 footprint of the edge
+        # a pixel's footprint at the BB's distance, mm. Every pixel the shadow touches is
+        # supersampled: the chord 2 sqrt(r^2 - q^2) is steep over the whole outer rim, and
+        # sampling only the edge pixels leaves errors of ~1 % of the level just inside it
         foot = float(np.linalg.norm(X[i] - C)) / rays.f
-        edge = np.abs(q - r) < 1.0 * foot
+        edge = q < r + EDGE_BAND * foot
         if ss > 1 and np.any(edge):
             ey, ex = np.nonzero(edge)
             px = (gx[ey, ex][:, None, None] + sub[None, None, :]).repeat(ss, axis=1)

@@ -132,7 +132,7 @@ def render_cmd(
     _check(0 <= distractors <= 50, "--distractors", "valid range is 0..50")
     _check(0 <= dead_pixels <= 10000, "--dead-pixels", "valid range is 0..10000")
     _check(background >= 0, "--background", "must be >= 0")
-    _check(abs(distortion_k1) <= 50, "--distortion-k1", "valid range is -50..50")
+    _check(abs(distortion_k1) <= 10, "--distortion-k1", "valid range is -10..10")
     _check(all(abs(v) <= 45 for v in tilt_deg), "--tilt-deg", "valid range is -45..45 deg per axis")
     _check(all(abs(v) <= 500 for v in shift_mm), "--shift-mm", "valid range is -500..500 mm per axis")
     _check(fmt == _Format.dicom or photometric == _Photometric.MONOCHROME2, "--photometric",
