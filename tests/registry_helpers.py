@@ -4,6 +4,7 @@ Run as a script, this is the *worker* a test starts in a subprocess:
 
     python tests/registry_helpers.py crash DB SEED        # calibrate-like transactions, forever
     python tests/registry_helpers.py concurrent DB WORKER N GO_FILE
+    python tests/registry_helpers.py cli ARGS...           # carmcheck ARGS on fake images
 
 It prints ``ready`` once the registry is open, ``begin <batch>`` before each transaction and
 ``committed <batch>`` after each commit returns, so the parent knows which results must be in the file after it kills the worker.
@@ -216,6 +217,53 @@ def kill_at_random_moments(
     return runs
 
 
+TX_MARK = "carmcheck-test: transaction"
+COMMIT_MARK = "carmcheck-test: committed"
+
+
+def kill_cli_at_random_moments(
+    argv_for_run, *, runs: int, seed: int, max_start_delay_s: float = 2.5,
+    max_tx_delay_s: float = 0.1, env: dict | None = None, timeout_s: float = 120.0,
+) -> list[dict]:
+    """SIGKILL ``cli``-mode runs (see :func:`_cli`): even runs at uniform(0, max_tx_delay_s)
+    after their transaction began, odd runs at uniform(0, max_start_delay_s) after start.
+
+    Returns per run: ``argv``, ``delay_s``, ``at_transaction``, ``began`` / ``committed`` (the
+    markers seen), ``returncode``, ``stdout``, ``stderr``.
+    """
+    rng = random.Random(seed)
+    out_runs = []
+    for i in range(runs):
+        argv = argv_for_run(i)
+        at_tx = i % 2 == 0
+        delay = rng.uniform(0, max_tx_delay_s if at_tx else max_start_delay_s)
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                env=env)
+        seen: list[str] = []
+        try:
+            if at_tx:
+                while True:  # the command writes only at its end: wait for its transaction
+                    line = proc.stderr.readline()
+                    if not line:
+                        break
+                    seen.append(line)
+                    if line.strip() == TX_MARK:
+                        break
+            time.sleep(delay)
+            proc.send_signal(signal.SIGKILL)
+            out, err = proc.communicate(timeout=timeout_s)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        err = "".join(seen) + err
+        lines = [ln.strip() for ln in err.splitlines()]
+        out_runs.append({"argv": argv, "delay_s": delay, "at_transaction": at_tx,
+                         "began": TX_MARK in lines, "committed": COMMIT_MARK in lines,
+                         "returncode": proc.returncode, "stdout": out, "stderr": err})
+    return out_runs
+
+
 def consistency_problems(db: Path, *, committed: list[str] = ()) -> tuple[list[str], dict]:
     """Whole-or-nothing check of a registry written by :func:`write_batch`, with plain sqlite3.
 
@@ -314,9 +362,61 @@ def command_consistency_problems(db: Path) -> list[str]:
         conn.close()
 
 
+def _cli(args: list[str]) -> None:
+    """Run ``carmcheck ARGS`` on fake images (tests/fleet_fixture.py) with marked transactions.
+
+    On stderr it says ``carmcheck-test: transaction`` when a command's outermost transaction
+    has begun and ``carmcheck-test: committed`` once it has committed; with
+    ``CARMCHECK_TEST_TX_PAUSE_S`` set, every write inside sleeps that long, so a kill can land
+    mid-transaction. The command's own code is untouched.
+    """
+    import contextlib
+    import functools
+
+    sys.path.insert(0, str(HERE.parent))
+    import fleet_fixture
+
+    import carmcheck.ingest
+    from carmcheck.registry import Registry
+
+    carmcheck.ingest.ingest_image = fleet_fixture.fake_ingest
+    pause_s = float(os.environ.get("CARMCHECK_TEST_TX_PAUSE_S", "0") or 0)
+    original = Registry.transaction
+
+    @contextlib.contextmanager
+    def transaction(self):
+        outer = self._depth == 0
+        with original(self) as reg:
+            if outer:
+                sys.stderr.write("carmcheck-test: transaction\n")
+                sys.stderr.flush()
+            yield reg
+        if outer:
+            sys.stderr.write("carmcheck-test: committed\n")
+            sys.stderr.flush()
+
+    Registry.transaction = transaction
+    if pause_s:
+        for name in ("add_acquisition", "add_calibration", "add_study", "add_check"):
+            method = getattr(Registry, name)
+
+            def slowed(self, *a, _m=method, **k):
+                out = _m(self, *a, **k)
+                time.sleep(pause_s)
+                return out
+
+            setattr(Registry, name, functools.wraps(method)(slowed))
+    from carmcheck.cli import main
+
+    sys.argv = ["carmcheck", *args]
+    main()
+
+
 if __name__ == "__main__":
     mode = sys.argv[1]
-    if mode == "crash":
+    if mode == "cli":
+        _cli(sys.argv[2:])
+    elif mode == "crash":
         _crash_worker(sys.argv[2], int(sys.argv[3]))
     elif mode == "concurrent":
         _concurrent_worker(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5])

@@ -1,0 +1,134 @@
+"""Issue 8 items 2 and 3 at the command level: real ``carmcheck calibrate``, ``perturb`` and
+``check`` processes (on the fake images of tests/fleet_fixture.py) SIGKILLed at random moments,
+and eight of them writing one registry at once.
+
+The commands run unmodified; the ``cli`` mode of tests/registry_helpers.py only swaps the image
+loader for the fake one and marks transactions on stderr. Set CARMCHECK_CLI_CRASH_RUNS for more
+kills than the default.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+import fleet_fixture as ff  # noqa: E402
+from registry_helpers import (  # noqa: E402
+    command_consistency_problems,
+    kill_cli_at_random_moments,
+    worker_command,
+)
+
+from carmcheck.registry import Registry  # noqa: E402
+
+pytestmark = pytest.mark.slow
+RUNS = int(os.environ.get("CARMCHECK_CLI_CRASH_RUNS", "6"))
+SERIAL = "E0284"
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory) -> Path:
+    """E0284 calibrated from its four fleet pairs and studied (5 trials): the folder."""
+    from typer.testing import CliRunner
+
+    from carmcheck.cli import app
+
+    root = tmp_path_factory.mktemp("cli-registry")
+    db = ff.build_registry(root, (SERIAL,))
+    res = CliRunner().invoke(app, ["perturb", "--db", str(db), "--serial", SERIAL, "--focal",
+                                   "500", "--trials", "5"])
+    assert res.exit_code == 0, res.output
+    return root
+
+
+def _counts(db: Path) -> dict:
+    with Registry.open(db, readonly=True) as reg:
+        return reg.counts()
+
+
+def _calibrate_files(folder: Path) -> list[Path]:
+    unit = ff.unit_spec(SERIAL)
+    files = []
+    for k, pair in enumerate(unit.pairs):
+        files += ff.write_pair(folder, SERIAL, when=pair.acquired_at + dt.timedelta(days=400),
+                               seed=5000 + 10 * k, placement=pair.placement)
+    return files
+
+
+def test_commands_killed_at_random_moments(base: Path, tmp_path: Path) -> None:
+    db = ff.copy_registry(base, tmp_path / "reg")
+    before = _counts(db)
+    cal_files = _calibrate_files(tmp_path / "recal")
+    pairs = [ff.write_pair(tmp_path / f"chk{i}", SERIAL, when=dt.datetime(2026, 2, 2, 9) +
+                           dt.timedelta(days=i), seed=700 + 10 * i) for i in range(RUNS)]
+    commands = [
+        lambda i: ["check", "--db", str(db), *map(str, pairs[i])],
+        lambda i: ["perturb", "--db", str(db), "--serial", SERIAL, "--focal", "500",
+                   "--trials", "5"],
+        lambda i: ["calibrate", "--db", str(db), *map(str, cal_files)],
+    ]
+    env = dict(os.environ, CARMCHECK_TEST_TX_PAUSE_S="0.03")
+    runs = kill_cli_at_random_moments(
+        lambda i: worker_command("cli", *commands[i % 3](i)), runs=RUNS, seed=88, env=env,
+    )
+    for r in runs:  # killed, or finished cleanly before the kill: never a traceback
+        assert r["returncode"] in (-9, 0), r["stderr"][-2000:]
+        assert "Traceback" not in r["stderr"]
+    assert any(r["began"] and not r["committed"] and r["returncode"] == -9 for r in runs), \
+        "no kill landed inside a transaction"
+
+    assert command_consistency_problems(db) == []
+    after = _counts(db)
+    table = {"check": "checks", "perturb": "studies", "calibrate": "calibrations"}
+    for kind, name in table.items():
+        mine = [r for r in runs if r["argv"][3] == kind]
+        rows = after[name] - before[name]
+        per = 2 if kind == "calibrate" else 1  # a calibrate stores AP and LAT
+        committed = sum(r["committed"] or r["returncode"] == 0 for r in mine)
+        began = sum(r["began"] for r in mine)
+        assert per * committed <= rows <= per * began, (kind, rows, committed, began)
+    with Registry.open(db) as reg:  # still opens for writing, and is sound
+        assert reg.verify() == []
+    res = subprocess.run(worker_command("cli", "history", SERIAL, "--db", str(db), "--json"),
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert len(json.loads(res.stdout)["checks"]) == after["checks"]
+
+
+def test_eight_commands_at_once(base: Path, tmp_path: Path) -> None:
+    db = ff.copy_registry(base, tmp_path / "reg")
+    before = _counts(db)
+    pairs = [ff.write_pair(tmp_path / f"chk{i}", SERIAL, when=dt.datetime(2026, 3, 1, 9) +
+                           dt.timedelta(days=i), seed=900 + 10 * i) for i in range(4)]
+    argvs = [["check", "--json", "--db", str(db), *map(str, p)] for p in pairs]
+    argvs += [["perturb", "--json", "--db", str(db), "--serial", SERIAL, "--focal", "500",
+               "--trials", "5", "--seed", str(s)] for s in range(4)]
+    # each write holds the lock a little longer than it would, so that the eight collide
+    env = dict(os.environ, CARMCHECK_TEST_TX_PAUSE_S="0.05")
+    t0 = time.perf_counter()
+    procs = [subprocess.Popen(worker_command("cli", *a), stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, env=env) for a in argvs]
+    outs = [p.communicate(timeout=300) for p in procs]
+    elapsed = time.perf_counter() - t0
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-2000:]
+        assert "locked" not in err and "busy" not in err and "carmcheck: error" not in err, err
+    assert command_consistency_problems(db) == []
+    after = _counts(db)
+    assert after["checks"] - before["checks"] == 4
+    assert after["studies"] - before["studies"] == 4
+    with Registry.open(db, readonly=True) as reg:
+        stored_checks = [c.result for c in reg.checks(SERIAL)]
+        stored_studies = [s.result for s in reg.studies(SERIAL)]
+    for (out, _), argv in zip(outs, argvs):  # every result is there, exactly as printed
+        doc = json.loads(out)
+        assert doc in (stored_checks if argv[0] == "check" else stored_studies)
+    assert elapsed < 300
