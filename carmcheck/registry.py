@@ -649,6 +649,11 @@ class Registry:
             raise RegistryError(
                 f"cannot open registry {path}: it is a directory", hint=f"{hint_path}"
             )
+        if path.exists() and not os.access(path, os.R_OK):
+            raise RegistryError(
+                f"cannot open registry {path}: the file is not readable (permission denied)",
+                hint=f"ask for read access, or pass --db PATH or set {ENV_VAR} to another file",
+            )
         if readonly:
             if not path.exists():
                 raise RegistryError(

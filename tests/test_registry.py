@@ -353,6 +353,16 @@ def test_read_only_file_is_refused_for_writing_but_readable(open_dir: Path) -> N
     assert file_state(db) == before
 
 
+def test_unreadable_file(open_dir: Path) -> None:
+    db = open_dir / "registry.sqlite"
+    Registry.open(db).close()
+    db.chmod(0o200)
+    for readonly in (False, True):
+        assert _as_nobody(db, readonly=readonly) == (
+            f"cannot open registry {db}: the file is not readable (permission denied); ask for "
+            "read access, or pass --db PATH or set CARMCHECK_DB to another file")
+
+
 def test_read_only_copy_with_pending_wal_is_not_read_stale(open_dir: Path) -> None:
     """A -wal with commits but no -shm (a crashed writer's files, copied) cannot be read by a
     user who may not write: refused rather than shown without its latest records."""
