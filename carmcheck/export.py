@@ -162,12 +162,13 @@ def write_dicom(
     img = _check_image(image)
     if photometric not in ("MONOCHROME2", "MONOCHROME1"):
         raise InputError(f"photometric must be MONOCHROME2 or MONOCHROME1, not {photometric!r}")
-    ts = UID(TRANSFER_SYNTAXES.get(transfer_syntax, transfer_syntax))
-    if ts not in TRANSFER_SYNTAXES.values():
+    ts_text = TRANSFER_SYNTAXES.get(transfer_syntax, transfer_syntax)
+    if ts_text not in TRANSFER_SYNTAXES.values():
         raise InputError(
             f"unsupported transfer syntax {transfer_syntax!r}",
             hint="use one of " + ", ".join(TRANSFER_SYNTAXES),
         )
+    ts = UID(ts_text)
     stored = (MAX_LEVEL - img).astype(np.uint16) if photometric == "MONOCHROME1" else img
     H, W = stored.shape
     at = meta.acquired_at
@@ -330,12 +331,15 @@ def write_fleet(
     phantom=None,
     transfer_syntax: str = "rle",
     serials: list[str] | None = None,
+    pairs: list[int] | None = None,
     on_image: Callable[[Path], None] | None = None,
 ) -> list[Path]:
     """Render and write the whole sample fleet (``sample_data/fleet`` layout).
 
     ``<out_dir>/<serial>/<date>_<pair>_<view>.dcm`` with ``.truth.json`` sidecars, and
     ``<out_dir>/fleet.json`` (the :class:`carmcheck.fleet.FleetSpec`: the true intrinsics).
+    ``serials`` / ``pairs`` (1..4) restrict which images are written; every image is the same
+    bytes whichever subset is asked for, and ``fleet.json`` always describes the whole fleet.
 
     Returns
     -------
@@ -346,13 +350,22 @@ def write_fleet(
     from carmcheck.phantom import default_phantom
 
     ph = phantom or default_phantom()
-    spec = fleet_spec(ph)
+    full = fleet_spec(ph)
+    spec = full
     if serials:
         unknown = sorted(set(serials) - {u.serial for u in spec.units})
         if unknown:
             raise InputError(f"unknown serial(s) {', '.join(unknown)}",
                              hint="the fleet has " + ", ".join(u.serial for u in spec.units))
         spec = spec.model_copy(update={"units": [u for u in spec.units if u.serial in serials]})
+    if pairs:
+        bad = sorted(set(pairs) - {p.index for u in spec.units for p in u.pairs})
+        if bad:
+            raise InputError(f"unknown pair number(s) {', '.join(map(str, bad))}",
+                             hint="pairs are numbered 1 to 4")
+        spec = spec.model_copy(update={"units": [
+            u.model_copy(update={"pairs": [p for p in u.pairs if p.index in pairs]})
+            for u in spec.units]})
     root = Path(out_dir)
     root.mkdir(parents=True, exist_ok=True)
     written = []
@@ -379,5 +392,5 @@ def write_fleet(
         written.append(path)
         if on_image is not None:
             on_image(path)
-    (root / "fleet.json").write_text(spec.model_dump_json(indent=1) + "\n", encoding="utf-8")
+    (root / "fleet.json").write_text(full.model_dump_json(indent=1) + "\n", encoding="utf-8")
     return written

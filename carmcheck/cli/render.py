@@ -86,7 +86,10 @@ def render_cmd(
     transfer_syntax: _Syntax = typer.Option(
         _Syntax.explicit, "--transfer-syntax", help="DICOM transfer syntax (fleet: rle)."
     ),
-    serial: str = typer.Option("SIM0001", "--serial", help="DeviceSerialNumber to write."),
+    serial: Optional[str] = typer.Option(
+        None, "--serial", help="DeviceSerialNumber to write (default SIM0001); with --fleet, only this unit."
+    ),
+    pair: Optional[int] = typer.Option(None, "--pair", help="With --fleet: only this pair (1-4)."),
     acquired_at: Optional[datetime] = typer.Option(
         None, "--acquired-at", help="AcquisitionDateTime (default 2025-01-06T09:00:00)."
     ),
@@ -106,22 +109,30 @@ def render_cmd(
         from carmcheck.fleet import PAIRS_PER_UNIT, SERIALS
         from carmcheck.phantom import load_phantom
 
+        _check(pair is None or 1 <= pair <= PAIRS_PER_UNIT, "--pair", f"valid range is 1..{PAIRS_PER_UNIT}")
+        _check(serial is None or serial in SERIALS, "--serial",
+               "the fleet's serials are " + ", ".join(SERIALS))
         ph = load_phantom(phantom_file) if phantom_file is not None else None
-        total = len(SERIALS) * PAIRS_PER_UNIT * 2
+        total = (1 if serial else len(SERIALS)) * (1 if pair else PAIRS_PER_UNIT) * 2
         with progress(total, "rendering the fleet") as advance:
             written = write_fleet(fleet, phantom=ph, transfer_syntax="rle",
+                                  serials=[serial] if serial else None,
+                                  pairs=[pair] if pair else None,
                                   on_image=lambda p: advance())
         summary = {"fleet": str(fleet), "images": [str(p) for p in written],
                    "manifest": str(fleet / "fleet.json")}
         if json_out:
             emit_json(summary)
         else:
-            notice(f"wrote {len(written)} images of {len(SERIALS)} units to {fleet} "
+            units = 1 if serial else len(SERIALS)
+            notice(f"wrote {len(written)} images of {units} unit{'s' if units > 1 else ''} to {fleet} "
                    f"(truth sidecars beside them; {fleet / 'fleet.json'} holds the true intrinsics)")
         return
 
     if out is None:
         raise typer.BadParameter("an output file is needed (or --fleet DIR)", param_hint="--out")
+    _check(pair is None, "--pair", "applies to --fleet only")
+    serial = serial or "SIM0001"
     _check(width >= 16 and height >= 16 and width <= 8192 and height <= 8192,
            "--width/--height", "image size must be 16..8192 px")
     _check(f_px is None or f_px > 0, "--f-px", "must be > 0 px")
