@@ -631,8 +631,6 @@ class Registry:
             does not exist or has an older schema that needs upgrading first. The file is left
             unchanged in every case.
         """
-        import sqlite3
-
         path = resolve_db_path(db)
         hint_path = f"pass --db PATH or set {ENV_VAR} to a writable file"
         try:
@@ -647,7 +645,7 @@ class Registry:
 
         if path.is_dir():
             raise RegistryError(
-                f"cannot open registry {path}: it is a directory", hint=f"{hint_path}"
+                f"cannot open registry {path}: it is a directory", hint=hint_path
             )
         if path.exists() and not os.access(path, os.R_OK):
             raise RegistryError(
