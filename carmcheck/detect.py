@@ -60,6 +60,10 @@ REJECTION_REASONS = (
     "irregular",
 )
 
+#: centroid window: 1 inside this many R, tapering to 0 over the next 0.2 R
+WINDOW_START = 0.95
+#: background annulus from 1.35 R out to (1.35 + this) R
+ANNULUS_WIDTH = 0.6
 #: half maximum of a sphere's chord profile sqrt(1 - s^2) is at s = sqrt(3)/2
 _HALF_MAX_S = math.sqrt(3.0) / 2.0
 
@@ -79,6 +83,8 @@ class FieldMask(BaseModel):
     vertices_xy: list[tuple[float, float]] | None = None
     #: where it came from: "detected", "dicom shutter", "given"
     source: str = "detected"
+    #: grey level of the unexposed region outside the field (None when there is none)
+    unexposed_level: float | None = None
 
     @classmethod
     def full(cls, shape: tuple[int, int], *, source: str = "detected") -> FieldMask:
@@ -332,7 +338,7 @@ def find_field(pixels: np.ndarray) -> FieldMask:
         return FieldMask.full((h, w))
     areas = ndi.sum_labels(np.ones_like(lab), lab, np.arange(1, n + 1))
     inside = ndi.binary_fill_holes(lab == (1 + int(np.argmax(areas))))
-    return _describe_field(inside, s, (h, w))
+    return _describe_field(inside, s, (h, w)).model_copy(update={"unexposed_level": out_level})
 
 
 def _describe_field(inside: np.ndarray, s: int, shape: tuple[int, int]) -> FieldMask:
@@ -347,15 +353,24 @@ def _describe_field(inside: np.ndarray, s: int, shape: tuple[int, int]) -> Field
     # the boundary between an inside pixel and an outside pixel lies half a pixel outward
     fx, fy = _ds_to_full(xx[~on_border].astype(float), s), _ds_to_full(yy[~on_border].astype(float), s)
     if fx.size >= 20:
-        A = np.column_stack([fx, fy, np.ones_like(fx)])
-        b = fx**2 + fy**2
-        sol, *_ = np.linalg.lstsq(A, b, rcond=None)
-        cx, cy = sol[0] / 2, sol[1] / 2
-        r2 = sol[2] + cx**2 + cy**2
-        if r2 > 0:
+        # algebraic circle fit, refitted without the edge points that a BB or an object at the
+        # field edge pulled inward; a circle when nearly all edge points lie on it
+        use = np.ones(fx.size, bool)
+        for _ in range(3):
+            A = np.column_stack([fx[use], fy[use], np.ones(use.sum())])
+            sol, *_ = np.linalg.lstsq(A, fx[use] ** 2 + fy[use] ** 2, rcond=None)
+            cx, cy = sol[0] / 2, sol[1] / 2
+            r2 = sol[2] + cx**2 + cy**2
+            if r2 <= 0:
+                break
             r = math.sqrt(r2)
             dev = np.hypot(fx - cx, fy - cy) - r
-            if np.sqrt(np.mean(dev**2)) <= 1.0 * s and np.max(np.abs(dev)) <= 3.0 * s:
+            use = np.abs(dev) <= 1.5 * s
+            if use.sum() < 20:
+                break
+        else:
+            if use.mean() >= 0.9:
+                # notches (BBs at the edge) are inside the circle: they are excluded by the mask
                 return FieldMask(kind="circle", centre_xy=(float(cx), float(cy)), radius_px=float(r + 0.5 * s))
     contours, _ = cv2.findContours(inside.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
@@ -416,6 +431,7 @@ def detect_bbs(
     shape_excess_max: float = 0.15,
     edge_margin_px: float = 4.0,
     max_iter: int = 12,
+    background: Literal["multiplicative", "additive"] = "multiplicative",
 ) -> DetectionResult:
     """Detect BBs and refine their centres to sub-pixel accuracy.
 
@@ -440,7 +456,15 @@ def detect_bbs(
     edge_margin_px : float
         Extra clearance from the field edge, beyond the BB radius, for a blob to be used.
     max_iter : int
-        Centroid iterations (stops earlier when every centre moves less than 1e-4 px).
+        Centroid iterations (stops earlier when every centre moves less than 1e-3 px).
+    background : {"multiplicative", "additive"}
+        ``multiplicative`` (default, right for linear detector data such as raw frames and
+        rendered images): a BB removes a fraction of the local fluence, so its background-subtracted
+        signal is divided by the local background above the zero-signal level (the unexposed
+        level outside the field, else 0 for dark polarity or the image maximum for bright). Without
+        this, a background gradient across a BB (vignetting, anatomy) biases its centroid toward
+        the brighter side by ~0.1-0.4 px. ``additive``: plain subtraction, right for log-processed
+        (attenuation-like) images.
 
     Returns
     -------
@@ -515,12 +539,30 @@ def detect_bbs(
         norm = np.where(core, norm, smooth[idx[0], idx[1]])
     num_sigma = int(min(12, max(4, math.ceil(math.log(sig_hi / sig_lo) / math.log(1.35)) + 1)))
     # threshold on the scale-normalised LoG, in noise units of its response at the smallest scale
-    thr = _log_noise(sig_lo) * 5.0
+    # and never below 2 % of the field's grey range (noise-free or very clean images)
+    in_vals = norm[ov_inside]
+    range_n = float(np.subtract(*np.percentile(in_vals, [99.5, 0.5]))) if in_vals.size else 0.0
+    thr = max(_log_noise(sig_lo) * 5.0, 0.02 * range_n)
     blobs = blob_log(
         norm.astype(np.float32), min_sigma=sig_lo, max_sigma=sig_hi, num_sigma=num_sigma,
         threshold=thr, overlap=0.5, exclude_border=False,
     )
+    if len(blobs):
+        # metal BBs are the strongest compact features of a phantom image: candidates with a
+        # small fraction of the contrast of the 5th strongest are anatomy or noise, not BBs
+        con = _overview_contrast(norm, blobs)
+        ref_con = float(np.sort(con)[::-1][min(4, len(con) - 1)])
+        blobs = blobs[con >= max(0.2 * ref_con, 0.0)]
     sig_img = sign * img  # BB-positive full-resolution signal
+    zero_level = None
+    if background == "multiplicative":
+        z = field.unexposed_level
+        med_field = float(np.median(ov[ov_inside]))
+        if z is None or sign * (z - med_field) <= 0:  # unexposed level not on the BB side
+            z = min(0.0, float(img.min())) if pol == "dark" else float(img.max())
+        zero_level = sign * z
+    elif background != "additive":
+        raise InputError(f"background {background!r} is not one of multiplicative, additive")
     if len(blobs) == 0:
         return DetectionResult(
             shape=(h, w), polarity=pol, polarity_source=pol_source, field=field,
@@ -540,12 +582,37 @@ def detect_bbs(
             shape=(h, w), polarity=pol, polarity_source=pol_source, field=field,
             diameter_px_range=(dmin, dmax), downsample=s, noise=float(noise_ov * s), bbs=[], rejected=[],
         )
-    ref = _refine(sig_img, np.column_stack([cx0, cy0]), r0, max_iter=max_iter)
+    # background annuli use only pixels well inside the field (its edge is blurred)
+    inside_px = None
+    if field.kind != "full":
+        inside_px = ndi.binary_erosion(field.mask((h, w)), iterations=3)
+    ref = _refine(
+        sig_img, np.column_stack([cx0, cy0]), r0, max_iter=max_iter, zero_level=zero_level, inside=inside_px
+    )
     return _classify(
         ref, img, sig_img, field, (h, w), pol, pol_source, (dmin, dmax), s, noise_ov,
         snr_min=snr_min, roundness_min=roundness_min, shape_excess_max=shape_excess_max,
         edge_margin_px=edge_margin_px,
     )
+
+
+def _overview_contrast(norm: np.ndarray, blobs: np.ndarray) -> np.ndarray:
+    """Mean of ``norm`` inside each blob minus the mean on a ring around it, (N,) ndarray."""
+    oh, ow = norm.shape
+    r = blobs[:, 2] * math.sqrt(2.0)
+    half = int(math.ceil(2.2 * r.max())) + 1
+    off = np.arange(-half, half + 1)
+    iy = np.rint(blobs[:, 0]).astype(np.int64)
+    ix = np.rint(blobs[:, 1]).astype(np.int64)
+    rows = np.clip(iy[:, None] + off[None, :], 0, oh - 1)
+    cols = np.clip(ix[:, None] + off[None, :], 0, ow - 1)
+    p = norm[rows[:, :, None], cols[:, None, :]]
+    rho = np.hypot(off[None, :, None], off[None, None, :]) / r[:, None, None]
+    inner = rho <= 0.7
+    ring = (rho >= 1.5) & (rho <= 2.2)
+    mi = np.sum(p * inner, axis=(1, 2)) / np.maximum(inner.sum(axis=(1, 2)), 1)
+    mo = np.sum(p * ring, axis=(1, 2)) / np.maximum(ring.sum(axis=(1, 2)), 1)
+    return mi - mo
 
 
 def _log_noise(sigma: float) -> float:
@@ -559,16 +626,22 @@ def _log_noise(sigma: float) -> float:
     return float(np.sqrt(np.sum(k**2)))
 
 
-def _refine(sig: np.ndarray, c0: np.ndarray, r0: np.ndarray, *, max_iter: int) -> dict[str, np.ndarray]:
+def _refine(
+    sig: np.ndarray, c0: np.ndarray, r0: np.ndarray, *, max_iter: int, zero_level: float | None = None,
+    inside: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
     """Refine candidates in groups of similar size (patches sized to each group)."""
     n = len(c0)
-    half_of = np.ceil(1.75 * np.asarray(r0) + 6.0).astype(int)
+    # room for the background annulus (out to 1.8 R) when R grows to 1.3 r0
+    half_of = np.ceil((1.4 + ANNULUS_WIDTH) * 1.3 * np.asarray(r0) + 3.0).astype(int)
     # round half sizes up to a few classes so that candidates share array shapes
     cls = np.ceil(half_of / 6.0).astype(int) * 6
     out: dict[str, np.ndarray] = {}
     for hs in np.unique(cls):
         idx = np.nonzero(cls == hs)[0]
-        part = _refine_group(sig, c0[idx], r0[idx], half=int(hs), max_iter=max_iter)
+        part = _refine_group(
+            sig, c0[idx], r0[idx], half=int(hs), max_iter=max_iter, zero_level=zero_level, inside=inside
+        )
         for k, v in part.items():
             if k not in out:
                 out[k] = np.empty((n,) + v.shape[1:], dtype=v.dtype) if k not in ("patch", "rho") else [None] * n
@@ -581,7 +654,9 @@ def _refine(sig: np.ndarray, c0: np.ndarray, r0: np.ndarray, *, max_iter: int) -
 
 
 def _refine_group(
-    sig: np.ndarray, c0: np.ndarray, r0: np.ndarray, *, half: int, max_iter: int
+    sig: np.ndarray, c0: np.ndarray, r0: np.ndarray, *, half: int, max_iter: int,
+    zero_level: float | None = None, background_order: int = 3,
+    inside: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Iterated background-plane + weighted-centroid refinement, vectorised over candidates.
 
@@ -595,10 +670,13 @@ def _refine_group(
         Initial radii, px.
     half : int
         Patch half size, px (patches are (2 half + 1)^2 pixels around the rounded centre).
+    zero_level : float, optional
+        The BB-positive signal where no X-rays arrive; given, the background is treated as
+        multiplicative (the signal is divided by the local background above this level).
     """
     h, w = sig.shape
     n = len(c0)
-    r_cap = (half - 6.0) / 1.75 * 1.3
+    r_cap = (half - 2.0) / (1.4 + ANNULUS_WIDTH)
     off_i = np.arange(-half, half + 1)
     P = off_i.size
     gy, gx = np.meshgrid(off_i.astype(np.float64), off_i.astype(np.float64), indexing="ij")
@@ -608,6 +686,7 @@ def _refine_group(
     c = c0.astype(np.float64).copy()
     R = np.minimum(r0.astype(np.float64), r_cap)
     start = c.copy()
+    in_field = True
 
     def extract(centres: np.ndarray):
         ix = np.clip(np.rint(centres[:, 0]).astype(np.int64), 0, w - 1)
@@ -615,6 +694,9 @@ def _refine_group(
         rows = np.clip(iy[:, None] + off_i[None, :], 0, h - 1)  # edge padding
         cols = np.clip(ix[:, None] + off_i[None, :], 0, w - 1)
         patch = sig[rows[:, :, None], cols[:, None, :]].reshape(n, P * P).astype(np.float64)
+        nonlocal in_field
+        if inside is not None:
+            in_field = inside[rows[:, :, None], cols[:, None, :]].reshape(n, P * P)
         return patch, ix, iy
 
     def geometry(ix, iy, cen):
@@ -624,28 +706,47 @@ def _refine_group(
         dy = gy[None, :] - oy
         return dx, dy, np.hypot(dx, dy)
 
+    # background model over the annulus: a quadratic surface (a plane leaves the curvature of
+    # anatomy-like backgrounds, whose odd part biases large BBs)
+    u, v = gx / half, gy / half  # scaled for conditioning
+    terms = [np.ones_like(u)]
+    for deg in range(1, background_order + 1):
+        terms += [u ** (deg - k) * v**k for k in range(deg + 1)]
+    bmodel = np.stack(terms, axis=1)
+    nb = bmodel.shape[1]
+    pair_i, pair_j = np.triu_indices(nb)
+    cross = (bmodel[:, pair_i] * bmodel[:, pair_j])  # (P*P, nb(nb+1)/2)
+
     def plane(patch, m):
         mf = m.astype(np.float64)
-        q = mf @ quad  # (N, 6): sums of 1, x, y, xx, xy, yy over the mask
-        A = np.empty((n, 3, 3))
-        A[:, 0, 0], A[:, 0, 1], A[:, 0, 2] = q[:, 0], q[:, 1], q[:, 2]
-        A[:, 1, 0], A[:, 1, 1], A[:, 1, 2] = q[:, 1], q[:, 3], q[:, 4]
-        A[:, 2, 0], A[:, 2, 1], A[:, 2, 2] = q[:, 2], q[:, 4], q[:, 5]
-        A += np.eye(3)[None] * 1e-9
-        bvec = (mf * patch) @ basis  # (N, 3)
+        q = mf @ cross
+        A = np.empty((n, nb, nb))
+        A[:, pair_i, pair_j] = q
+        A[:, pair_j, pair_i] = q
+        # scale-free regularisation keeps a thin annulus well posed
+        A += np.eye(nb)[None] * (1e-9 * np.maximum(q[:, :1], 1.0))[:, :, None]
+        bvec = (mf * patch) @ bmodel
         coef = np.linalg.solve(A, bvec[..., None])[..., 0]
-        return coef @ basis.T  # (N, P*P)
+        return coef @ bmodel.T  # (N, P*P)
 
     def background(patch, rho, Rad):
         r_in = 1.35 * Rad[:, None]
-        r_out = r_in + np.maximum(3.0, 0.45 * Rad)[:, None]
-        ann = (rho >= r_in) & (rho <= r_out)
+        r_out = r_in + np.maximum(3.0, ANNULUS_WIDTH * Rad)[:, None]
+        ann = (rho >= r_in) & (rho <= r_out) & in_field
         res = patch - plane(patch, ann)
         # one pass of 3-sigma outlier rejection (a neighbouring BB or an edge in the annulus)
         cnt = np.maximum(ann.sum(axis=1), 1)
         sd = np.sqrt(np.sum(np.where(ann, res, 0.0) ** 2, axis=1) / cnt)
         m = ann & (np.abs(res) <= 3.0 * sd[:, None] + 1e-12)
-        return patch - plane(patch, m), m
+        bg = plane(patch, m)
+        res = patch - bg
+        if zero_level is not None:
+            # multiplicative background: the BB removes a fraction of the local fluence, so its
+            # signal is divided by the local background above the zero-signal level
+            den = zero_level - bg
+            floor = 1e-3 * np.maximum(np.abs(den).max(axis=1, keepdims=True), 1e-12)
+            return res, res / np.maximum(den, floor), m
+        return res, res, m
 
     patch, ix, iy = extract(c)
     ok = np.ones(n, bool)
@@ -654,7 +755,7 @@ def _refine_group(
     for it in range(max_iter):
         dx, dy, rho = geometry(ix, iy, c)
         if it < 2 or res is None:  # the plane hardly changes once the centre is within ~1 px
-            res, _ = background(patch, rho, R)
+            _, res, _ = background(patch, rho, R)
             peak = _central_mean(res, rho, R)
             above = (res >= 0.5 * peak[:, None]) & (rho <= 1.3 * R[:, None])
             r50 = np.sqrt(np.count_nonzero(above, axis=1) / math.pi)
@@ -677,9 +778,11 @@ def _refine_group(
     # final figures at the final centre
     patch, ix, iy = extract(c)
     dx, dy, rho = geometry(ix, iy, c)
-    res, bg_mask = background(patch, rho, R)
-    sd = _masked_mad(res, bg_mask)
+    res_abs, res, bg_mask = background(patch, rho, R)
+    sd = _masked_mad(res_abs, bg_mask)
+    peak_abs = _central_mean(res_abs, rho, R)
     peak = _central_mean(res, rho, R)
+    noise_rel = sd * np.where(peak_abs != 0, peak / np.where(peak_abs != 0, peak_abs, 1.0), 0.0)
     ok = ok & ((res * _window(rho, R)).sum(axis=1) > 0)
     # roundness from second moments of the positive signal inside 0.9 R (excludes a touching
     # neighbour, keeps a screw crossing the blob)
@@ -697,7 +800,8 @@ def _refine_group(
     roundness = np.sqrt(lmin / np.maximum(lmax, 1e-12))
     fit_rms = _radial_misfit(res, rho, R)
     return {
-        "centre": c, "start": start, "radius": R, "peak": peak, "noise": sd, "ok": ok,
+        "centre": c, "start": start, "radius": R, "peak": peak, "peak_abs": peak_abs,
+        "noise_abs": sd, "noise": noise_rel, "ok": ok,
         "converged": converged, "roundness": roundness, "fit_rms": fit_rms,
         "patch": patch, "rho": rho,
     }
@@ -705,7 +809,7 @@ def _refine_group(
 
 def _window(rho: np.ndarray, R: np.ndarray) -> np.ndarray:
     """1 inside 1.1 R, smooth (cubic) taper to 0 at 1.3 R; rho (N, M), R (N,)."""
-    a = 1.1 * R[:, None]
+    a = WINDOW_START * R[:, None]
     t = np.clip((rho - a) / (0.2 * R[:, None]), 0.0, 1.0)
     return 1.0 - t * t * (3.0 - 2.0 * t)
 
@@ -761,7 +865,7 @@ def _classify(
     R = ref["radius"]
     peak = ref["peak"]
     sd = np.maximum(ref["noise"], 1e-6 * np.abs(peak) + 1e-12)
-    snr = peak / sd
+    snr = ref["peak_abs"] / np.maximum(ref["noise_abs"], 1e-6 * np.abs(ref["peak_abs"]) + 1e-12)
     diam = 2.0 * R
     fdist = field.inside_distance_px(c, shape)
     fit = ref["fit_rms"] / np.maximum(np.abs(peak), 1e-12)
