@@ -663,6 +663,11 @@ class Registry:
             parent = path.parent
             try:
                 parent.mkdir(parents=True, exist_ok=True)
+            except FileExistsError as exc:
+                raise RegistryError(
+                    f"cannot open registry {path}: {parent} exists and is not a directory",
+                    hint=hint_path,
+                ) from exc
             except OSError as exc:
                 reason = exc.strerror or str(exc)
                 raise RegistryError(

@@ -248,6 +248,11 @@ def test_directory_cannot_be_created(tmp_path: Path) -> None:
     assert str(info.value) == (
         f"cannot open registry {db}: cannot create directory {db.parent}: Not a directory; "
         "pass --db PATH or set CARMCHECK_DB to a writable file")
+    with pytest.raises(RegistryError) as info:
+        Registry.open(blocker / "registry.sqlite")
+    assert str(info.value) == (
+        f"cannot open registry {blocker / 'registry.sqlite'}: {blocker} exists and is not a "
+        "directory; pass --db PATH or set CARMCHECK_DB to a writable file")
 
 
 def test_path_is_a_directory(tmp_path: Path) -> None:

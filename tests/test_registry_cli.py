@@ -132,3 +132,59 @@ def test_eight_commands_at_once(base: Path, tmp_path: Path) -> None:
         doc = json.loads(out)
         assert doc in (stored_checks if argv[0] == "check" else stored_studies)
     assert elapsed < 300
+
+
+def _commands(db: Path, folder: Path) -> dict[str, list[str]]:
+    ap, lat = ff.write_pair(folder, SERIAL, when=dt.datetime(2026, 4, 1, 9), seed=4242)
+    return {
+        "calibrate": ["calibrate", "--db", str(db), str(ap), str(lat)],
+        "perturb": ["perturb", "--db", str(db), "--serial", SERIAL, "--focal", "500",
+                    "--trials", "5"],
+        "check": ["check", "--db", str(db), str(ap), str(lat)],
+        "report": ["report", SERIAL, "--db", str(db)],
+        "history": ["history", SERIAL, "--db", str(db)],
+    }
+
+
+@pytest.mark.parametrize("command", ["calibrate", "perturb", "check", "report", "history"])
+def test_every_command_refuses_a_newer_schema_and_leaves_it(base: Path, tmp_path: Path,
+                                                           command: str, monkeypatch) -> None:
+    import sqlite3
+
+    from typer.testing import CliRunner
+
+    import carmcheck.ingest
+    from carmcheck.cli import app
+    from carmcheck.registry import SCHEMA_VERSION
+
+    monkeypatch.setattr(carmcheck.ingest, "ingest_image", ff.fake_ingest)
+    db = ff.copy_registry(base, tmp_path / "reg")
+    conn = sqlite3.connect(db)
+    conn.execute("INSERT INTO schema_migrations VALUES (99, '2031-01-01T00:00:00+00:00', 'x')")
+    conn.commit()
+    conn.close()
+    before = db.read_bytes()
+    res = CliRunner().invoke(app, _commands(db, tmp_path / "img")[command])
+    assert res.exit_code == 3, res.output
+    assert res.stderr == (f"carmcheck: error: registry {db} has schema version 99, newer than "
+                          f"this carmcheck ({SCHEMA_VERSION}); upgrade carmcheck\n")
+    assert db.read_bytes() == before
+
+
+@pytest.mark.parametrize("command", ["calibrate", "perturb", "check"])
+def test_writing_commands_refuse_an_uncreatable_path(tmp_path: Path, command: str,
+                                                     monkeypatch) -> None:
+    from typer.testing import CliRunner
+
+    import carmcheck.ingest
+    from carmcheck.cli import app
+
+    monkeypatch.setattr(carmcheck.ingest, "ingest_image", ff.fake_ingest)
+    blocker = tmp_path / "afile"
+    blocker.write_text("")
+    db = blocker / "registry.sqlite"
+    res = CliRunner().invoke(app, _commands(db, tmp_path / "img")[command])
+    assert res.exit_code == 3, res.output
+    assert res.stderr == (
+        f"carmcheck: error: cannot open registry {db}: {blocker} exists and is not a directory; "
+        "pass --db PATH or set CARMCHECK_DB to a writable file\n")
