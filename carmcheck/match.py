@@ -63,7 +63,7 @@ _BEAM = {"AP": np.array([0.0, 0.0, 1.0]), "LAT": np.array([1.0, 0.0, 0.0])}
 #: half-width (natural log) of the magnification window a size class may take: BB depth spread
 #: across the phantom (about +-12 % at 650 mm), f error and diameter measurement error
 _SIZE_LOG_TOL = math.log(1.3)
-_MAX_HYPOTHESES = 150_000  # phantom-triple pairings tried before giving up
+_MAX_HYPOTHESES = 60_000  # phantom-triple pairings tried before giving up
 _BATCH = 4000
 #: depth ratio between the nearest and farthest BB a pose may have (about 5 phantom radii away)
 _DEPTH_RATIO = 1.5
@@ -951,16 +951,23 @@ def match_bbs(
         pool = []
         early = None
         triples = _detection_triples(scene, compat, rng)
+        # without size classes one triple has M (M-1) (M-2) pairings: allow a few of them
+        per_triple = max((_phantom_triples(scene, compat, tuple(int(v) for v in t)).shape[0] for t in triples[:3]), default=0)
+        budget = max(max_hypotheses, 3 * per_triple)
         start, step = 0, 1
-        while start < len(triples) and tried < max_hypotheses:
+        while start < len(triples) and tried < budget:
             # a growing slice of triples at a time; stop once a hypothesis explains most BBs
             chunk = [tuple(int(v) for v in tri) for tri in triples[start : start + step]]
             start += step
             step = min(2 * step, 8)
-            tried += run(compat, chunk, max_hypotheses - tried, None)
-            if pool and pool[0][1] >= n_min:
+            tried += run(compat, chunk, budget - tried, None)
+            if pool and pool[0][1] >= max(MIN_BBS, n_min // 2):
                 fits = refine_pool(compat, limit=1)
-                if fits and acceptable(fits[0]) and fits[0].n >= early_count:
+                # an acceptable fit of half the phantom or more is the answer (a wrong pose of an
+                # asymmetric phantom does not line up 16 BBs to a pixel; the ambiguity check
+                # below looks for the symmetric alternatives); a fit explaining most of the
+                # detections with too large a residual will not get better either
+                if fits and fits[0].n >= n_min and (fits[0].rms <= max_rms_px or fits[0].n >= early_count):
                     early = fits[0]
                     break
         fits = [early] if early is not None else refine_pool(compat, limit=4)

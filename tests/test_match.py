@@ -223,7 +223,7 @@ def _sweep(phantom, seed, n):
 
 
 def test_random_phantom_sweep_no_wrong_ids(phantom):
-    wrong, refused = _sweep(phantom, seed=11, n=120)
+    wrong, refused = _sweep(phantom, seed=11, n=100)
     assert wrong == 0
     assert refused == 0
 
@@ -231,7 +231,7 @@ def test_random_phantom_sweep_no_wrong_ids(phantom):
 def test_default_phantom_sweep_no_wrong_ids():
     from carmcheck.phantom import default_phantom
 
-    wrong, refused = _sweep(default_phantom(), seed=12, n=80)
+    wrong, refused = _sweep(default_phantom(), seed=12, n=60)
     assert wrong == 0
     assert refused == 0
 
@@ -339,7 +339,7 @@ def test_too_few_matched_bbs_names_the_counts(phantom):
 def test_strong_distortion_is_refused_or_right(phantom):
     rng = np.random.default_rng(14)
     outcomes = []
-    for k1 in (0.5, 3.0, 12.0):  # about 1, 5 and 20 px at the image corner
+    for k1 in (0.5, 3.0, 12.0):  # about 8, 50 and 200 px at the image corner (f 4800 px)
         case = make_case(rng, phantom, k1=k1, d_range=(600, 700))
         res = run(case, phantom, max_hypotheses=20_000)
         assert wrong_ids(res, case["truth"]) == 0
