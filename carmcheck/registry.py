@@ -1025,6 +1025,8 @@ class Registry:
         sha256 = sha256.lower()
         if not re.fullmatch(r"[0-9a-f]{64}", sha256):
             raise ValueError(f"sha256 must be 64 hex digits, not {sha256!r}")
+        if tags is not None and not isinstance(tags, (dict, BaseModel)):
+            raise TypeError(f"tags must be a dict or a pydantic model, not {type(tags).__name__}")
         tags_json = _dump(tags if tags is not None else {}, "tags")
         det_json = None if detections is None else _dump(detections, "detections")
         with self.transaction():
