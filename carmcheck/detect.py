@@ -867,7 +867,7 @@ def _classify(
     sd = np.maximum(ref["noise"], 1e-6 * np.abs(peak) + 1e-12)
     snr = ref["peak_abs"] / np.maximum(ref["noise_abs"], 1e-6 * np.abs(ref["peak_abs"]) + 1e-12)
     diam = 2.0 * R
-    fdist = field.inside_distance_px(c, shape)
+    fdist = field.inside_distance_px(np.where(np.isfinite(c), c, ref["start"]), shape)
     fit = ref["fit_rms"] / np.maximum(np.abs(peak), 1e-12)
     excess = np.sqrt(np.maximum(ref["fit_rms"] ** 2 - sd**2, 0.0)) / np.maximum(np.abs(peak), 1e-12)
     moved = np.hypot(*(c - ref["start"]).T)
@@ -885,12 +885,12 @@ def _classify(
     for i in range(n):
         if noise_only[i]:
             reason[i] = "noise"
-        elif not finite[i] or not ref["ok"][i] or moved[i] > max(R[i], 3.0):
-            reason[i] = "did not converge"
         elif fdist[i] < 0:
             reason[i] = "outside field"
         elif fdist[i] < R[i] + edge_margin_px:
             reason[i] = "at field edge"
+        elif not finite[i] or not ref["ok"][i] or moved[i] > max(R[i], 3.0):
+            reason[i] = "did not converge"
         elif sat_frac[i] > 0.25:
             reason[i] = "saturated"
         elif snr[i] < snr_min:
