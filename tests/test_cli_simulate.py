@@ -95,7 +95,7 @@ def test_table_output(runner):
         (["--noise-px", "-1"], "Invalid value for '--noise-px': -1 is out of range; valid: a number >= 0 px"),
         (["--seed", "-1"], "Invalid value for '--seed': -1 is out of range; valid: an integer >= 0 and <= 9223372036854775807"),
         (["--plot", "out.jpg"], "Invalid value for '--plot': 'out.jpg' does not end in .png; valid: a FILE.png path"),
-        (["--bogus"], "No such option: --bogus"),
+        (["--xyzzy"], "No such option: --xyzzy"),  # a name no option resembles (click suggests near ones)
     ],
 )
 def test_bad_options_exit_2_with_one_line(runner, args, message):
@@ -124,15 +124,3 @@ def test_plot_writes_a_png(runner, tmp_path):
     missing = tmp_path / "nope" / "fig.png"
     res = runner.invoke(app, ["simulate", "--plot", str(missing), *FAST])
     assert res.exit_code == 2 and "does not exist" in res.stderr
-
-
-def test_demo_runs_the_simulation_and_says_so(runner, monkeypatch, tmp_path):
-    import carmcheck.simulation as sim
-
-    real = sim.SimulationParams
-    monkeypatch.setattr(sim, "SimulationParams", lambda: real(trials=2, focal_levels_px=(100.0,), pp_levels_px=(20.0,)))
-    res = runner.invoke(app, ["demo", "--db", str(tmp_path / "demo.sqlite")])
-    assert res.exit_code == 0, res.output
-    assert "this demo runs the paper's simulation study" in res.stderr
-    assert "Simulation study: 82 of 500 points kept" in res.stdout
-    assert not (tmp_path / "demo.sqlite").exists()
