@@ -191,6 +191,8 @@ def ingest_image(
     frame : int, optional
         Frame of a multi-frame file (first when omitted).
     polarity : {"auto", "dark", "bright"}
+        ``auto``: the detector's vote; when that polarity gives no accepted match, the other one
+        is tried once and kept if the matcher accepts it.
     diameter_px_range : (float, float), optional
         BB shadow diameters to look for; from the phantom and the SID / spacing guess when
         omitted.
@@ -228,7 +230,6 @@ def ingest_loaded(
     """
     from carmcheck.detect import detect_bbs
     from carmcheck.imaging import DEFAULT_SID_MM, approximate_K
-    from carmcheck.match import match_bbs
 
     if pixel_spacing_mm is not None and not (pixel_spacing_mm > 0 and math.isfinite(pixel_spacing_mm)):
         raise InputError(f"pixel spacing must be a positive number of mm, got {pixel_spacing_mm}")
@@ -254,13 +255,6 @@ def ingest_loaded(
         diameter_px_range = diameter_range_px(
             phantom, f_guess, sid, source_object_mm=meta.source_patient_mm
         )
-    det = detect_bbs(loaded.pixels, diameter_px_range=diameter_px_range, polarity=polarity)
-    pts = det.points_px()
-    diam = det.diameters_px()
-    reasons: dict[str, int] = {}
-    for r in det.rejected:
-        reasons[r.reason] = reasons.get(r.reason, 0) + 1
-
     common = dict(
         path=str(meta.path),
         sha256=meta.sha256,
@@ -271,9 +265,32 @@ def ingest_loaded(
         spacing_source=spacing_source,
         f_guess_px=f_guess,
         diameter_px_range=(float(diameter_px_range[0]), float(diameter_px_range[1])),
-        polarity=det.polarity,
-        n_detected=len(det.bbs),
-        n_rejected=len(det.rejected),
+    )
+
+    def attempt(pol: str) -> Acquisition:
+        det = detect_bbs(loaded.pixels, diameter_px_range=diameter_px_range, polarity=pol)
+        return _match(det, phantom, K_guess, the_view, tuple(meta.shape), common)
+
+    acq = attempt(polarity)
+    if polarity == "auto" and not acq.ok:
+        # the polarity vote can lose to bright anatomy or a dark collimator edge; the other
+        # polarity is tried once and kept only if the matcher accepts it
+        other = attempt("bright" if acq.polarity == "dark" else "dark")
+        if other.ok:
+            return other
+    return acq
+
+
+def _match(det, phantom: Phantom, K_guess: np.ndarray, view, shape, common: dict) -> Acquisition:
+    from carmcheck.match import match_bbs
+
+    pts = det.points_px()
+    diam = det.diameters_px()
+    reasons: dict[str, int] = {}
+    for r in det.rejected:
+        reasons[r.reason] = reasons.get(r.reason, 0) + 1
+    common = dict(
+        common, polarity=det.polarity, n_detected=len(det.bbs), n_rejected=len(det.rejected),
         rejected_reasons=reasons,
     )
     if len(pts) < MIN_BBS:
@@ -283,8 +300,7 @@ def ingest_loaded(
             hint="check the exposure and that the phantom is in the field",
             matched=[], missing=phantom.ids, unmatched_detections=[tuple(p) for p in pts.tolist()],
         )
-    m = match_bbs(pts, phantom, K_guess, diameters_px=diam, view_hint=the_view,
-                  image_shape=tuple(meta.shape))
+    m = match_bbs(pts, phantom, K_guess, diameters_px=diam, view_hint=view, image_shape=shape)
     if not m.ok:
         return Acquisition(
             **common, ok=False, reason=m.reason, hint=m.hint, matched=[], missing=phantom.ids,
