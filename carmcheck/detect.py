@@ -298,6 +298,8 @@ def find_field(pixels: np.ndarray) -> FieldMask:
     if not rng > 0:
         return FieldMask.full((h, w))
     resid = np.abs(ov - sm)
+    gy, gx = np.gradient(sm)
+    grad = np.hypot(gx, gy)
     outside = np.zeros(ov.shape, bool)
     min_area = 0.01 * ov.size
     for cand in (sm >= hi - 0.15 * rng, sm <= lo + 0.15 * rng):
@@ -314,12 +316,17 @@ def find_field(pixels: np.ndarray) -> FieldMask:
             continue
         region = np.isin(lab, keep)
         rest = ~region
-        if not rest.any():
+        # the field must be able to hold a phantom: at least a quarter of the image
+        if rest.mean() < 0.25:
             continue
-        # the unexposed region is flat: much less pixel noise than the field
+        # the unexposed region is flat (much less pixel noise than the field) and ends in a step
+        # (a steep edge), unlike a dark corner of shading or anatomy
         noise_out = float(np.median(resid[region]))
         noise_in = float(np.median(resid[rest]))
-        if noise_out <= 0.5 * noise_in + 1e-3 * rng:
+        rim = region & ~ndi.binary_erosion(region)
+        rim[0, :] = rim[-1, :] = rim[:, 0] = rim[:, -1] = False
+        steep = float(np.median(grad[rim])) >= 0.05 * rng if rim.any() else False
+        if noise_out <= 0.5 * noise_in + 1e-3 * rng and steep:
             outside |= region
     if not outside.any():
         return FieldMask.full((h, w))
@@ -338,6 +345,8 @@ def find_field(pixels: np.ndarray) -> FieldMask:
         return FieldMask.full((h, w))
     areas = ndi.sum_labels(np.ones_like(lab), lab, np.arange(1, n + 1))
     inside = ndi.binary_fill_holes(lab == (1 + int(np.argmax(areas))))
+    if inside.mean() < 0.2:  # scattered pieces, not a field: do not trust the outside region
+        return FieldMask.full((h, w))
     return _describe_field(inside, s, (h, w)).model_copy(update={"unexposed_level": out_level})
 
 
@@ -874,7 +883,8 @@ def _classify(
     # saturation: the BB's core sits at the image's extreme value (clipped)
     vext = float(sig_img.max())
     sat_frac = np.array([
-        np.mean(p[r <= max(0.5 * Ri, 1.0)] >= vext) for p, r, Ri in zip(ref["patch"], ref["rho"], R)
+        float(np.mean(core >= vext)) if (core := p[r <= max(0.5 * Ri, 1.0)]).size else 0.0
+        for p, r, Ri in zip(ref["patch"], ref["rho"], R)
     ])
 
     n = len(c)

@@ -1,0 +1,204 @@
+"""BB detection: sub-pixel accuracy from ground truth, rejections, field, polarity, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import ndimage as ndi
+
+from carmcheck.detect import (
+    DetectionResult,
+    FieldMask,
+    detect_bbs,
+    expected_diameter_px,
+    expected_diameter_range_px,
+    find_field,
+)
+from carmcheck.errors import InputError
+
+
+def synth(shape, centres, radii, *, I0=4000.0, mu_per_px=0.15, blur=0.7, rng=None, field_radius=None,
+          shading=0.0, elongated=(), offset=24.0):
+    """A radiograph of steel spheres: Beer-Lambert on the analytic sphere chord 2 sqrt(r^2 - rho^2),
+    supersampled 4x4, multiplicative shading, Gaussian blur, Poisson noise (when ``rng``)."""
+    h, w = shape
+    att = np.zeros(shape)
+    o = (np.arange(4) + 0.5) / 4 - 0.5
+
+    def add(cx, cy, r, a=1.0, b=1.0, ang=0.0):
+        ext = int(max(a, b) * r) + 3
+        x0, y0 = int(cx) - ext, int(cy) - ext
+        yy, xx = np.mgrid[y0:y0 + 2 * ext + 1, x0:x0 + 2 * ext + 1]
+        X = xx[..., None, None] + o[None, None, None, :] - cx
+        Y = yy[..., None, None] + o[None, None, :, None] - cy
+        u = (np.cos(ang) * X + np.sin(ang) * Y) / a
+        v = (-np.sin(ang) * X + np.cos(ang) * Y) / b
+        ch = 2 * np.sqrt(np.clip(r**2 - u**2 - v**2, 0, None))
+        att[y0:y0 + 2 * ext + 1, x0:x0 + 2 * ext + 1] += -np.log(np.exp(-mu_per_px * ch).mean(axis=(2, 3)))
+
+    for (cx, cy), r in zip(centres, radii):
+        add(cx, cy, r)
+    for cx, cy, r, a, b, ang in elongated:
+        add(cx, cy, r, a, b, ang)
+    yy, xx = np.mgrid[:h, :w]
+    I = I0 * np.exp(-att) * (1 + shading * (xx / w - 0.5) + 0.5 * shading * (yy / h - 0.5) ** 2)
+    if field_radius is not None:
+        I = I * (np.hypot(xx - (w - 1) / 2, yy - (h - 1) / 2) <= field_radius)
+    I = ndi.gaussian_filter(I, blur)
+    if rng is not None:
+        I = rng.poisson(I).astype(float)
+    return (I + offset).astype(np.float32)
+
+
+def grid(n=5, step=90, start=80, jitter=12, rng=None):
+    rng = rng or np.random.default_rng(7)
+    g = np.stack(np.meshgrid(np.arange(n), np.arange(n)), -1).reshape(-1, 2) * step + start
+    return g + rng.uniform(-jitter, jitter, g.shape)
+
+
+def nearest(det: DetectionResult, truth: np.ndarray):
+    from scipy.spatial import cKDTree
+
+    d, j = cKDTree(truth).query(det.points_px())
+    return d, j
+
+
+def test_expected_diameter():
+    assert expected_diameter_px(2.0, 4800, 650) == pytest.approx(2 * 4800 / 650)
+    lo, hi = expected_diameter_range_px(np.array([2.0, 4.0]), 4800, source_object_mm_range=(500, 800), tolerance=0.2)
+    assert lo == pytest.approx(2 * 4800 / 800 * 0.8) and hi == pytest.approx(4 * 4800 / 500 * 1.2)
+
+
+def test_noise_free_centres_are_exact():
+    c = grid()
+    r = np.full(len(c), 9.0)
+    img = synth((512, 512), c, r, shading=0.3)
+    det = detect_bbs(img, diameter_px_range=(12, 30))
+    d, j = nearest(det, c)
+    assert len(det.bbs) == len(c) and len(set(j)) == len(c)
+    assert np.sqrt(np.mean(d**2)) < 0.01
+    assert det.polarity == "dark" and det.field.kind == "full"
+    # the diameter estimate is the half-maximum one: within 10 % of the true shadow
+    np.testing.assert_allclose(det.diameters_px(), 18.0, rtol=0.1)
+
+
+def test_poisson_noise_rms_below_target(rng):
+    c = grid()
+    img = synth((512, 512), c, np.full(len(c), 9.0), rng=rng, shading=0.3)
+    det = detect_bbs(img, diameter_px_range=(12, 30))
+    d, _ = nearest(det, c)
+    assert len(det.bbs) == len(c)
+    assert np.sqrt(np.mean(d**2)) < 0.05
+    assert all(b.snr > 10 and 0.9 < b.roundness <= 1 and b.contrast > 0 for b in det.bbs)
+
+
+def test_same_image_same_answer_bit_for_bit(rng):
+    img = synth((384, 384), grid(4), np.full(16, 9.0), rng=rng)
+    a = detect_bbs(img, diameter_px_range=(12, 30)).model_dump_json()
+    b = detect_bbs(img.copy(), diameter_px_range=(12, 30)).model_dump_json()
+    assert a == b
+
+
+def test_bright_polarity_is_found_and_located(rng):
+    c = grid(4)
+    img = synth((384, 384), c, np.full(16, 9.0), rng=rng)
+    inv = (img.max() + 10.0) - img
+    det = detect_bbs(inv, diameter_px_range=(12, 30))
+    assert det.polarity == "bright" and det.polarity_source == "auto"
+    d, _ = nearest(det, c)
+    assert len(det.bbs) == 16 and np.sqrt(np.mean(d**2)) < 0.08
+    # told the wrong polarity, nothing BB-like is found
+    assert detect_bbs(inv, diameter_px_range=(12, 30), polarity="dark").bbs == []
+
+
+def test_circular_field_is_found_and_its_outside_excluded(rng):
+    c = np.vstack([grid(5, step=80, start=100), [[30.0, 30.0]]])  # the last one is outside the field
+    img = synth((512, 512), c, np.full(len(c), 8.0), rng=rng, field_radius=240)
+    f = find_field(img)
+    assert f.kind == "circle"
+    assert f.radius_px == pytest.approx(240, abs=2.0)
+    assert f.centre_xy == pytest.approx((255.5, 255.5), abs=1.0)
+    det = detect_bbs(img, diameter_px_range=(12, 30))
+    d, j = nearest(det, c)
+    assert len(c) - 1 not in set(j)  # the BB outside the field is not passed on
+    inside = f.inside_distance_px(c, img.shape) > 8 + 6  # whole shadow + margin inside
+    assert set(j) == set(np.nonzero(inside)[0])
+
+
+def test_given_field_restricts_detection(rng):
+    c = grid(4)
+    img = synth((384, 384), c, np.full(16, 9.0), rng=rng)
+    field = FieldMask(kind="circle", centre_xy=(100.0, 100.0), radius_px=90.0, source="given")
+    det = detect_bbs(img, diameter_px_range=(12, 30), field=field)
+    assert det.field == field
+    assert all(field.inside_distance_px(np.array([[b.x, b.y]]), img.shape)[0] > b.diameter_px / 2 for b in det.bbs)
+    assert len(det.bbs) >= 1
+
+
+def test_screws_and_touching_pairs_are_rejected_with_a_reason(rng):
+    c = np.array([[80.0, 80.0], [300.0, 90.0], [90.0, 300.0], [300.0, 300.0], [190.0, 190.0],
+                  [80.0, 190.0], [300.0, 190.0]])
+    pair = np.array([[190.0, 300.0], [208.5, 300.0]])  # touching: 18.5 px apart, radii 9
+    screw = [(190.0, 80.0, 5.0, 4.0, 1.0, 0.4)]  # 40 x 10 px ellipsoid
+    img = synth((400, 400), np.vstack([c, pair]), np.full(len(c) + 2, 9.0), rng=rng, elongated=screw)
+    det = detect_bbs(img, diameter_px_range=(12, 30))
+    d, j = nearest(det, np.vstack([c, pair]))
+    assert set(j[d < 1]) == set(range(len(c)))  # the single BBs, and nothing else, pass
+    assert len(det.bbs) == len(c)
+    reasons = {(round(r.x / 20), round(r.y / 20)): r.reason for r in det.rejected}
+    near_pair = [r.reason for r in det.rejected if abs(r.y - 300) < 15 and 170 < r.x < 230]
+    assert near_pair and set(near_pair) <= {"touching another blob", "elongated", "irregular"}
+    assert "touching another blob" in near_pair
+    near_screw = [r.reason for r in det.rejected if abs(r.y - 80) < 30 and abs(r.x - 190) < 30]
+    assert near_screw and set(near_screw) <= {"elongated", "irregular", "touching another blob"}
+    assert "elongated" in near_screw
+    assert reasons  # rejections carry positions
+
+
+def test_no_phantom_gives_no_bbs(rng):
+    img = synth((256, 256), np.empty((0, 2)), [], rng=rng, shading=0.4)
+    det = detect_bbs(img, diameter_px_range=(12, 30))
+    assert det.bbs == []
+
+
+def test_blank_and_saturated_images_are_input_errors():
+    with pytest.raises(InputError) as e:
+        detect_bbs(np.full((128, 128), 7.0, np.float32), diameter_px_range=(10, 20))
+    assert str(e.value) == ("the image is blank (every pixel is 7); check that the exposure reached the "
+                            "detector and that the right file was exported")
+    sat = np.full((128, 128), 4095.0, np.float32)
+    sat[:2, :2] = 100.0
+    with pytest.raises(InputError) as e:
+        detect_bbs(sat, diameter_px_range=(10, 20))
+    assert str(e.value) == ("the image is saturated (100% of pixels at its minimum or maximum value); "
+                            "acquire again with lower dose, or export the unprocessed image")
+
+
+@pytest.mark.parametrize("rng_", [(1.0, 20.0), (30.0, 20.0), (float("nan"), 20.0), (10.0, 200.0)])
+def test_impossible_diameter_ranges(rng_):
+    with pytest.raises(InputError):
+        detect_bbs(np.random.default_rng(0).normal(100, 5, (256, 256)), diameter_px_range=rng_)
+
+
+def test_rendered_image_with_distractors():
+    """On a physically based render (anatomy, scatter, II blur, vignetting, screws): no distractor is
+    passed on as a BB, nearly every separate BB in the field is found, and centres are sub-pixel."""
+    from carmcheck.fleet import view_pose
+    from carmcheck.geometry import intrinsics
+    from carmcheck.phantom import default_phantom
+    from carmcheck.render import RenderSettings, render
+
+    ph = default_phantom()
+    R, t = view_pose("AP", source_iso_mm=420.0)
+    K = intrinsics(2400.0, 255.5, 255.5)
+    r = render(ph, K, R, t, shape=(512, 512), rng=np.random.default_rng(3),
+               settings=RenderSettings(distractors=4, field_radius_px=245.0, dose=6000))
+    det = detect_bbs(r.image.astype(np.float32), diameter_px_range=(7, 30))
+    truth = r.truth.points_px()
+    d, j = nearest(det, truth)
+    assert np.all(d < 1.0), "every accepted detection is a real BB"
+    usable = {k for k, b in enumerate(r.truth.bbs) if b.inside_field and not b.overlapped and not b.occluded}
+    found = set(j) & usable
+    assert len(found) >= 0.9 * len(usable)
+    assert np.sqrt(np.mean(d[np.isin(j, list(usable))] ** 2)) < 0.2
+    assert det.field.kind == "circle" and det.field.radius_px == pytest.approx(245, abs=2.5)
