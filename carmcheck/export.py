@@ -250,6 +250,7 @@ def write_dicom(
     ds.WindowCenter = "2048"
     ds.WindowWidth = "4096"
     ds.LossyImageCompression = "00"
+    ds.BurnedInAnnotation = "NO"
     ds.PixelData = stored.tobytes()
     ds["PixelData"].VR = "OW"
 

@@ -461,6 +461,7 @@ def render(
         small = cv2.resize(src, (max(1, W // 8), max(1, H // 8)), interpolation=cv2.INTER_AREA)
         small = cv2.GaussianBlur(small, (0, 0), 60.0 / 8, borderType=cv2.BORDER_REPLICATE)
         scatter = cv2.resize(small, (W, H), interpolation=cv2.INTER_CUBIC).astype(np.float64)
+        np.clip(scatter, 0.0, None, out=scatter)  # cubic overshoot near zero (air) must not go negative
         ic = (min(H - 1, max(0, int(round(fcy)))), min(W - 1, max(0, int(round(fcx)))))
         norm = scatter[ic] if scatter[ic] > 1e-9 else max(float(scatter.max()), 1e-9)
         scatter *= s.scatter_to_primary * T0[ic] / norm
