@@ -420,6 +420,8 @@ def _polarity_score(sig: np.ndarray, inside: np.ndarray, sigma: float, noise: fl
 
     dog = ndi.gaussian_filter(sig, sigma, mode="nearest") - ndi.gaussian_filter(sig, 1.6 * sigma, mode="nearest")
     dog = dog / max(noise, 1e-12)
+    # the field edge makes a ring of false bright (or dark) responses: keep well inside it
+    inside = ndi.binary_erosion(inside, iterations=int(math.ceil(3.5 * sigma)) + 1)
     out = []
     for r in (-dog, dog):  # dark BBs are minima of the pixels
         mx = ndi.maximum_filter(r, size=max(3, int(2 * sigma) | 1), mode="nearest")
