@@ -197,12 +197,12 @@ def test_render_cli_writes_image_and_truth(tmp_path, fmt, suffix):
 @pytest.mark.parametrize(
     "args,message",
     [
-        (["--dose", "0"], "Invalid value for --dose: must be > 0 photons per pixel"),
-        (["--distractors", "60"], "Invalid value for --distractors: valid range is 0..50"),
-        (["--distortion-k1", "11"], "Invalid value for --distortion-k1: valid range is -10..10"),
-        (["--f-px", "-5"], "Invalid value for --f-px: must be > 0 px"),
+        (["--dose", "0"], "Invalid value for '--dose': must be > 0 photons per pixel"),
+        (["--distractors", "60"], "Invalid value for '--distractors': valid range is 0..50"),
+        (["--distortion-k1", "11"], "Invalid value for '--distortion-k1': valid range is -10..10"),
+        (["--f-px", "-5"], "Invalid value for '--f-px': must be > 0 px"),
         (["--format", "png", "--photometric", "MONOCHROME1"],
-         "Invalid value for --photometric: MONOCHROME1 applies to DICOM output only"),
+         "Invalid value for '--photometric': MONOCHROME1 applies to DICOM output only"),
     ],
 )
 def test_render_cli_usage_errors(tmp_path, args, message):

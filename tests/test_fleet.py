@@ -121,6 +121,6 @@ def test_render_fleet_cli(tmp_path):
     assert "give either --out FILE or --fleet DIR, not both" in res.stderr
     res = runner.invoke(app, ["render", "--fleet", str(tmp_path), "--serial", "E9999"])
     assert res.exit_code == 2
-    assert res.stderr == ("carmcheck render: usage error: Invalid value for --serial: the fleet's "
+    assert res.stderr == ("carmcheck render: usage error: Invalid value for '--serial': the fleet's "
                           "serials are E0284, E1272, E1938, E1090, E2706 (see 'carmcheck render "
                           "--help')\n")

@@ -41,7 +41,7 @@ class _Syntax(str, Enum):
 
 def _check(cond: bool, option: str, what: str) -> None:
     if not cond:
-        raise typer.BadParameter(what, param_hint=option)
+        raise typer.BadParameter(what, param_hint=f"'{option}'")
 
 
 @app.command("render")
@@ -104,7 +104,7 @@ def render_cmd(
 
     if fleet is not None:
         if out is not None:
-            raise typer.BadParameter("give either --out FILE or --fleet DIR, not both", param_hint="--fleet")
+            raise typer.BadParameter("give either --out FILE or --fleet DIR, not both", param_hint="'--fleet'")
         from carmcheck.export import write_fleet
         from carmcheck.fleet import PAIRS_PER_UNIT, SERIALS
         from carmcheck.phantom import load_phantom
@@ -114,7 +114,7 @@ def render_cmd(
                "the fleet's serials are " + ", ".join(SERIALS))
         ph = load_phantom(phantom_file) if phantom_file is not None else None
         total = (1 if serial else len(SERIALS)) * (1 if pair else PAIRS_PER_UNIT) * 2
-        with progress(total, "rendering the fleet") as advance:
+        with progress(total, "rendering the fleet", enabled=not json_out) as advance:
             written = write_fleet(fleet, phantom=ph, transfer_syntax="rle",
                                   serials=[serial] if serial else None,
                                   pairs=[pair] if pair else None,
@@ -125,12 +125,12 @@ def render_cmd(
             emit_json(summary)
         else:
             units = 1 if serial else len(SERIALS)
-            notice(f"wrote {len(written)} images of {units} unit{'s' if units > 1 else ''} to {fleet} "
+            notice(f"carmcheck: wrote {len(written)} images of {units} unit{'s' if units > 1 else ''} to {fleet} "
                    f"(truth sidecars beside them; {fleet / 'fleet.json'} holds the true intrinsics)")
         return
 
     if out is None:
-        raise typer.BadParameter("an output file is needed (or --fleet DIR)", param_hint="--out")
+        raise typer.BadParameter("an output file is needed (or --fleet DIR)", param_hint="'--out'")
     _check(pair is None, "--pair", "applies to --fleet only")
     serial = serial or "SIM0001"
     _check(width >= 16 and height >= 16 and width <= 8192 and height <= 8192,
@@ -187,4 +187,4 @@ def render_cmd(
         emit_json({"image": str(path), "truth": str(tpath), "view": v, "bbs": len(truth.bbs),
                    "bbs_inside_field": inside, "distractors": len(truth.distractors)})
     else:
-        notice(f"wrote {path} and {tpath}: {v}, {inside} of {len(truth.bbs)} BBs inside the field")
+        notice(f"carmcheck: wrote {path} and {tpath}: {v}, {inside} of {len(truth.bbs)} BBs inside the field")
