@@ -183,13 +183,14 @@ def demo(
         st = json.loads(so)
         failures += code == 1
         worst = max(st["levels"], key=lambda lv: (lv["focal_px"], lv["pp_px"]))
-        pp20 = [lv for lv in st["levels"] if lv["focal_px"] == worst["focal_px"]]
-        spread = max(lv["rmse_mm"]["mean"] for lv in pp20) - min(lv["rmse_mm"]["mean"] for lv in pp20)
+        same_f = [lv for lv in st["levels"] if lv["focal_px"] == worst["focal_px"]]
+        spread = max(lv["rmse_mm"]["mean"] for lv in same_f) - min(lv["rmse_mm"]["mean"] for lv in same_f)
         bound = "none" if st["bound_focal_px"] is None else f"±{st['bound_focal_px']:g} px"
         say(f"{s}: tolerance study {st['verdict']} in {time.perf_counter() - t0:.1f} s, bound "
             f"{bound}; at ±{worst['focal_px']:g} px / ±{worst['pp_px']:g} px RMSE mean "
-            f"{worst['rmse_mm']['mean']:.3f} mm, p95 {worst['rmse_mm']['p95']:.3f} mm; principal "
-            f"point 20->200 px changes the mean by {spread:.3f} mm")
+            f"{worst['rmse_mm']['mean']:.3f} mm, p95 {worst['rmse_mm']['p95']:.3f} mm; at "
+            f"±{worst['focal_px']:g} px focal the principal-point level changes the mean by "
+            f"{spread:.3f} mm")
 
         t0 = time.perf_counter()
         ap, lat = _check_pair(unit, phantom, work / "check")
