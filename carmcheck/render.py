@@ -244,6 +244,7 @@ def _box_chord(C, d, centre, half) -> np.ndarray:
         b = (centre[k] + half[k] - C[k]) / dk
         smin = np.maximum(smin, np.minimum(a, b))
         smax = np.minimum(smax, np.maximum(a, b))
+    smin = np.maximum(smin, 0.0)  # nothing behind the source counts (source inside the body)
     return np.clip(smax - smin, 0.0, None) * dnorm
 
 
@@ -255,15 +256,17 @@ def _cylinder_chord(C, d, centre, radius, half_height) -> np.ndarray:
     b = 2 * (ox * d[0] + oy * d[1])
     c = ox * ox + oy * oy - radius * radius
     disc = b * b - 4 * a * c
-    ok = (disc > 0) & (a > 1e-15)
+    axial = a <= 1e-15  # ray parallel to the axis: inside the radius everywhere or nowhere
+    ok = (disc > 0) & ~axial
     sq = np.sqrt(np.where(ok, disc, 0.0))
     a_safe = np.where(ok, a, 1.0)
-    s1 = np.where(ok, (-b - sq) / (2 * a_safe), np.inf)
-    s2 = np.where(ok, (-b + sq) / (2 * a_safe), -np.inf)
+    inside = axial & (c <= 0)
+    s1 = np.where(ok, (-b - sq) / (2 * a_safe), np.where(inside, -np.inf, np.inf))
+    s2 = np.where(ok, (-b + sq) / (2 * a_safe), np.where(inside, np.inf, -np.inf))
     dz = np.where(np.abs(d[2]) < 1e-15, 1e-15, d[2])
     za = (centre[2] - half_height - C[2]) / dz
     zb = (centre[2] + half_height - C[2]) / dz
-    smin = np.maximum(s1, np.minimum(za, zb))
+    smin = np.maximum(np.maximum(s1, np.minimum(za, zb)), 0.0)
     smax = np.minimum(s2, np.maximum(za, zb))
     return np.clip(smax - smin, 0.0, None) * dnorm
 
@@ -388,6 +391,12 @@ def render(
     R = np.asarray(R, float)
     t = np.asarray(t, float).reshape(3)
     H, W = int(shape[0]), int(shape[1])
+    if H < 1 or W < 1:
+        raise ValueError(f"image shape must be positive, got {shape}")
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError("K must be a finite 3 x 3 intrinsic matrix with positive focal lengths")
+    if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or not np.all(np.isfinite(t)):
+        raise ValueError("R must be a rotation matrix and t a finite 3-vector")
     k1 = float(s.distortion_k1)
     rays = _Rays(K, R, t, k1)
     C = rays.C

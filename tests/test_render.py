@@ -266,3 +266,30 @@ def test_cylinder_body_renders(ph):
                                                                      "size_mm": (120.0, 120.0, 110.0)})})
     r = _render(cyl, "AP", noise=False, background_amplitude=0.0)
     assert _centroid_errors(r).max() < 0.02
+
+
+def test_source_inside_the_body_counts_only_what_lies_ahead():
+    C = np.array([0.0, 0.0, 0.0])  # at the centre of the box
+    d = [np.array([0.0]), np.array([0.0]), np.array([1.0])]
+    assert _box_chord(C, d, np.zeros(3), np.array([10.0, 10.0, 20.0]))[0] == pytest.approx(20.0)
+    assert _cylinder_chord(C, d, np.zeros(3), 10.0, 20.0)[0] == pytest.approx(20.0)
+
+
+def test_bad_camera_is_a_value_error(ph):
+    R, t = view_pose("AP")
+    with pytest.raises(ValueError, match="K must be"):
+        render(ph, np.zeros((3, 3)), R, t, rng=np.random.default_rng(0))
+    with pytest.raises(ValueError, match="R must be"):
+        render(ph, _K("AP"), 2 * R, t, rng=np.random.default_rng(0))
+
+
+def test_cylinder_axis_ray_is_not_a_hole(ph):
+    """With an integer principal point one pixel's ray runs exactly along the cylinder's axis."""
+    cyl = ph.model_copy(update={"body": ph.body.model_copy(update={"shape": "cylinder"})})
+    R, t = view_pose("AP")
+    r = render(cyl, intrinsics(4800, 512.0, 500.0), R, t, settings=RenderSettings(
+        noise=False, background_amplitude=0.0, detector_blur_px=0.0, focal_spot_mm=0.0),
+        rng=np.random.default_rng(0))
+    centre = float(r.image[500, 512])
+    around = r.image[497:504, 509:516].astype(float)
+    assert abs(centre - np.median(around)) <= 2
