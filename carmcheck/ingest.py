@@ -268,7 +268,10 @@ def ingest_loaded(
     )
 
     def attempt(pol: str) -> Acquisition:
-        det = detect_bbs(loaded.pixels, diameter_px_range=diameter_px_range, polarity=pol)
+        try:
+            det = detect_bbs(loaded.pixels, diameter_px_range=diameter_px_range, polarity=pol)
+        except InputError as exc:  # blank / saturated: name the file (calibrate takes many)
+            raise InputError(f"{meta.path}: {exc.message}", hint=exc.hint) from exc
         return _match(det, phantom, K_guess, the_view, tuple(meta.shape), common)
 
     acq = attempt(polarity)
