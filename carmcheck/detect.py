@@ -60,6 +60,8 @@ REJECTION_REASONS = (
     "irregular",
 )
 
+#: at most this many blob candidates are refined (the strongest)
+MAX_CANDIDATES = 400
 #: centroid window: 1 inside this many R, tapering to 0 over the next 0.2 R
 WINDOW_START = 0.95
 #: background annulus from 1.35 R out to (1.35 + this) R
@@ -421,12 +423,17 @@ def _polarity_score(sig: np.ndarray, inside: np.ndarray, sigma: float, noise: fl
     dog = ndi.gaussian_filter(sig, sigma, mode="nearest") - ndi.gaussian_filter(sig, 1.6 * sigma, mode="nearest")
     dog = dog / max(noise, 1e-12)
     # the field edge makes a ring of false bright (or dark) responses: keep well inside it
-    inside = ndi.binary_erosion(inside, iterations=int(math.ceil(3.5 * sigma)) + 1)
+    n_in = inside.sum()
+    for it in range(int(math.ceil(3.5 * sigma)) + 1, 0, -1):
+        core = ndi.binary_erosion(inside, iterations=it)
+        if core.sum() >= 0.4 * n_in:  # a small field keeps more of itself
+            inside = core
+            break
     out = []
     for r in (-dog, dog):  # dark BBs are minima of the pixels
         mx = ndi.maximum_filter(r, size=max(3, int(2 * sigma) | 1), mode="nearest")
         peaks = r[(r == mx) & inside & (r > 0)]
-        top = np.sort(peaks)[::-1][:10]
+        top = np.sort(peaks)[::-1][:3]
         out.append(float(top.sum()))
     return out[0], out[1]
 
@@ -563,7 +570,11 @@ def detect_bbs(
         # small fraction of the contrast of the 5th strongest are anatomy or noise, not BBs
         con = _overview_contrast(norm, blobs)
         ref_con = float(np.sort(con)[::-1][min(4, len(con) - 1)])
-        blobs = blobs[con >= max(0.2 * ref_con, 0.0)]
+        keep = con >= max(0.2 * ref_con, 3.0)  # and >= 3 noise units of the overview
+        blobs, con = blobs[keep], con[keep]
+        if len(blobs) > MAX_CANDIDATES:  # bound the work on pathological images
+            top = np.sort(np.argsort(-con, kind="stable")[:MAX_CANDIDATES])
+            blobs = blobs[top]
     sig_img = sign * img  # BB-positive full-resolution signal
     zero_level = None
     if background == "multiplicative":
@@ -597,14 +608,27 @@ def detect_bbs(
     inside_px = None
     if field.kind != "full":
         inside_px = ndi.binary_erosion(field.mask((h, w)), iterations=3)
-    ref = _refine(
-        sig_img, np.column_stack([cx0, cy0]), r0, max_iter=max_iter, zero_level=zero_level, inside=inside_px
-    )
+    # the refinement's matrices are small: BLAS threads only add contention (x10 on a busy machine)
+    with _single_thread_blas():
+        ref = _refine(
+            sig_img, np.column_stack([cx0, cy0]), r0, max_iter=max_iter, zero_level=zero_level, inside=inside_px
+        )
     return _classify(
         ref, img, sig_img, field, (h, w), pol, pol_source, (dmin, dmax), s, noise_ov,
         snr_min=snr_min, roundness_min=roundness_min, shape_excess_max=shape_excess_max,
         edge_margin_px=edge_margin_px,
     )
+
+
+def _single_thread_blas():
+    """Context manager limiting BLAS to one thread (threadpoolctl), or a no-op without it."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - optional
+        import contextlib
+
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def _overview_contrast(norm: np.ndarray, blobs: np.ndarray) -> np.ndarray:
