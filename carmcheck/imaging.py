@@ -453,6 +453,14 @@ def _decode_dicom(ds, raw: bytes, p: Path, digest: str, frame: int | None):
     from pydicom.pixels import apply_color_lut, apply_modality_lut, pixel_array
 
     if not any(k in ds for k in ("PixelData", "FloatPixelData", "DoubleFloatPixelData")):
+        # a cut or damaged file also loses its pixel data: say so rather than "no pixel data"
+        if len(ds) == 0:
+            raise _corrupt(p, "nothing follows the file meta header")
+        for tag in ds.keys():
+            el = ds.get_item(tag)
+            want = getattr(el, "length", None)
+            if want not in (None, 0xFFFFFFFF) and el.value is not None and len(el.value) < want:
+                raise _corrupt(p, f"element {el.tag} announces {want} bytes, the file holds {len(el.value)}")
         raise InputError(
             f"DICOM file {p} has no pixel data (it may be a report, a structured document or a header-only export)",
             hint="export the image itself",
