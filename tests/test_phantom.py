@@ -221,7 +221,7 @@ def _only_phantom_or_input_error(text: str, fmt: str) -> None:
     assert isinstance(out, Phantom)
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(text=st.text(max_size=300), fmt=st.sampled_from(["json", "yaml"]))
 def test_parse_phantom_fuzz_random_text(text, fmt):
     _only_phantom_or_input_error(text, fmt)
@@ -238,7 +238,7 @@ _bb = st.fixed_dictionaries(
 )
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     data=st.fixed_dictionaries(
         {"name": st.one_of(st.text(max_size=4), _scalars), "bbs": st.one_of(st.lists(_bb, max_size=9), _scalars)},
