@@ -396,6 +396,34 @@ def _refine(
 # --------------------------------------------------------------------------------------------
 
 
+_PAIR_CACHE: dict[bytes, tuple] = {}
+
+
+def _pair_geometry(X: np.ndarray, beams: np.ndarray):
+    """Pair lengths (M, M) and, per beam, pair angles (M, M) and triangle-normal cosines (M, M, M).
+
+    Depends on the phantom alone: cached (a few phantoms per process at most).
+    """
+    key = X.tobytes() + beams.tobytes()
+    hit = _PAIR_CACHE.get(key)
+    if hit is not None:
+        return hit
+    V = X[None, :, :] - X[:, None, :]  # (M, M, 3): X_l - X_i
+    L = np.linalg.norm(V, axis=2)
+    Nrm = np.cross(V[:, :, None, :], V[:, None, :, :])  # normals of (i, l, m)
+    Nlen = np.linalg.norm(Nrm, axis=3)
+    angles = []
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for beam in beams:
+            phi = np.arccos(np.clip(np.abs(V @ beam) / np.where(L > 0, L, 1), 0, 1))
+            cosn = (Nrm @ beam) / np.where(Nlen > 0, Nlen, 1)
+            angles.append((phi, cosn))
+    if len(_PAIR_CACHE) > 8:
+        _PAIR_CACHE.clear()
+    _PAIR_CACHE[key] = (L, angles)
+    return L, angles
+
+
 class _Scene:
     """Everything fixed for one call: detections, phantom, camera guess, size compatibility."""
 
@@ -431,23 +459,14 @@ class _Scene:
         # a BB is seen along its own ray, up to the field angle away from the optical axis
         field = float(np.max(np.arccos(np.clip(self.rays[:, 2], -1, 1)))) if self.N else 0.0
         tau = min(max_tilt_rad + field + math.radians(3.0), math.pi / 2)
-        V = self.X[None, :, :] - self.X[:, None, :]  # (M, M, 3): X_l - X_i
-        L = np.linalg.norm(V, axis=2)
+        L, angles = _pair_geometry(self.X, self.beams)
         self.L_lo, self.L_hi, self.sense = [], [], []
-        # triangle normals (M, M, M, 3) of (i, l, m); M <= ~60 keeps this small
-        Nrm = np.cross(V[:, :, None, :], V[:, None, :, :])
-        Nlen = np.linalg.norm(Nrm, axis=3)
-        for beam in self.beams:
-            with np.errstate(invalid="ignore", divide="ignore"):
-                phi = np.arccos(np.clip(np.abs(V @ beam) / np.where(L > 0, L, 1), 0, 1))
+        # the normal within 90 deg - tau of the beam (either way) fixes the image sense
+        lim = math.cos(math.pi / 2 - tau) if tau < math.pi / 2 else 2.0
+        for phi, cosn in angles:
             self.L_lo.append(L * np.sin(np.clip(phi - tau, 0, math.pi / 2)))
             self.L_hi.append(L * np.sin(np.clip(phi + tau, 0, math.pi / 2)))
-            with np.errstate(invalid="ignore", divide="ignore"):
-                cosn = (Nrm @ beam) / np.where(Nlen > 0, Nlen, 1)
-            # the normal within 90 deg - tau of the beam (either way) fixes the image sense
-            lim = math.cos(math.pi / 2 - tau) if tau < math.pi / 2 else 2.0
-            sense = np.where(cosn >= lim, 1, np.where(cosn <= -lim, -1, 0)).astype(np.int8)
-            self.sense.append(sense)
+            self.sense.append(np.where(cosn >= lim, 1, np.where(cosn <= -lim, -1, 0)).astype(np.int8))
 
     def _build_grid(self, image_shape):
         from scipy.ndimage import distance_transform_edt
@@ -510,17 +529,13 @@ def _spread_subset(X: np.ndarray, k: int) -> np.ndarray:
 def _size_votes(d: np.ndarray, D: np.ndarray) -> list[float]:
     """Candidate log-magnifications (log px per mm), best supported first."""
     classes = np.unique(np.round(D, 6))
-    v = (np.log(d)[:, None] - np.log(classes)[None, :]).ravel()
-    owner = np.repeat(np.arange(d.size), classes.size)
-    order = np.argsort(v)
-    v, owner = v[order], owner[order]
-    cands = []
-    for k in range(v.size):
-        inside = np.abs(v - v[k]) <= _SIZE_LOG_TOL
-        cands.append((np.unique(owner[inside]).size, -float(np.ptp(v[inside])), float(np.median(v[inside]))))
-    cands.sort(key=lambda c: (-c[0], -c[1], c[2]))
+    v = np.log(d)[:, None] - np.log(classes)[None, :]  # (N, C)
+    cands = np.unique(v.ravel())
+    inside = np.abs(v[None, :, :] - cands[:, None, None]) <= _SIZE_LOG_TOL  # (K, N, C)
+    support = inside.any(axis=2).sum(axis=1)
     out: list[float] = []
-    for n, _, mu in cands:
+    for k in np.argsort(-support, kind="stable"):
+        mu = float(np.median(v[inside[k]]))
         if all(abs(mu - o) > _SIZE_LOG_TOL for o in out):
             out.append(mu)
         if len(out) == 3:
@@ -534,12 +549,15 @@ def _compat(scene: _Scene, mu: float | None) -> np.ndarray:
     return np.abs(np.log(scene.d)[:, None] - np.log(scene.D)[None, :] - mu) <= _SIZE_LOG_TOL
 
 
-def _detection_triples(scene: _Scene, compat: np.ndarray, rng, limit: int = 4000) -> np.ndarray:
-    """Detection triples worth a P3P, cheapest (fewest phantom pairings) and widest first."""
+def _detection_triples(scene: _Scene, compat: np.ndarray, rng, limit: int = 1500):
+    """Detection triples worth a P3P, cheapest (fewest phantom pairings) and widest first.
+
+    Returns the triples (T, 3) in that order and their sort keys (cost in bits, -width bucket).
+    """
     usable = np.nonzero(compat.any(axis=1))[0]
     n = usable.size
     if n < 3:
-        return np.zeros((0, 3), int)
+        return np.zeros((0, 3), int), np.zeros(0), np.zeros(0)
     total = n * (n - 1) * (n - 2) // 6
     if total <= limit:
         from itertools import combinations
@@ -561,7 +579,7 @@ def _detection_triples(scene: _Scene, compat: np.ndarray, rng, limit: int = 4000
     e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
     area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
     # well-conditioned: no short side, not flat (height relative to longest side)
-    quality = np.minimum(sides.min(axis=1), 2 * area / np.maximum(sides.max(axis=1), 1e-9)) / scene.span
+    quality = np.minimum(sides.min(axis=1), 2 * area / np.maximum(sides.max(axis=1), 1e-9)) / max(scene.span, 1e-9)
     keep = quality >= 0.12
     if not np.any(keep):
         keep = quality >= np.quantile(quality, 0.5)
@@ -571,7 +589,7 @@ def _detection_triples(scene: _Scene, compat: np.ndarray, rng, limit: int = 4000
     jitter = rng.random(tri.shape[0])
     # cost in whole bits first, then prefer wide triangles with a seeded shuffle among equals
     order = np.lexsort((jitter, -np.round(quality, 1), np.floor(cost)))
-    return tri[order]
+    return tri[order], np.floor(cost)[order], -np.round(quality, 1)[order]
 
 
 def _phantom_triples(scene: _Scene, compat: np.ndarray, tri: tuple) -> np.ndarray:
@@ -950,16 +968,22 @@ def match_bbs(
             continue
         pool = []
         early = None
-        triples = _detection_triples(scene, compat, rng)
+        triples, cost_bits, width = _detection_triples(scene, compat, rng)
         # without size classes one triple has M (M-1) (M-2) pairings: allow a few of them
         per_triple = max((_phantom_triples(scene, compat, tuple(int(v) for v in t)).shape[0] for t in triples[:3]), default=0)
         budget = max(max_hypotheses, 3 * per_triple)
-        start, step = 0, 1
-        while start < len(triples) and tried < budget:
-            # a growing slice of triples at a time; stop once a hypothesis explains most BBs
-            chunk = [tuple(int(v) for v in tri) for tri in triples[start : start + step]]
-            start += step
-            step = min(2 * step, 8)
+        done = np.zeros(len(triples), bool)
+        failures = np.zeros(N)
+        rank = np.arange(len(triples))
+        while not done.all() and tried < budget:
+            # the next few triples (about _BATCH / 2 pairings); a detection that was in triples
+            # leading nowhere is probably a distractor, so triples without it go first
+            rem = np.nonzero(~done)[0]
+            rem = rem[np.lexsort((rank[rem], width[rem], failures[triples[rem]].sum(axis=1), cost_bits[rem]))]
+            take = max(1, int(np.searchsorted(np.cumsum(2.0 ** cost_bits[rem]), _BATCH / 2)))
+            chunk_idx = rem[:take]
+            done[chunk_idx] = True
+            chunk = [tuple(int(v) for v in triples[k]) for k in chunk_idx]
             tried += run(compat, chunk, budget - tried, None)
             if pool and pool[0][1] >= max(MIN_BBS, n_min // 2):
                 fits = refine_pool(compat, limit=1)
@@ -970,6 +994,7 @@ def match_bbs(
                 if fits and fits[0].n >= n_min and (fits[0].rms <= max_rms_px or fits[0].n >= early_count):
                     early = fits[0]
                     break
+            np.add.at(failures, triples[chunk_idx].ravel(), 1.0)
         fits = [early] if early is not None else refine_pool(compat, limit=4)
         for fit in fits:
             if best is None or (acceptable(fit), fit.n, -fit.rms) > (acceptable(best), best.n, -best.rms):
