@@ -114,3 +114,15 @@ def test_fleet_rows_sorted_and_text():
     assert [r.serial for r in rep.rows] == ["E0284", "E1272"] and rep.any_fail
     text = fleet_text(rep)
     assert text.splitlines()[3].split()[-1] == "PASS" and text.splitlines()[4].split()[-1] == "FAIL"
+
+
+def test_an_unreadable_stored_result_is_a_registry_error():
+    import pytest
+
+    from carmcheck.errors import RegistryError
+
+    t0 = NOW - dt.timedelta(days=1)
+    bad = SimpleNamespace(id=9, serial="E0284", created_at=t0, carmcheck_version="9.9",
+                          result={"kind": "perturb"})
+    with pytest.raises(RegistryError, match="tolerance study 9 of E0284 .* cannot read"):
+        _report(cal_at=t0, study=bad)

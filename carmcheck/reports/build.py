@@ -108,20 +108,36 @@ def status_of(
     )
 
 
+def _parse(model: Any, rec: Any, what: str) -> Any:
+    from pydantic import ValidationError
+
+    from carmcheck.errors import RegistryError
+
+    try:
+        return model.model_validate(rec.result)
+    except ValidationError as exc:
+        raise RegistryError(
+            f"{what} {rec.id} of {rec.serial} (stored by carmcheck "
+            f"{getattr(rec, 'carmcheck_version', '?')}) is in a form this carmcheck cannot read: "
+            f"{exc.errors()[0]['msg']}",
+            hint="report it with a newer carmcheck, or rerun the study / check",
+        ) from exc
+
+
 def _study(rec: Any) -> StudySummary | None:
     if rec is None:
         return None
     return StudySummary(
         tolerance_study_id=rec.id,
         created_at=_utc(rec.created_at),
-        result=ToleranceStudy.model_validate(rec.result),
+        result=_parse(ToleranceStudy, rec, "tolerance study"),
     )
 
 
 def _checks(recs: Sequence[Any]) -> list[CheckSummary]:
     return [
         CheckSummary(
-            check_id=r.id, created_at=_utc(r.created_at), result=CheckResult.model_validate(r.result)
+            check_id=r.id, created_at=_utc(r.created_at), result=_parse(CheckResult, r, "check")
         )
         for r in recs
     ]
