@@ -36,7 +36,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -445,11 +445,18 @@ def run_levels(
     noise: ObservationNoise | None = None,
     engine: Engine = "opencv",
     on_level: Callable[[], None] | None = None,
+    map_fn: Callable[[Callable[[Any], Any], list[Any]], list[Any]] | None = None,
 ) -> list[LevelResult]:
     """:func:`run_level` and :func:`summarise_level` for each ``(focal_px, pp_px)`` in order.
 
-    ``on_level`` is called after each level (progress reporting).
+    ``on_level`` is called after each level (progress reporting). ``map_fn(func, items) -> list``
+    (in order), e.g. :func:`carmcheck.parallel.parallel_map` for ``--jobs``, runs the levels
+    instead of the plain loop (``on_level`` is then not called: the map reports progress); the
+    results are the same either way.
     """
+    if map_fn is not None:  # issue 7: levels in parallel processes
+        tasks = [(pair, float(f), float(c), draws, noise, engine) for f, c in levels]
+        return list(map_fn(_level_task, tasks))
     out = []
     for focal_px, pp_px in levels:
         metrics = run_level(pair, focal_px, pp_px, draws, noise=noise, engine=engine)
@@ -457,6 +464,13 @@ def run_levels(
         if on_level is not None:
             on_level()
     return out
+
+
+def _level_task(task: tuple) -> LevelResult:
+    """One level of :func:`run_levels` for a process pool (module level, so workers import it)."""
+    pair, focal_px, pp_px, draws, noise, engine = task
+    metrics = run_level(pair, focal_px, pp_px, draws, noise=noise, engine=engine)
+    return summarise_level(focal_px, pp_px, metrics)
 
 
 # --------------------------------------------------------------------------------------------

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -241,9 +241,15 @@ def levels_of(params: SimulationParams) -> list[tuple[float, float]]:
 
 
 def run_simulation(
-    params: SimulationParams, *, on_level: Callable[[], None] | None = None
+    params: SimulationParams,
+    *,
+    on_level: Callable[[], None] | None = None,
+    map_fn: Callable[[Callable[[Any], Any], list[Any]], list[Any]] | None = None,
 ) -> SimulationResult:
     """Build the scene and run every level.
+
+    ``map_fn`` runs the levels (e.g. in parallel processes; see :func:`montecarlo.run_levels`);
+    the result does not depend on it.
 
     Raises
     ------
@@ -258,6 +264,7 @@ def run_simulation(
     draws = draw_perturbations(rngs.perturbations, params.trials)
     noise = draw_noise(rngs.noise, params.trials, pair, params.noise_px)
     levels = run_levels(
-        pair, levels_of(params), draws, noise=noise, engine=params.engine, on_level=on_level
+        pair, levels_of(params), draws, noise=noise, engine=params.engine, on_level=on_level,
+        map_fn=map_fn,
     )
     return SimulationResult(points=scene.n_kept, params=params, levels=levels)

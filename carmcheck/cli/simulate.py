@@ -137,8 +137,13 @@ def check_plot_path(plot: Path | None) -> None:
         raise _bad("--plot", f"the directory {str(parent)!r} does not exist; valid: a FILE.png path")
 
 
-def run_and_show(params: Any, *, json_out: bool, plot: Path | None, note: str | None = None) -> None:
-    """Run the study with a progress bar (stderr, TTY only, never with JSON) and show the result."""
+def run_and_show(
+    params: Any, *, json_out: bool, plot: Path | None, note: str | None = None, jobs: int = 1
+) -> None:
+    """Run the study with a progress bar (stderr, TTY only, never with JSON) and show the result.
+
+    ``jobs > 1`` runs the levels in that many processes; the result is the same.
+    """
     from carmcheck.cli.output import emit_json, notice, progress
     from carmcheck.errors import InputError
     from carmcheck.simulation import TooFewPointsError, levels_of, run_simulation
@@ -146,7 +151,14 @@ def run_and_show(params: Any, *, json_out: bool, plot: Path | None, note: str | 
     n_levels = len(levels_of(params))
     try:
         with progress(n_levels, "simulating", enabled=not json_out) as advance:
-            result = run_simulation(params, on_level=advance)
+            map_fn = None
+            if jobs > 1:
+                from carmcheck.parallel import parallel_map
+
+                def map_fn(fn, items):
+                    return parallel_map(fn, items, jobs=jobs, on_result=lambda _: advance())
+
+            result = run_simulation(params, on_level=advance, map_fn=map_fn)
     except TooFewPointsError as exc:
         raise InputError(
             str(exc),
@@ -230,6 +242,17 @@ def simulate(
         "0", "--noise-px", metavar="SIGMA",
         help="Gaussian noise added to the 2D observations (px, >= 0; 0 = exact projections).",
     ),
+    engine: str = typer.Option(
+        "batched", "--engine", metavar="batched|opencv",
+        help=(
+            "Monte Carlo engine: batched (numpy, all trials of a level at once) or opencv (the "
+            "per-trial cv2 reference); they agree within 1e-4 mm / 1e-4 px."
+        ),
+    ),
+    jobs: str = typer.Option(
+        "1", "--jobs", metavar="N",
+        help="Processes to run the levels in (integer 1-256); the result does not depend on it.",
+    ),
     json_out: bool = typer.Option(False, "--json", help="Write the result as JSON to stdout (contract: docs/cli.md)."),
     plot: Path | None = typer.Option(
         None, "--plot", metavar="FILE.png",
@@ -262,9 +285,18 @@ def simulate(
         focal_levels_px=parse_levels("--focal-levels", focal_levels, below=min(f_ap, f_lat)),
         pp_levels_px=parse_levels("--pp-levels", pp_levels),
         noise_px=parse_number("--noise-px", noise_px, minimum=0, unit="px"),
+        engine=parse_engine(engine),
     )
+    n_jobs = parse_number("--jobs", jobs, integer=True, minimum=1, maximum=256)
     check_plot_path(plot)
 
     from carmcheck.simulation import SimulationParams
 
-    run_and_show(SimulationParams(**values), json_out=json_out, plot=plot)
+    run_and_show(SimulationParams(**values), json_out=json_out, plot=plot, jobs=n_jobs)
+
+
+def parse_engine(text: str) -> str:
+    """``batched`` or ``opencv``, or a usage error naming ``--engine``."""
+    if text not in ("batched", "opencv"):
+        raise _bad("--engine", f"{text!r} is not an engine; valid: batched or opencv")
+    return text
