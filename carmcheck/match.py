@@ -1052,8 +1052,15 @@ def _result(scene, phantom, perm, K, fit, runner, tried, n_min, max_rms_px, gate
     matched_bbs = {int(i) for i in fit.pairs[:, 0]}
     missing = [bb.id for i, bb in enumerate(phantom.bbs) if i not in matched_bbs]
     X, x = scene.X[fit.pairs[:, 0]], scene.x[fit.pairs[:, 1]]
-    R0, t0, _, r0 = _refine(fit.R, fit.t, scene.f0, scene.c, X, x, free_f=False)
-    rms_fixed = float(np.sqrt(np.mean(np.sum(r0 * r0, axis=1))))
+    # K held: an independent solve (carmcheck.pnp, SQPNP start + LM), own LM as the fallback
+    from carmcheck.pnp import solve_pnp
+
+    pnp = solve_pnp(K, X, x, max_rms_px=math.inf, max_err_px=math.inf)
+    if pnp.ok and math.isfinite(pnp.rms_px):
+        rms_fixed = float(pnp.rms_px)
+    else:
+        _, _, _, r0 = _refine(fit.R, fit.t, scene.f0, scene.c, X, x, free_f=False)
+        rms_fixed = float(np.sqrt(np.mean(np.sum(r0 * r0, axis=1))))
     beam = fit.R[2]
     cos = {v: float(beam @ b) for v, b in _BEAM.items()}
     view = max(cos, key=cos.get)

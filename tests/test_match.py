@@ -413,3 +413,38 @@ def test_result_round_trips_through_json(phantom):
     res = run(case, phantom)
     again = MatchResult.model_validate_json(res.model_dump_json())
     assert again.ids == res.ids and again.ok
+
+
+def test_pose_and_focal_refinement_matches_a_reference_solver():
+    """The matcher's LM (analytic Jacobian) against scipy's least_squares and carmcheck.pnp."""
+    from scipy.optimize import least_squares
+
+    from carmcheck.geometry import rodrigues
+    from carmcheck.match import _refine
+    from carmcheck.pnp import solve_pnp
+
+    rng = np.random.default_rng(20)
+    X = rng.uniform(-50, 50, (30, 3))
+    K_true = intrinsics(4800, 515, 508)
+    R, t = random_pose(rng, "AP")
+    x = project(K_true, R, t, X) + rng.normal(0, 0.2, (30, 2))
+    c = np.array([511.5, 511.5])
+    R0 = rotation_x(0.02) @ R
+    t0 = t + [3, -2, 25]
+
+    def resid(p):
+        P = X @ rodrigues(p[:3]).T + p[3:6]
+        return (p[6] * P[:, :2] / P[:, 2:3] + c - x).ravel()
+
+    import cv2
+
+    rv0 = cv2.Rodrigues(R0)[0].ravel()
+    ref = least_squares(resid, np.r_[rv0, t0, 5000.0], x_scale=np.r_[1e-3 * np.ones(3), np.ones(3), 10.0], xtol=1e-14, ftol=1e-14, gtol=1e-14)
+    Rm, tm, fm, r = _refine(R0, t0, 5000.0, c, X, x, free_f=True, iters=60)
+    assert abs(fm - ref.x[6]) < 0.05
+    assert np.sqrt(np.mean(np.sum(r**2, 1))) == pytest.approx(np.sqrt(np.mean(ref.fun**2) * 2), rel=1e-6)
+    # focal length held: the same optimum as carmcheck.pnp's solve (SQPNP start + OpenCV LM)
+    K = intrinsics(4800 * 1.04, 511.5, 511.5)
+    _, _, _, r = _refine(R0, t0, K[0, 0], c, X, x, free_f=False, iters=60)
+    pnp = solve_pnp(K, X, x, max_rms_px=math.inf, max_err_px=math.inf)
+    assert np.sqrt(np.mean(np.sum(r**2, 1))) == pytest.approx(pnp.rms_px, rel=1e-6)
