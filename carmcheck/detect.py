@@ -129,6 +129,14 @@ class FieldMask(BaseModel):
             return np.ones((oh, ow), bool)
         return _block_mean(self.mask(shape).astype(np.float32), s) > 0.999
 
+    def shrunk_mask(self, shape: tuple[int, int], margin_px: float) -> np.ndarray:
+        """Boolean (H, W) mask of pixel centres at least ``margin_px`` inside the field."""
+        if self.kind == "circle":
+            return self.model_copy(update={"radius_px": max(float(self.radius_px) - margin_px, 0.0)}).mask(shape)
+        from scipy import ndimage as ndi
+
+        return ndi.binary_erosion(self.mask(shape), iterations=max(1, int(round(margin_px))))
+
     def mask(self, shape: tuple[int, int]) -> np.ndarray:
         """Boolean (H, W) mask of pixel centres inside the field."""
         h, w = shape
@@ -253,6 +261,15 @@ def _block_mean(img: np.ndarray, s: int) -> np.ndarray:
     return cv2.resize(a[:hh, :ww], (ww // s, hh // s), interpolation=cv2.INTER_AREA)
 
 
+def _gauss(img: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian blur, edges replicated (OpenCV: several times faster than scipy.ndimage), float64."""
+    import cv2
+
+    k = 2 * int(math.ceil(4.0 * sigma)) + 1
+    return cv2.GaussianBlur(np.asarray(img, dtype=np.float64), (k, k), sigma, sigma,
+                            borderType=cv2.BORDER_REPLICATE)
+
+
 def _ds_to_full(idx: np.ndarray, s: int) -> np.ndarray:
     """Pixel index on an s-times block-mean overview -> full-resolution coordinate."""
     return idx * s + (s - 1) / 2.0
@@ -294,7 +311,7 @@ def find_field(pixels: np.ndarray) -> FieldMask:
     h, w = pixels.shape
     s = max(1, int(round(max(h, w) / 256)))
     ov = _block_mean(pixels, s).astype(np.float64)
-    sm = ndi.gaussian_filter(ov, 1.0, mode="nearest")
+    sm = _gauss(ov, 1.0)
     lo, hi = np.percentile(sm, [1.0, 99.0])
     rng = hi - lo
     if not rng > 0:
@@ -420,7 +437,7 @@ def _polarity_score(sig: np.ndarray, inside: np.ndarray, sigma: float, noise: fl
     """Strength of the strongest dark and bright blob-sized features, noise units."""
     from scipy import ndimage as ndi
 
-    dog = ndi.gaussian_filter(sig, sigma, mode="nearest") - ndi.gaussian_filter(sig, 1.6 * sigma, mode="nearest")
+    dog = _gauss(sig, sigma) - _gauss(sig, 1.6 * sigma)
     dog = dog / max(noise, 1e-12)
     # the field edge makes a ring of false bright (or dark) responses: keep well inside it
     n_in = inside.sum()
@@ -515,8 +532,8 @@ def detect_bbs(
     if field is None:
         field = find_field(img)
 
-    # overview for candidates: a BB stays >= ~3.5 overview pixels across
-    s = int(max(1, min(8, math.floor(dmin / 3.5))))
+    # overview for candidates: a BB stays >= ~2.5 overview pixels across
+    s = int(max(1, min(8, math.floor(dmin / 2.5))))
     ov = _block_mean(img, s).astype(np.float64)
     oh, ow = ov.shape
     ov_inside = field.overview_mask((h, w), s)
@@ -550,12 +567,12 @@ def detect_bbs(
     if core.any() and not core.all():
         cm = core.astype(np.float64)
         wide = 2.0 * sig_hi
-        smooth = ndi.gaussian_filter(norm * cm, wide, mode="nearest") / np.maximum(
-            ndi.gaussian_filter(cm, wide, mode="nearest"), 1e-6
+        smooth = _gauss(norm * cm, wide) / np.maximum(
+            _gauss(cm, wide), 1e-6
         )
         idx = ndi.distance_transform_edt(~core, return_distances=False, return_indices=True)
         norm = np.where(core, norm, smooth[idx[0], idx[1]])
-    num_sigma = int(min(12, max(4, math.ceil(math.log(sig_hi / sig_lo) / math.log(1.35)) + 1)))
+    num_sigma = int(min(12, max(4, math.ceil(math.log(sig_hi / sig_lo) / math.log(1.5)) + 1)))
     # threshold on the scale-normalised LoG, in noise units of its response at the smallest scale
     # and never below 2 % of the field's grey range (noise-free or very clean images)
     in_vals = norm[ov_inside]
@@ -570,7 +587,9 @@ def detect_bbs(
         # small fraction of the contrast of the 5th strongest are anatomy or noise, not BBs
         con = _overview_contrast(norm, blobs)
         ref_con = float(np.sort(con)[::-1][min(4, len(con) - 1)])
-        keep = con >= max(0.2 * ref_con, 3.0)  # and >= 3 noise units of the overview
+        # ... and at least half the per-pixel contrast-to-noise a BB needs (the overview's noise
+        # is s times lower than a pixel's)
+        keep = con >= max(0.2 * ref_con, 0.5 * snr_min * s, 3.0)
         blobs, con = blobs[keep], con[keep]
         if len(blobs) > MAX_CANDIDATES:  # bound the work on pathological images
             top = np.sort(np.argsort(-con, kind="stable")[:MAX_CANDIDATES])
@@ -596,8 +615,10 @@ def detect_bbs(
     cx0 = _ds_to_full(blobs[:, 1], s)
     r0 = np.clip(blobs[:, 2] * math.sqrt(2.0) * s, dmin / 2.0, dmax / 2.0)
 
-    # blobs clearly outside the field are not BBs we could use (nor report): drop them here
-    keep = field.inside_distance_px(np.column_stack([cx0, cy0]), (h, w)) >= -r0
+    # blobs centred outside the field, or closer to its edge than their radius plus the margin,
+    # are not analysed and not reported: the (vignetted, blurred) field edge itself answers the
+    # blob filter all along its length, and a BB there could not be used anyway
+    keep = field.inside_distance_px(np.column_stack([cx0, cy0]), (h, w)) >= r0 + edge_margin_px
     cx0, cy0, r0 = cx0[keep], cy0[keep], r0[keep]
     if len(r0) == 0:
         return DetectionResult(
@@ -607,7 +628,7 @@ def detect_bbs(
     # background annuli use only pixels well inside the field (its edge is blurred)
     inside_px = None
     if field.kind != "full":
-        inside_px = ndi.binary_erosion(field.mask((h, w)), iterations=3)
+        inside_px = field.shrunk_mask((h, w), 3.0)
     # the refinement's matrices are small: BLAS threads only add contention (x10 on a busy machine)
     with _single_thread_blas():
         ref = _refine(
@@ -714,7 +735,8 @@ def _refine_group(
     r_cap = (half - 2.0) / (1.4 + ANNULUS_WIDTH)
     off_i = np.arange(-half, half + 1)
     P = off_i.size
-    gy, gx = np.meshgrid(off_i.astype(np.float64), off_i.astype(np.float64), indexing="ij")
+    F = np.float32  # pixel arrays in single precision (memory bandwidth); sums and solves in double
+    gy, gx = np.meshgrid(off_i.astype(F), off_i.astype(F), indexing="ij")
     gx, gy = gx.ravel(), gy.ravel()  # pixel offsets from the patch centre, (P*P,)
     basis = np.stack([np.ones_like(gx), gx, gy], axis=1)  # (P*P, 3)
     quad = np.stack([np.ones_like(gx), gx, gy, gx * gx, gx * gy, gy * gy], axis=1)
@@ -728,15 +750,15 @@ def _refine_group(
         iy = np.clip(np.rint(centres[:, 1]).astype(np.int64), 0, h - 1)
         rows = np.clip(iy[:, None] + off_i[None, :], 0, h - 1)  # edge padding
         cols = np.clip(ix[:, None] + off_i[None, :], 0, w - 1)
-        patch = sig[rows[:, :, None], cols[:, None, :]].reshape(n, P * P).astype(np.float64)
+        patch = sig[rows[:, :, None], cols[:, None, :]].reshape(n, P * P).astype(F)
         nonlocal in_field
         if inside is not None:
             in_field = inside[rows[:, :, None], cols[:, None, :]].reshape(n, P * P)
         return patch, ix, iy
 
     def geometry(ix, iy, cen):
-        ox = (cen[:, 0] - ix)[:, None]
-        oy = (cen[:, 1] - iy)[:, None]
+        ox = (cen[:, 0] - ix).astype(F)[:, None]
+        oy = (cen[:, 1] - iy).astype(F)[:, None]
         dx = gx[None, :] - ox
         dy = gy[None, :] - oy
         return dx, dy, np.hypot(dx, dy)
@@ -753,16 +775,16 @@ def _refine_group(
     cross = (bmodel[:, pair_i] * bmodel[:, pair_j])  # (P*P, nb(nb+1)/2)
 
     def plane(patch, m):
-        mf = m.astype(np.float64)
-        q = mf @ cross
+        mf = m.astype(F)
+        q = (mf @ cross).astype(np.float64)
         A = np.empty((n, nb, nb))
         A[:, pair_i, pair_j] = q
         A[:, pair_j, pair_i] = q
         # scale-free regularisation keeps a thin annulus well posed
         A += np.eye(nb)[None] * (1e-9 * np.maximum(q[:, :1], 1.0))[:, :, None]
-        bvec = (mf * patch) @ bmodel
+        bvec = ((mf * patch) @ bmodel).astype(np.float64)
         coef = np.linalg.solve(A, bvec[..., None])[..., 0]
-        return coef @ bmodel.T  # (N, P*P)
+        return (coef.astype(F) @ bmodel.T)  # (N, P*P)
 
     def background(patch, rho, Rad):
         r_in = 1.35 * Rad[:, None]
@@ -787,6 +809,8 @@ def _refine_group(
     ok = np.ones(n, bool)
     converged = np.zeros(n, bool)
     res = None
+    active = np.ones(n, bool)  # candidates still being iterated (runaways are frozen)
+    recentred = 0
     for it in range(max_iter):
         dx, dy, rho = geometry(ix, iy, c)
         if it < 2 or res is None:  # the plane hardly changes once the centre is within ~1 px
@@ -794,20 +818,25 @@ def _refine_group(
             peak = _central_mean(res, rho, R)
             above = (res >= 0.5 * peak[:, None]) & (rho <= 1.3 * R[:, None])
             r50 = np.sqrt(np.count_nonzero(above, axis=1) / math.pi)
-            R = np.where((peak > 0), np.clip(r50 / _HALF_MAX_S, 1.0, r_cap), R)
+            R = np.where((peak > 0) & active, np.clip(r50 / _HALF_MAX_S, 1.0, r_cap), R)
         rw = res * _window(rho, R)
-        sums = rw @ basis  # (N, 3): sum w, sum w gx, sum w gy
+        sums = (rw @ basis).astype(np.float64)  # (N, 3): sum w, sum w gx, sum w gy
         ok = sums[:, 0] > 0
         safe = np.where(ok, sums[:, 0], 1.0)
         new = np.column_stack([ix + sums[:, 1] / safe, iy + sums[:, 2] / safe])
-        new[~ok] = c[~ok]
+        upd = ok & active
+        new[~upd] = c[~upd]
         shift = np.hypot(*(new - c).T)
         c = new
-        if np.any(shift > 1.0):  # re-centre the patches and refit the background
+        # a candidate that wandered off its start is not a BB: stop iterating it
+        active &= np.hypot(*(c - start).T) <= np.maximum(R, 3.0)
+        off_centre = np.hypot(c[:, 0] - ix, c[:, 1] - iy)
+        if recentred < 2 and np.any(active & (off_centre > 2.5)):  # re-centre the patches
             patch, ix, iy = extract(c)
             res = None
+            recentred += 1
         converged = (shift < 1e-3) & ok
-        if it >= 2 and np.all(converged | ~ok):
+        if it >= 2 and np.all(converged | ~upd):
             break
 
     # final figures at the final centre
@@ -822,7 +851,7 @@ def _refine_group(
     # roundness from second moments of the positive signal inside 0.9 R (excludes a touching
     # neighbour, keeps a screw crossing the blob)
     wp = np.where(rho <= 0.9 * R[:, None], np.clip(res, 0, None), 0.0)
-    mom = wp @ quad  # sums of w, w x, w y, w xx, w xy, w yy (patch-centred)
+    mom = (wp @ quad).astype(np.float64)  # sums of w, w x, w y, w xx, w xy, w yy (patch-centred)
     m0 = np.maximum(mom[:, 0], 1e-12)
     mx, my = mom[:, 1] / m0, mom[:, 2] / m0
     sxx = mom[:, 3] / m0 - mx**2
@@ -844,8 +873,8 @@ def _refine_group(
 
 def _window(rho: np.ndarray, R: np.ndarray) -> np.ndarray:
     """1 inside 1.1 R, smooth (cubic) taper to 0 at 1.3 R; rho (N, M), R (N,)."""
-    a = WINDOW_START * R[:, None]
-    t = np.clip((rho - a) / (0.2 * R[:, None]), 0.0, 1.0)
+    a = (WINDOW_START * R).astype(rho.dtype)[:, None]
+    t = np.clip((rho - a) / (0.2 * R).astype(rho.dtype)[:, None], 0.0, 1.0)
     return 1.0 - t * t * (3.0 - 2.0 * t)
 
 

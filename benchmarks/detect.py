@@ -1,0 +1,175 @@
+"""Detection benchmark: localisation error, recall, false detections / matches and time, on renders.
+
+Run from the repository root::
+
+    python benchmarks/detect.py            # 6 images per condition (a few minutes on a loaded machine)
+    python benchmarks/detect.py --quick    # 2 images per condition
+
+Images are rendered with truth (``carmcheck.render``) in the fleet geometry (1024 x 1024, f = 4800 /
+4850 px, source-to-isocentre 650 mm, the bundled 36-BB phantom with 2 and 4 mm BBs, II field radius
+490 px, anatomy-like background, scatter, vignetting, focal-spot + II blur, Poisson noise), AP and
+LAT alternating, each phantom placement shifted up to +-10 mm and rotated in-plane at random. The
+conditions: dose 3000 (default) and 750 (a quarter) photons/pixel, 0 or 6 distractors (screws,
+clips), tilt 0 or 15 deg about the two axes across the beam.
+
+Per condition it prints, for carmcheck's detector and, on the same images, plain ``blob_log``
+centres and OpenCV ``SimpleBlobDetector`` centres:
+
+- RMS / p95 localisation error (px) over the BBs each method found, against the projected centre;
+- recall over the *usable* BBs (shadow wholly inside the field, not overlapping another BB, not
+  covered by a distractor); found = a detection within 2 px;
+- false detections: accepted detections not within 2 px of any BB (a distractor or noise passed on);
+- for carmcheck only: false matches (an id that is not the BB there), matched BBs, refused matches,
+  detection and matching time per image (CPU ms, single-threaded BLAS set below).
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import math  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+from scipy.spatial import cKDTree  # noqa: E402
+
+from carmcheck.detect import detect_bbs, expected_diameter_range_px  # noqa: E402
+from carmcheck.fleet import NOMINAL_F_PX, SOURCE_ISO_MM, Placement, view_pose  # noqa: E402
+from carmcheck.geometry import intrinsics  # noqa: E402
+from carmcheck.match import match_bbs  # noqa: E402
+from carmcheck.phantom import default_phantom  # noqa: E402
+from carmcheck.render import RenderSettings, render  # noqa: E402
+
+FOUND_PX = 2.0
+
+
+def blob_log_centres(img: np.ndarray, drange: tuple[float, float]) -> np.ndarray:
+    """Plain scikit-image blob_log on the full-resolution, inverted, normalised image."""
+    from skimage.feature import blob_log
+
+    a = img.astype(np.float64)
+    a = (a.max() - a) / max(np.ptp(a), 1e-12)
+    blobs = blob_log(a, min_sigma=drange[0] / 2 / math.sqrt(2), max_sigma=drange[1] / 2 / math.sqrt(2),
+                     num_sigma=8, threshold=0.05)
+    return blobs[:, [1, 0]].astype(float) if len(blobs) else np.empty((0, 2))
+
+
+def simple_blob_centres(img: np.ndarray, drange: tuple[float, float]) -> np.ndarray:
+    """OpenCV SimpleBlobDetector on the 8-bit image, dark blobs in the BB area range."""
+    import cv2
+
+    a = img.astype(np.float64)
+    lo, hi = np.percentile(a, [0.5, 99.5])
+    u8 = np.clip((a - lo) / max(hi - lo, 1e-12) * 255, 0, 255).astype(np.uint8)
+    p = cv2.SimpleBlobDetector_Params()
+    p.filterByColor, p.blobColor = True, 0
+    p.filterByArea = True
+    p.minArea = math.pi * (drange[0] / 2) ** 2 * 0.5
+    p.maxArea = math.pi * (drange[1] / 2) ** 2 * 1.5
+    p.filterByCircularity, p.minCircularity = True, 0.7
+    p.filterByInertia, p.minInertiaRatio = True, 0.5
+    p.filterByConvexity = False
+    kps = cv2.SimpleBlobDetector_create(p).detect(u8)
+    return np.array([k.pt for k in kps], dtype=float).reshape(-1, 2)
+
+
+def score(points: np.ndarray, truth: np.ndarray, usable: np.ndarray) -> dict:
+    if len(points) == 0:
+        return {"err": np.empty(0), "found": 0, "false": 0, "usable": int(usable.sum()), "j": np.empty(0, int), "d": np.empty(0)}
+    d, j = cKDTree(truth).query(points)
+    hit = d < FOUND_PX
+    found = set(j[hit]) & set(np.nonzero(usable)[0])
+    return {"err": d[hit & usable[j]], "found": len(found), "false": int((~hit).sum()),
+            "usable": int(usable.sum()), "j": j, "d": d}
+
+
+def scene(k: int, dose: float, distractors: int, tilt_deg: float, rng: np.random.Generator):
+    view = "AP" if k % 2 == 0 else "LAT"
+    tilt = (tilt_deg * rng.choice([-1, 1]), tilt_deg * rng.choice([-1, 1]), rng.uniform(0, 360))
+    if view == "LAT":  # tilt about the axes across the LAT beam (phantom y, z), in-plane about x
+        tilt = (rng.uniform(0, 360), tilt[0], tilt[1])
+    pl = Placement(shift_mm=tuple(rng.uniform(-10, 10, 3)), tilt_deg=tilt)
+    R, t = view_pose(view, placement=pl)
+    K = intrinsics(NOMINAL_F_PX[view], 511.5, 511.5)
+    s = RenderSettings(dose=dose, distractors=distractors)
+    return view, K, render(default_phantom(), K, R, t, settings=s, rng=rng)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--images", type=int, default=None)
+    args = ap.parse_args()
+    n = args.images or (2 if args.quick else 6)
+    ph = default_phantom()
+    drange = expected_diameter_range_px(ph.diameters_mm, 4800.0, source_object_mm_range=(0.85 * SOURCE_ISO_MM, 1.2 * SOURCE_ISO_MM), tolerance=0.15)
+    print(f"# {n} images per condition, diameter range {drange[0]:.1f}-{drange[1]:.1f} px, "
+          f"single-threaded BLAS; CPU ms per image")
+    header = ("condition", "method", "RMS px", "p95 px", "recall", "false det", "false match",
+              "matched", "refused", "detect ms", "match ms")
+    print(" | ".join(header))
+    rows = []
+    for dose in (3000.0, 750.0):
+        for distractors in (0, 6):
+            for tilt in (0.0, 15.0):
+                rng = np.random.default_rng(int(dose) * 100 + distractors * 10 + int(tilt))
+                acc = {m: {"err": [], "found": 0, "usable": 0, "false": 0} for m in ("carmcheck", "blob_log", "SimpleBlobDetector")}
+                fm = matched = refused = 0
+                t_det: list[float] = []
+                t_match: list[float] = []
+                for k in range(n):
+                    view, K, r = scene(k, dose, distractors, tilt, rng)
+                    img = r.image.astype(np.float32)
+                    truth = np.array([[np.nan, np.nan] if b.x is None else [b.x, b.y] for b in r.truth.bbs])
+                    usable = np.array([b.inside_field and not b.overlapped and not b.occluded and b.x is not None
+                                       for b in r.truth.bbs])
+                    truth = np.where(np.isfinite(truth), truth, -1e6)
+                    c0 = time.process_time()
+                    det = detect_bbs(img, diameter_px_range=drange)
+                    c1 = time.process_time()
+                    m = match_bbs(det.points_px(), ph, K, diameters_px=det.diameters_px(), view_hint=view,
+                                  image_shape=img.shape) if len(det.bbs) >= 6 else None
+                    c2 = time.process_time()
+                    t_det.append((c1 - c0) * 1e3)
+                    t_match.append((c2 - c1) * 1e3)
+                    sc = score(det.points_px(), truth, usable)
+                    if m is None or not m.ok:
+                        refused += 1
+                    else:
+                        for bid, jj, dd in zip(m.ids, sc["j"], sc["d"]):
+                            if bid is None:
+                                continue
+                            matched += 1
+                            if dd >= FOUND_PX or r.truth.bbs[jj].id != bid:
+                                fm += 1
+                    for name, pts in (("carmcheck", det.points_px()), ("blob_log", blob_log_centres(img, drange)),
+                                      ("SimpleBlobDetector", simple_blob_centres(img, drange))):
+                        s = sc if name == "carmcheck" else score(pts, truth, usable)
+                        a = acc[name]
+                        a["err"].extend(s["err"].tolist())
+                        a["found"] += s["found"]
+                        a["usable"] += s["usable"]
+                        a["false"] += s["false"]
+                cond = f"dose {int(dose)}, {distractors} distr, tilt {int(tilt)}"
+                for name, a in acc.items():
+                    e = np.asarray(a["err"])
+                    rms = float(np.sqrt(np.mean(e**2))) if e.size else float("nan")
+                    p95 = float(np.percentile(e, 95)) if e.size else float("nan")
+                    row = [cond, name, f"{rms:.3f}", f"{p95:.3f}", f"{100 * a['found'] / max(a['usable'], 1):.1f}%",
+                           str(a["false"])]
+                    if name == "carmcheck":
+                        row += [str(fm), str(matched), f"{refused}/{n}",
+                                f"{np.median(t_det):.0f} (max {max(t_det):.0f})",
+                                f"{np.median(t_match):.0f} (max {max(t_match):.0f})"]
+                    else:
+                        row += ["", "", "", "", ""]
+                    rows.append(row)
+                    print(" | ".join(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
