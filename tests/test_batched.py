@@ -386,10 +386,14 @@ def test_simulate_bad_engine_or_jobs_exit_2(runner, args, message):
 # ------------------------------------------------------------------------------------------
 # start-up: the CLI imports no heavy library until a command needs it
 
-HEAVY = ("cv2", "skimage", "pydicom", "matplotlib", "scipy")
+# the libraries the brief names, plus numpy and pydantic: --help needs neither, and importing
+# pydantic and building result schemas at import cost ~0.1 s of the 0.3 s budget
+HEAVY = ("cv2", "skimage", "pydicom", "matplotlib", "scipy", "numpy", "pydantic")
 
 
-@pytest.mark.parametrize("argv", [["--help"], ["simulate", "--help"], ["perturb", "--help"]])
+@pytest.mark.parametrize(
+    "argv", [["--help"], ["simulate", "--help"], ["perturb", "--help"], ["detect", "--help"]]
+)
 def test_cli_start_up_imports_no_heavy_library(argv):
     code = (
         "import sys\n"

@@ -4,62 +4,10 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Literal
 
 import typer
-from pydantic import BaseModel, ConfigDict
 
 from carmcheck.cli.app import app
-
-
-class DetectedBB(BaseModel):
-    model_config = ConfigDict(frozen=True)
-
-    x: float
-    y: float
-    diameter_px: float
-    contrast: float
-    snr: float
-    id: str | None
-    roundness: float
-    fit_residual: float
-    residual_px: float | None = None
-
-
-class RejectedBlob(BaseModel):
-    model_config = ConfigDict(frozen=True)
-
-    x: float
-    y: float
-    reason: str
-
-
-class MatchSummary(BaseModel):
-    model_config = ConfigDict(frozen=True)
-
-    matched: int
-    missing: list[str]
-    rms_px: float
-
-
-class DetectOutput(BaseModel):
-    """The ``carmcheck detect --json`` document (docs/cli.md)."""
-
-    model_config = ConfigDict(frozen=True)
-
-    image: str
-    sha256: str
-    shape: tuple[int, int]
-    polarity: Literal["dark", "bright"]
-    view: Literal["AP", "LAT"] | None
-    view_source: Literal["option", "tags", "match"] | None
-    field: dict
-    diameter_px_range: tuple[float, float]
-    f_guess_px: float
-    bbs: list[DetectedBB]
-    rejected: list[RejectedBlob]
-    match: MatchSummary | None
-    notes: list[str]
 
 
 def _bad(option: str, message: str) -> typer.BadParameter:
@@ -124,6 +72,7 @@ def detect_command(
     Exit 0 when the BBs were found and matched (or --no-match), 3 when the image cannot be used,
     no BBs are found, or the match cannot be trusted (the reason is printed).
     """
+    from carmcheck.cli.detect_models import DetectedBB, DetectOutput, MatchSummary, RejectedBlob
     from carmcheck.cli.output import console, emit_json, notice
     from carmcheck.errors import AnalysisError
     from carmcheck.phantom import MIN_BBS, default_phantom, load_phantom
