@@ -134,6 +134,8 @@ def summarise(out: dict) -> dict:
             "calibrations": len(fl),
             "max_abs_f_rel_err_pct": 100 * max(abs(r["f_rel_err"]) for r in fl),
             "max_pp_err_px": max(r["pp_err_px"] for r in fl),
+            "max_abs_cx_cy_err_px": max(max(abs(r["err"]["cx"]), abs(r["err"]["cy"])) for r in fl),
+            "max_abs_z": max(max(abs(v) for v in r["z"].values()) for r in fl),
             "within_targets": sum(abs(r["f_rel_err"]) <= 0.003 and r["pp_err_px"] <= 5 for r in fl),
             "median_std_f_px": float(np.median([r["std"]["f"] for r in fl])),
             "median_rms_px": float(np.median([r["rms_px"] for r in fl])),
@@ -153,7 +155,7 @@ def summarise(out: dict) -> dict:
             },
             "by_view_sd_err_px": {
                 view: {k: float(np.std([r["err"][k] for r in rp if r["view"] == view], ddof=1)) for k in ("f", "cx", "cy")}
-                for view in ("AP", "LAT")
+                for view in ("AP", "LAT") if sum(r["view"] == view for r in rp) > 1
             },
             "by_view_median_std_px": {
                 view: {k: float(np.median([r["std"][k] for r in rp if r["view"] == view])) for k in ("f", "cx", "cy")}

@@ -278,7 +278,7 @@ def test_distortion_adds_k1_k2(tmp_path):
     "args, message",
     [
         (["--pixel-spacing", "0"], "carmcheck calibrate: usage error: Invalid value for --pixel-spacing: 0 is outside the valid range 0.01 to 5 mm"),
-        ([], "carmcheck calibrate: usage error: Invalid value for FILES: give at least one image file or directory"),
+        ([], "carmcheck calibrate: usage error: Invalid value for FILES_OR_DIRS: give at least one image file or directory"),
     ],
 )
 def test_usage_errors(tmp_path, args, message):

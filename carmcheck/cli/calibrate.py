@@ -143,7 +143,7 @@ def _render(serial: str, phantom_name: str, cals: dict, stored: dict, no_baselin
 def calibrate_command(
     files: Optional[list[Path]] = typer.Argument(
         None, help="Images or directories of images (each directory: every image file in it).",
-        show_default=False,
+        metavar="FILES_OR_DIRS", show_default=False,
     ),
     ap: list[Path] = typer.Option(
         [], "--ap", help="An AP image whose tags do not say the view (repeatable).",
@@ -155,7 +155,7 @@ def calibrate_command(
     ),
     serial: Optional[str] = typer.Option(
         None, "--serial", help="C-arm serial when the files have no DeviceSerialNumber.",
-        show_default=False,
+        metavar="SERIAL", show_default=False,
     ),
     phantom_file: Optional[Path] = typer.Option(
         None, "--phantom", help="Phantom definition (JSON/YAML); default: the bundled phantom.",
@@ -195,7 +195,7 @@ def calibrate_command(
             f"{sorted(both)[0]} is given as both AP and LAT", param_hint="--ap/--lat"
         )
     if not (files or ap or lat):
-        raise typer.BadParameter("give at least one image file or directory", param_hint="FILES")
+        raise typer.BadParameter("give at least one image file or directory", param_hint="FILES_OR_DIRS")
 
     from carmcheck.calibrate import calibrate_view
     from carmcheck.cli.output import notice, progress
@@ -264,6 +264,9 @@ def calibrate_command(
             hint=f"add the {missing[0]} images (or mark them with --{missing[0].lower()})",
         )
 
+    for v in VIEWS:  # every image matched before any notice about the views: one error line
+        for a in by_view[v]:
+            a.require_matched()
     cals = {}
     for v in VIEWS:
         group = by_view[v]
