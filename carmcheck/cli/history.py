@@ -30,7 +30,8 @@ def db_option() -> Any:
     ``resolve_db_path(db)``, which apply the precedence --db > $CARMCHECK_DB > default.
     """
     return typer.Option(
-        None, "--db", help=DB_OPTION_HELP, metavar="PATH", dir_okay=False, show_default=False
+        None, "--db", help=DB_OPTION_HELP, metavar="PATH", dir_okay=False, show_default=False,
+        readable=False,  # the registry says why it cannot read a file (exit 3), not click (exit 2)
     )
 
 
