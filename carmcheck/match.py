@@ -748,7 +748,7 @@ def _refine_hypothesis(scene, compat, R, t, gate_px, min_gate_px, *, iters: int 
     return fit
 
 
-def _fail_result(scene_or_none, n_det: int, reason: str, hint: str, **kw) -> MatchResult:
+def _fail_result(n_det: int, reason: str, hint: str, **kw) -> MatchResult:
     return MatchResult(ok=False, reason=reason, hint=hint, ids=[None] * n_det, **kw)
 
 
@@ -843,7 +843,6 @@ def match_bbs(
     base = dict(min_matched=n_min, gate_px=gate_px, missing=list(phantom.ids))
     if N < n_min:
         return _fail_result(
-            None,
             N,
             f"only {N} BB-like blobs were detected but {n_min} of the phantom's {M} BBs must match",
             "check that the phantom is in the field and the detection size range (--bb-diameter-px)",
@@ -880,7 +879,7 @@ def match_bbs(
     enumerated: set[tuple] = set()
     early_count = math.ceil(0.7 * min(M, N))
 
-    def run(compat, triples, budget, stop_at):
+    def run(compat, triples, budget):
         """P3P + scoring over the triples' phantom pairings; returns the hypotheses tried."""
         nonlocal pool
         used = 0
@@ -927,9 +926,7 @@ def match_bbs(
             queued += ph.shape[0]
             used += ph.shape[0]
             if queued >= _BATCH:
-                top = flush()
-                if stop_at is not None and top is not None and top >= stop_at:
-                    break
+                flush()
         flush()
         return used
 
@@ -984,7 +981,7 @@ def match_bbs(
             chunk_idx = rem[:take]
             done[chunk_idx] = True
             chunk = [tuple(int(v) for v in triples[k]) for k in chunk_idx]
-            tried += run(compat, chunk, budget - tried, None)
+            tried += run(compat, chunk, budget - tried)
             if pool and pool[0][1] >= max(MIN_BBS, n_min // 2):
                 fits = refine_pool(compat, limit=1)
                 # an acceptable fit of half the phantom or more is the answer (a wrong pose of an
@@ -1004,7 +1001,6 @@ def match_bbs(
 
     if best is None:
         return _fail_result(
-            scene,
             N,
             f"no pose of phantom {phantom.name!r} explains the {N} detections "
             f"(need {n_min} of its {M} BBs)",
@@ -1026,7 +1022,7 @@ def match_bbs(
                 extra.append(tri)
                 if len(extra) == 1:
                     break
-        tried += run(compat, extra, 10 * max_hypotheses, None)
+        tried += run(compat, extra, 10 * max_hypotheses)
     rivals = refine_pool(compat, limit=3, exclude=best, min_count=max(4, int(0.5 * ambiguity_ratio * best.n)))
     runner = None
     for fit in rivals:
