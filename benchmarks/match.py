@@ -87,6 +87,9 @@ def main() -> None:
     default = default_phantom()
     rand = random_phantom(np.random.default_rng(123))
     other = random_phantom(np.random.default_rng(7), n=36, n_large=12, name="other")
+    # one untimed call first: the imports it triggers (scipy.optimize, cv2) are not matching time
+    warm = make_case(np.random.default_rng(0), default)
+    match_bbs(warm["points"], default, warm["K_guess"], diameters_px=warm["diameters"], image_shape=IMAGE)
     print(f"numpy {np.__version__}, python {sys.version.split()[0]}, load {os.getloadavg()[0]:.1f}")
     print()
     print("| scenario | cases | ok | refused | wrong ids | BBs matched | CPU ms p50/p90/max | wall ms p50/p90/max | hypotheses p50/max |")

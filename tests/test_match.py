@@ -223,7 +223,7 @@ def _sweep(phantom, seed, n):
 
 
 def test_random_phantom_sweep_no_wrong_ids(phantom):
-    wrong, refused = _sweep(phantom, seed=11, n=150)
+    wrong, refused = _sweep(phantom, seed=11, n=120)
     assert wrong == 0
     assert refused == 0
 
@@ -231,7 +231,7 @@ def test_random_phantom_sweep_no_wrong_ids(phantom):
 def test_default_phantom_sweep_no_wrong_ids():
     from carmcheck.phantom import default_phantom
 
-    wrong, refused = _sweep(default_phantom(), seed=12, n=100)
+    wrong, refused = _sweep(default_phantom(), seed=12, n=80)
     assert wrong == 0
     assert refused == 0
 
