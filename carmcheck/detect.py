@@ -461,7 +461,7 @@ def detect_bbs(
     diameter_px_range: tuple[float, float],
     polarity: Literal["auto", "dark", "bright"] = "auto",
     field: FieldMask | None = None,
-    snr_min: float = 3.0,
+    snr_min: float = 6.0,
     roundness_min: float = 0.8,
     shape_excess_max: float = 0.15,
     edge_margin_px: float = 4.0,
@@ -958,12 +958,12 @@ def _classify(
             reason[i] = "did not converge"
         elif sat_frac[i] > 0.25:
             reason[i] = "saturated"
+        elif ref["roundness"][i] < roundness_min:  # before contrast: a screw crossing the
+            reason[i] = "elongated"  # background annulus loses contrast but stays elongated
         elif snr[i] < snr_min:
             reason[i] = "low contrast"
         elif not (0.75 * dmin <= diam[i] <= 1.25 * dmax):
             reason[i] = "wrong size"
-        elif ref["roundness"][i] < roundness_min:
-            reason[i] = "elongated"
     # duplicates: two candidates that converged onto one blob
     alive = [i for i in range(n) if reason[i] is None]
     alive.sort(key=lambda i: (-snr[i], i))
