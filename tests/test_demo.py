@@ -45,7 +45,7 @@ def test_demo_orchestrates_every_step(tmp_path, monkeypatch):
     out = tmp_path / "out"
     db = tmp_path / "demo.sqlite"
     res = runner.invoke(app, ["demo", "--data", str(data), "--serial", "E0284", "--trials", "10",
-                              "--out-dir", str(out), "--db", str(db)])
+                              "--jobs", "1", "--out-dir", str(out), "--db", str(db)])
     assert res.exit_code == 0, res.output
     text = res.stdout
     assert re.search(r"^E0284: calibrated in [\d.]+ s: AP f 47\d\d\.\d ± ", text, re.M)

@@ -13,6 +13,7 @@ import contextlib
 import io
 import json
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
@@ -22,6 +23,7 @@ from carmcheck.cli.app import app
 
 #: trials per level and pair in the demo (perturb's own default is 1000)
 DEMO_TRIALS = 200
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
 
 
 def locate_fleet(data: Path | None) -> Path | None:
@@ -79,6 +81,123 @@ def _check_pair(unit, phantom, folder: Path) -> tuple[Path, Path]:
     return paths[0], paths[1]
 
 
+@dataclass
+class _SerialResult:
+    lines: list
+    failures: int = 0
+    errors: int = 0
+    html: list = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class _SerialTask:
+    unit: object
+    fleet_dir: Path
+    db_path: Path
+    work: Path
+    trials: int
+    engine: str
+
+
+def _serial_pipeline(task: _SerialTask) -> _SerialResult:
+    """calibrate, perturb, check and the HTML report of one serial (top level: picklable)."""
+    from carmcheck.phantom import default_phantom
+
+    unit, fleet_dir, db_path, work = task.unit, task.fleet_dir, task.db_path, task.work
+    trials, engine = task.trials, task.engine
+    phantom = default_phantom()
+    lines: list[str] = []
+    res = _SerialResult(lines)
+    s = unit.serial
+    folder = fleet_dir / s
+    t0 = time.perf_counter()
+    code, so, se = _run(["calibrate", "--db", str(db_path), "--json", str(folder)])
+    if code != 0:
+        res.errors += 1
+        lines.append(f"{s}: calibrate failed (exit {code}): {se.strip().splitlines()[-1] if se.strip() else ''}")
+        return res
+    cal = json.loads(so)["views"]
+    lines.append(f"{s}: calibrated in {time.perf_counter() - t0:.1f} s: " + "; ".join(
+        f"{v} f {cal[v]['f_px']:.1f} ± {cal[v]['std']['f_px']:.1f} px (true "
+        f"{unit.intrinsics(v).f_px:.1f}), cx {cal[v]['cx_px']:.1f} (true "
+        f"{unit.intrinsics(v).cx_px:.1f}), cy {cal[v]['cy_px']:.1f} (true "
+        f"{unit.intrinsics(v).cy_px:.1f})" for v in ("AP", "LAT")))
+
+    t0 = time.perf_counter()
+    code, so, se = _run(["perturb", "--db", str(db_path), "--serial", s, "--focal", "500",
+                         "--trials", str(trials), "--engine", engine, "--json"])
+    if code not in (0, 1):
+        res.errors += 1
+        lines.append(f"{s}: perturb failed (exit {code}): {se.strip()}")
+        return res
+    st = json.loads(so)
+    res.failures += int(code == 1)
+    worst = max(st["levels"], key=lambda lv: (lv["focal_px"], lv["pp_px"]))
+    same_f = [lv for lv in st["levels"] if lv["focal_px"] == worst["focal_px"]]
+    spread = max(lv["rmse_mm"]["mean"] for lv in same_f) - min(lv["rmse_mm"]["mean"] for lv in same_f)
+    bound = "none" if st["bound_focal_px"] is None else f"±{st['bound_focal_px']:g} px"
+    lines.append(f"{s}: tolerance study {st['verdict']} in {time.perf_counter() - t0:.1f} s, bound "
+        f"{bound}; at ±{worst['focal_px']:g} px / ±{worst['pp_px']:g} px RMSE mean "
+        f"{worst['rmse_mm']['mean']:.3f} mm, p95 {worst['rmse_mm']['p95']:.3f} mm; at "
+        f"±{worst['focal_px']:g} px focal the principal-point level changes the mean by "
+        f"{spread:.3f} mm")
+
+    t0 = time.perf_counter()
+    ap, lat = _check_pair(unit, phantom, work / "check")
+    code, so, se = _run(["check", "--db", str(db_path), "--json", str(ap), str(lat)])
+    if code not in (0, 1):
+        res.errors += 1
+        lines.append(f"{s}: check failed (exit {code}): {se.strip()}")
+        return res
+    ck = json.loads(so)
+    res.failures += int(code == 1)
+    lines.append(f"{s}: check of a new pair {ck['verdict']} in {time.perf_counter() - t0:.1f} s: RMSE "
+        f"{ck['rmse_mm']:.3f} mm, drift AP {ck['drift']['AP']['df_px']:+.1f} px, LAT "
+        f"{ck['drift']['LAT']['df_px']:+.1f} px")
+
+    html = work / "reports" / f"{s}.html"
+    html.parent.mkdir(parents=True, exist_ok=True)
+    code, so, se = _run(["report", "--db", str(db_path), s, "--format", "html", "--out",
+                         str(html)])
+    if code in (0, 1):
+        res.html.append(html)
+    else:
+        res.errors += 1
+        lines.append(f"{s}: report failed (exit {code}): {se.strip()}")
+
+    return res
+
+
+def _map_serials(tasks: list, jobs: int):
+    """Yield each serial's result in order; ``jobs`` > 1 runs serials in spawned processes
+    (each single-threaded), which roughly halves the demo on two cores."""
+    if jobs <= 1:
+        for t in tasks:
+            yield _serial_pipeline(t)
+        return
+    import multiprocessing
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    saved = {v: os.environ.get(v) for v in _THREAD_VARS}
+    for v in _THREAD_VARS:
+        os.environ.setdefault(v, "1")
+    try:
+        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+        futures = [pool.submit(_serial_pipeline, t) for t in tasks]
+    finally:
+        for v, old in saved.items():
+            if old is None:
+                os.environ.pop(v, None)
+            else:
+                os.environ[v] = old
+    try:
+        for fut in futures:
+            yield fut.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
 @app.command("demo")
 def demo(
     db: Optional[Path] = typer.Option(
@@ -97,6 +216,10 @@ def demo(
     serials: list[str] = typer.Option(
         [], "--serial", metavar="S", show_default=False,
         help="Run the demo on this serial of the fleet only (repeatable; default: all five).",
+    ),
+    jobs: int = typer.Option(
+        2, "--jobs", metavar="N", min=1, max=64,
+        help="Serials processed in parallel (processes).",
     ),
     out_dir: Optional[Path] = typer.Option(
         None, "--out-dir", metavar="DIR", file_okay=False,
@@ -137,7 +260,6 @@ def demo(
         write_fleet(fleet_dir)
 
     from carmcheck.fleet import FleetSpec
-    from carmcheck.phantom import default_phantom
 
     spec = FleetSpec.model_validate_json((fleet_dir / "fleet.json").read_text(encoding="utf-8"))
     unknown = sorted(set(serials) - {u.serial for u in spec.units})
@@ -147,7 +269,6 @@ def demo(
             + ", ".join(u.serial for u in spec.units), param_hint="'--serial'")
     if serials:
         spec = spec.model_copy(update={"units": [u for u in spec.units if u.serial in serials]})
-    phantom = default_phantom()
     engine = default_engine()
     say(f"carmcheck demo: {len(spec.units)} C-arms of the sample fleet ({fleet_dir}), registry "
         f"{db_path}")
@@ -155,65 +276,19 @@ def demo(
         + (" (perturb defaults to 1000; fewer here to keep the demo under a minute)"
            if trials < 1000 else ""))
 
+    from carmcheck.registry import Registry
+
+    Registry.open(db_path).close()  # create the schema once, before any worker opens it
+    tasks = [_SerialTask(unit, fleet_dir, db_path, work, trials, engine) for unit in spec.units]
+    n_jobs = max(1, min(jobs, len(tasks)))
     failures = errors = 0
     html_paths = []
-    for unit in spec.units:
-        s = unit.serial
-        folder = fleet_dir / s
-        t0 = time.perf_counter()
-        code, so, se = _run(["calibrate", "--db", str(db_path), "--json", str(folder)])
-        if code != 0:
-            errors += 1
-            say(f"{s}: calibrate failed (exit {code}): {se.strip().splitlines()[-1] if se.strip() else ''}")
-            continue
-        cal = json.loads(so)["views"]
-        say(f"{s}: calibrated in {time.perf_counter() - t0:.1f} s: " + "; ".join(
-            f"{v} f {cal[v]['f_px']:.1f} ± {cal[v]['std']['f_px']:.1f} px (true "
-            f"{unit.intrinsics(v).f_px:.1f}), cx {cal[v]['cx_px']:.1f} (true "
-            f"{unit.intrinsics(v).cx_px:.1f}), cy {cal[v]['cy_px']:.1f} (true "
-            f"{unit.intrinsics(v).cy_px:.1f})" for v in ("AP", "LAT")))
-
-        t0 = time.perf_counter()
-        code, so, se = _run(["perturb", "--db", str(db_path), "--serial", s, "--focal", "500",
-                             "--trials", str(trials), "--engine", engine, "--json"])
-        if code not in (0, 1):
-            errors += 1
-            say(f"{s}: perturb failed (exit {code}): {se.strip()}")
-            continue
-        st = json.loads(so)
-        failures += code == 1
-        worst = max(st["levels"], key=lambda lv: (lv["focal_px"], lv["pp_px"]))
-        same_f = [lv for lv in st["levels"] if lv["focal_px"] == worst["focal_px"]]
-        spread = max(lv["rmse_mm"]["mean"] for lv in same_f) - min(lv["rmse_mm"]["mean"] for lv in same_f)
-        bound = "none" if st["bound_focal_px"] is None else f"±{st['bound_focal_px']:g} px"
-        say(f"{s}: tolerance study {st['verdict']} in {time.perf_counter() - t0:.1f} s, bound "
-            f"{bound}; at ±{worst['focal_px']:g} px / ±{worst['pp_px']:g} px RMSE mean "
-            f"{worst['rmse_mm']['mean']:.3f} mm, p95 {worst['rmse_mm']['p95']:.3f} mm; at "
-            f"±{worst['focal_px']:g} px focal the principal-point level changes the mean by "
-            f"{spread:.3f} mm")
-
-        t0 = time.perf_counter()
-        ap, lat = _check_pair(unit, phantom, work / "check")
-        code, so, se = _run(["check", "--db", str(db_path), "--json", str(ap), str(lat)])
-        if code not in (0, 1):
-            errors += 1
-            say(f"{s}: check failed (exit {code}): {se.strip()}")
-            continue
-        ck = json.loads(so)
-        failures += code == 1
-        say(f"{s}: check of a new pair {ck['verdict']} in {time.perf_counter() - t0:.1f} s: RMSE "
-            f"{ck['rmse_mm']:.3f} mm, drift AP {ck['drift']['AP']['df_px']:+.1f} px, LAT "
-            f"{ck['drift']['LAT']['df_px']:+.1f} px")
-
-        html = work / "reports" / f"{s}.html"
-        html.parent.mkdir(parents=True, exist_ok=True)
-        code, so, se = _run(["report", "--db", str(db_path), s, "--format", "html", "--out",
-                             str(html)])
-        if code in (0, 1):
-            html_paths.append(html)
-        else:
-            errors += 1
-            say(f"{s}: report failed (exit {code}): {se.strip()}")
+    for res in _map_serials(tasks, n_jobs):
+        for line in res.lines:
+            say(line)
+        failures += res.failures
+        errors += res.errors
+        html_paths += res.html
 
     code, so, se = _run(["report", "--db", str(db_path), "--all"])
     say("")
