@@ -67,6 +67,15 @@ def test_same_seed_gives_byte_identical_json(runner):
     assert a == b and a != c
 
 
+def test_engines_agree_through_the_cli(runner):
+    a = json.loads(runner.invoke(app, ["simulate", "--json", "--engine", "opencv", *FAST]).stdout)
+    b = json.loads(runner.invoke(app, ["simulate", "--json", "--engine", "batched", *FAST]).stdout)
+    assert (a["params"]["engine"], b["params"]["engine"]) == ("opencv", "batched")
+    for la, lb in zip(a["levels"], b["levels"]):
+        assert la["rmse_mm"]["mean"] == pytest.approx(lb["rmse_mm"]["mean"], abs=1e-4)
+        assert la["reproj_px"]["LAT"]["mean"] == pytest.approx(lb["reproj_px"]["LAT"]["mean"], abs=1e-4)
+
+
 def test_table_output(runner):
     res = runner.invoke(app, ["simulate", *FAST])
     assert res.exit_code == 0, res.output
@@ -95,6 +104,8 @@ def test_table_output(runner):
         (["--noise-px", "-1"], "Invalid value for '--noise-px': -1 is out of range; valid: a number >= 0 px"),
         (["--seed", "-1"], "Invalid value for '--seed': -1 is out of range; valid: an integer >= 0 and <= 9223372036854775807"),
         (["--plot", "out.jpg"], "Invalid value for '--plot': 'out.jpg' does not end in .png; valid: a FILE.png path"),
+        (["--engine", "gpu"], "Invalid value for '--engine': 'gpu' is not an engine; valid: batched or opencv"),
+        (["--jobs", "0"], "Invalid value for '--jobs': 0 is out of range; valid: an integer >= 1 and <= 256"),
         (["--xyzzy"], "No such option: --xyzzy"),  # a name no option resembles (click suggests near ones)
     ],
 )
