@@ -109,6 +109,13 @@ def print_study(study: Any, *, stored_id: int | None = None) -> None:
     out.print(f"verdict: {study.verdict}   tolerance bound: {bound}", markup=False)
     for r in study.reasons:
         out.print(f"  - {r}", markup=False, soft_wrap=True)
+    from carmcheck.reports.text import PAIR_HEADERS, pair_rows
+
+    top = max(study.levels, key=lambda x: (x.focal_px, x.pp_px))
+    out.print(f"per stored pair, at ±{top.focal_px:g} px focal / ±{top.pp_px:g} px principal point:",
+              markup=False)
+    for line in table(PAIR_HEADERS, pair_rows(study)):
+        out.print(line, markup=False, soft_wrap=True)
     for n in study.notes:
         out.print(f"  note: {n}", markup=False, soft_wrap=True)
     if stored_id is not None:

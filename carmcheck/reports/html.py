@@ -12,7 +12,7 @@ from collections.abc import Mapping, Sequence
 from html import escape
 
 from carmcheck.reports.model import FleetReport, SerialReport
-from carmcheck.reports.text import STUDY_HEADERS, study_rows
+from carmcheck.reports.text import PAIR_HEADERS, STUDY_HEADERS, pair_rows, study_rows
 
 __all__ = ["serial_html", "fleet_html", "SECTIONS"]
 
@@ -143,6 +143,8 @@ def serial_html(r: SerialReport, figures: Mapping[str, bytes]) -> str:
             "trial.</p>"
             + _table(STUDY_HEADERS, rows, raw=True)
             + _ul(s.reasons)
+            + (f"<p>Per stored pair, at the largest level:</p>" + _table(PAIR_HEADERS, pair_rows(s))
+               if s.per_pair else "")
             + _img(figures.get("study"), "RMSE and reprojection against the focal perturbation")
         )
     else:

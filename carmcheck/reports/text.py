@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 from carmcheck.reports.model import FleetReport, SerialReport
 
-__all__ = ["serial_text", "fleet_text", "table", "study_rows", "STUDY_HEADERS"]
+__all__ = ["serial_text", "fleet_text", "table", "study_rows", "pair_rows", "STUDY_HEADERS", "PAIR_HEADERS"]
 
 
 def _f(v: float | None, digits: int = 3, *, sign: bool = False) -> str:
@@ -44,6 +44,23 @@ def study_rows(levels) -> list[list[str]]:
         ]
         for lv in levels
     ]
+
+
+PAIR_HEADERS = ("pair", "date", "fit BBs AP/LAT", "scored", "trials", "failed", "RMSE mm", "p95 mm", "max mm")
+
+
+def pair_rows(study) -> list[list[str]]:
+    """Per stored pair, the statistics at the study's largest level (focal, then pp)."""
+    rows = []
+    for p in study.per_pair:
+        lv = max(p.levels, key=lambda x: (x.focal_px, x.pp_px))
+        rows.append([
+            str(p.index), p.date.isoformat() if p.date else "?",
+            f"{p.fit_bbs.get('AP', 0)}/{p.fit_bbs.get('LAT', 0)}", str(p.scored_bbs),
+            str(lv.trials), str(lv.failed), f"{_f(lv.rmse_mm.mean)}±{_f(lv.rmse_mm.std)}",
+            _f(lv.rmse_mm.p95), _f(lv.rmse_mm.max),
+        ])
+    return rows
 
 
 def serial_text(r: SerialReport) -> str:
@@ -89,6 +106,10 @@ def serial_text(r: SerialReport) -> str:
         )
         out += table(STUDY_HEADERS, study_rows(s.levels))
         out += [f"  - {w}" for w in s.reasons]
+        if s.per_pair:
+            top = max(s.levels, key=lambda x: (x.focal_px, x.pp_px))
+            out.append(f"  per stored pair, at ±{top.focal_px:g} px focal / ±{top.pp_px:g} px principal point:")
+            out += table(PAIR_HEADERS, pair_rows(s))
     out += ["", "Check history (drift of today's intrinsics from the baseline)"]
     if not r.checks:
         out.append("  none: run carmcheck check --serial " + r.serial + " AP LAT")
