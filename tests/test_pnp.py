@@ -6,6 +6,8 @@ import dataclasses
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from carmcheck import geometry as g
 from carmcheck.pnp import MIN_POINTS, PnPResult, _check_pose, solve_pnp
@@ -177,3 +179,25 @@ def test_result_is_frozen(rng):
     assert isinstance(res, PnPResult)
     with pytest.raises(dataclasses.FrozenInstanceError):
         res.ok = False  # type: ignore[misc]
+
+
+def test_near_coplanar_points_are_solved(rng):
+    # a 0.5 mm thin slab: neither rejected as degenerate nor mis-solved
+    X = np.c_[rng.uniform(-50, 50, (30, 2)), rng.uniform(-0.25, 0.25, 30)]
+    R, t = g.rotation_x(-0.4) @ g.rotation_z(0.3), np.array([-6.0, 2.0, 500.0])
+    res = solve_pnp(K, X, g.project(K, R, t, X) + rng.normal(0, 0.1, (30, 2)))
+    assert res.ok, res.reason
+    np.testing.assert_allclose(res.t, t, atol=0.5)
+    np.testing.assert_allclose(res.R, R, atol=2e-3)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_pose_recovery_property(seed):
+    rng = np.random.default_rng(seed)
+    R, t = pose(rng)
+    X = cloud(rng, n=int(rng.integers(6, 60)))
+    res = solve_pnp(K, X, g.project(K, R, t, X))
+    assert res.ok, res.reason
+    np.testing.assert_allclose(res.R, R, atol=1e-6)
+    np.testing.assert_allclose(res.t, t, atol=1e-4)
