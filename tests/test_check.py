@@ -131,3 +131,27 @@ def test_the_same_view_twice_is_refused():
     lat_as_ap = ap.model_copy(update={"view": "LAT"})
     with pytest.raises(AnalysisError, match="same direction .* the same view twice"):
         run_check("E0284", ap, lat_as_ap, PH, _baseline(), BOUND)
+
+
+def test_baseline_distortion_is_removed_before_pinhole_steps():
+    import cv2
+
+    k = (-0.8, 0.0)  # strong pincushion-like radial term (normalised coordinates)
+    obs = {}
+    for v, (f, cx, cy) in TRUE.items():
+        K = geometry.intrinsics(f, cx, cy)
+        R, t = pose(v, tilt_deg=4.0, shift_mm=(5.0, -3.0, 2.0))
+        rvec, _ = cv2.Rodrigues(R)
+        x, _ = cv2.projectPoints(PH.xyz_mm, rvec, t, K, np.array([k[0], k[1], 0, 0, 0.0]))
+        obs[v] = ViewObservation(view=v, ids=PH.ids, points_px=[tuple(p) for p in x.reshape(-1, 2)])
+    with_k = {v: b.model_copy(update={"dist_k": k}) for v, b in _baseline().items()}
+    good = run_check("E0284", obs["AP"], obs["LAT"], PH, with_k, BOUND)
+    assert good.rmse_mm < 1e-4, good.rmse_mm
+    assert all(abs(good.drift[v].df_px) < 0.5 for v in ("AP", "LAT"))
+    from carmcheck.check import undistort_points
+
+    und = undistort_points(np.asarray(obs["AP"].points_px), with_k["AP"])
+    R, t = pose("AP", tilt_deg=4.0, shift_mm=(5.0, -3.0, 2.0))
+    assert np.abs(und - geometry.project(with_k["AP"].K(), R, t, PH.xyz_mm)).max() < 1e-4
+    ignored = run_check("E0284", obs["AP"], obs["LAT"], PH, _baseline(), BOUND)
+    assert ignored.rmse_mm is None or ignored.rmse_mm > 100 * good.rmse_mm
