@@ -462,8 +462,8 @@ def detect_bbs(
     polarity: Literal["auto", "dark", "bright"] = "auto",
     field: FieldMask | None = None,
     snr_min: float = 6.0,
-    roundness_min: float = 0.8,
-    shape_excess_max: float = 0.15,
+    roundness_min: float = 0.92,
+    shape_excess_max: float = 0.07,
     edge_margin_px: float = 4.0,
     max_iter: int = 12,
     background: Literal["multiplicative", "additive"] = "multiplicative",
@@ -585,7 +585,17 @@ def detect_bbs(
     if len(blobs):
         # metal BBs are the strongest compact features of a phantom image: candidates with a
         # small fraction of the contrast of the 5th strongest are anatomy or noise, not BBs
-        con = _overview_contrast(norm, blobs)
+        # blob_log can pick too large a scale for a small BB on a dark patch of anatomy: take the
+        # scale (down to the smallest searched) at which the blob has most contrast
+        best = _overview_contrast(norm, blobs)
+        for f in (0.7, 0.5, 0.35):
+            trial = blobs.copy()
+            trial[:, 2] = np.maximum(blobs[:, 2] * f, sig_lo)
+            con_f = _overview_contrast(norm, trial)
+            better = con_f > best
+            best = np.where(better, con_f, best)
+            blobs[better, 2] = trial[better, 2]
+        con = best
         ref_con = float(np.sort(con)[::-1][min(4, len(con) - 1)])
         # ... and at least half the per-pixel contrast-to-noise a BB needs (the overview's noise
         # is s times lower than a pixel's)
@@ -791,11 +801,16 @@ def _refine_group(
         r_out = r_in + np.maximum(3.0, ANNULUS_WIDTH * Rad)[:, None]
         ann = (rho >= r_in) & (rho <= r_out) & in_field
         res = patch - plane(patch, ann)
-        # one pass of 3-sigma outlier rejection (a neighbouring BB or an edge in the annulus)
-        cnt = np.maximum(ann.sum(axis=1), 1)
-        sd = np.sqrt(np.sum(np.where(ann, res, 0.0) ** 2, axis=1) / cnt)
-        m = ann & (np.abs(res) <= 3.0 * sd[:, None] + 1e-12)
-        bg = plane(patch, m)
+        # outlier rejection (a neighbouring BB, a screw or an edge in the annulus): dense objects
+        # only add signal, so the cut is one-sided above and loose below; twice, as a strong
+        # object drags the first fit toward itself
+        m = ann
+        for _ in range(2):
+            cnt = np.maximum(m.sum(axis=1), 1)
+            sd = np.sqrt(np.sum(np.where(m, res, 0.0) ** 2, axis=1) / cnt)
+            m = ann & (res <= 2.5 * sd[:, None] + 1e-12) & (res >= -4.0 * sd[:, None] - 1e-12)
+            res = patch - plane(patch, m)
+        bg = patch - res
         res = patch - bg
         if zero_level is not None:
             # multiplicative background: the BB removes a fraction of the local fluence, so its
@@ -982,7 +997,9 @@ def _classify(
         for b in strong:
             if b == a:
                 continue
-            if math.hypot(*(c[a] - c[b])) < 1.2 * (R[a] + R[b]) + 2.0:
+            # R runs ~5-10 % above the geometric radius (half-maximum estimate); a neighbour's
+            # shadow closer than this reaches into the centroid window
+            if math.hypot(*(c[a] - c[b])) < 1.05 * (R[a] + R[b]) + 1.0:
                 touching.add(a)
                 break
     for i in kept:
