@@ -101,7 +101,8 @@ def test_table_output(runner):
         (["--pp-levels", "20,20"], "Invalid value for '--pp-levels': 20 is listed twice; valid: comma-separated numbers >= 0, each once"),
         (["--source-iso-mm", "70"], "Invalid value for '--source-iso-mm': 70 is out of range; valid: a number > 75 mm"),
         (["--n-points", "5"], "Invalid value for '--n-points': 5 is out of range; valid: an integer >= 6 and <= 1000000"),
-        (["--noise-px", "-1"], "Invalid value for '--noise-px': -1 is out of range; valid: a number >= 0 px"),
+        (["--noise-px", "-1"], "Invalid value for '--noise-px': -1 is out of range; valid: a number >= 0 px and <= 5 px"),
+        (["--noise-px", "5.5"], "Invalid value for '--noise-px': 5.5 is out of range; valid: a number >= 0 px and <= 5 px"),
         (["--seed", "-1"], "Invalid value for '--seed': -1 is out of range; valid: an integer >= 0 and <= 9223372036854775807"),
         (["--plot", "out.jpg"], "Invalid value for '--plot': 'out.jpg' does not end in .png; valid: a FILE.png path"),
         (["--engine", "gpu"], "Invalid value for '--engine': 'gpu' is not an engine; valid: batched or opencv"),
@@ -122,6 +123,22 @@ def test_geometry_keeping_too_few_points_exits_3(runner):
     assert res.stderr == (
         "carmcheck: error: the geometry keeps 0 of 500 points, at least 6 are needed; increase "
         "--n-points or --source-iso-mm, or lower --edge-margin-px or --min-disparity-px\n"
+    )
+
+
+def test_levels_where_every_trial_fails_exit_3_after_the_output(runner):
+    # a +-3000 px principal-point error leaves PnP residuals over the limits in every trial
+    res = runner.invoke(
+        app, ["simulate", "--json", "--trials", "3", "--focal-levels", "100", "--pp-levels", "20,3000"]
+    )
+    assert res.exit_code == 3
+    doc = json.loads(res.stdout)  # the result is still written, with nulls for the empty level
+    assert doc["levels"][1]["failed"] == 3 and doc["levels"][1]["rmse_mm"]["mean"] is None
+    assert doc["levels"][0]["failed"] == 0
+    assert res.stderr.splitlines()[-1] == (
+        "carmcheck: error: every trial of 1 level(s) failed (±100/±3000 px), so they have no "
+        "statistics; the PnP residual checks reject fits worse than 10 px RMS or 30 px at any "
+        "point; use smaller --focal-levels/--pp-levels"
     )
 
 

@@ -14,6 +14,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from carmcheck.simulation import SimulationResult
 
 _MAX_COUNT = 1_000_000
+#: the PnP residual checks reject RMS > 10 px; noise of sigma s alone gives an RMS of s * sqrt(2)
+MAX_NOISE_PX = 5.0
 
 
 def _bad(option: str, message: str) -> typer.BadParameter:
@@ -190,6 +192,19 @@ def run_and_show(
         except OSError as exc:
             raise InputError(f"cannot write the plot {str(plot)!r}: {exc.strerror or exc}") from exc
         notice(f"carmcheck: wrote {plot}")
+    empty = [lv for lv in result.levels if lv.trials and lv.failed == lv.trials]
+    if empty:
+        from carmcheck.errors import AnalysisError
+
+        names = ", ".join(f"±{lv.focal_px:g}/±{lv.pp_px:g} px" for lv in empty[:4])
+        more = f" and {len(empty) - 4} more" if len(empty) > 4 else ""
+        raise AnalysisError(
+            f"every trial of {len(empty)} level(s) failed ({names}{more}), so they have no statistics",
+            hint=(
+                "the PnP residual checks reject fits worse than 10 px RMS or 30 px at any point; "
+                "use smaller --focal-levels/--pp-levels"
+            ),
+        )
 
 
 @app.command("simulate")
@@ -240,7 +255,11 @@ def simulate(
     ),
     noise_px: str = typer.Option(
         "0", "--noise-px", metavar="SIGMA",
-        help="Gaussian noise added to the 2D observations (px, >= 0; 0 = exact projections).",
+        help=(
+            "Gaussian noise (sigma per axis) added to the 2D observations (px, 0-5; 0 = exact "
+            "projections). Above 5 px the PnP residual checks (10 px RMS) would reject fits "
+            "for the noise alone."
+        ),
     ),
     engine: str = typer.Option(
         "batched", "--engine", metavar="batched|opencv",
@@ -284,7 +303,7 @@ def simulate(
         seed=parse_number("--seed", seed, integer=True, minimum=0, maximum=2**63 - 1),
         focal_levels_px=parse_levels("--focal-levels", focal_levels, below=min(f_ap, f_lat)),
         pp_levels_px=parse_levels("--pp-levels", pp_levels),
-        noise_px=parse_number("--noise-px", noise_px, minimum=0, unit="px"),
+        noise_px=parse_number("--noise-px", noise_px, minimum=0, maximum=MAX_NOISE_PX, unit="px"),
         engine=parse_engine(engine),
     )
     n_jobs = parse_number("--jobs", jobs, integer=True, minimum=1, maximum=256)
