@@ -805,9 +805,12 @@ def _refine_group(
         # only add signal, so the cut is one-sided above and loose below; twice, as a strong
         # object drags the first fit toward itself
         m = ann
+        # floor: a noise-free (or quantisation-only) image must not clip its own rounding
+        scale = np.sum(np.where(ann, np.abs(patch), 0.0), axis=1) / np.maximum(ann.sum(axis=1), 1)
         for _ in range(2):
             cnt = np.maximum(m.sum(axis=1), 1)
             sd = np.sqrt(np.sum(np.where(m, res, 0.0) ** 2, axis=1) / cnt)
+            sd = np.maximum(sd, 2e-3 * scale)
             m = ann & (res <= 2.5 * sd[:, None] + 1e-12) & (res >= -4.0 * sd[:, None] - 1e-12)
             res = patch - plane(patch, m)
         bg = patch - res
