@@ -79,9 +79,47 @@ def scenario(name, phantom, n, seed, *, reference=None, **case_kw):
     return row
 
 
+def fleet(n_images: int) -> None:
+    """Rendered sample-fleet images -> carmcheck.detect -> match, ids checked against the truth."""
+    import itertools
+
+    from carmcheck.detect import detect_bbs, expected_diameter_range_px
+    from carmcheck.fleet import render_fleet
+    from carmcheck.geometry import intrinsics
+
+    ph = default_phantom()
+    K_guess = intrinsics(4800.0, 511.5, 511.5)  # nominal, not the unit's true K
+    rng_px = expected_diameter_range_px(ph.diameters_mm, 4800.0, source_object_mm_range=(500, 800))
+    cpu, ok, wrong, matched, present, rms = [], 0, 0, 0, 0, []
+    for im in itertools.islice(render_fleet(ph), n_images):
+        r = im.rendered
+        det = detect_bbs(r.image, diameter_px_range=rng_px)
+        c0 = time.process_time()
+        m = match_bbs(det.points_px(), ph, K_guess, diameters_px=det.diameters_px(), view_hint=im.view,
+                      image_shape=r.image.shape)
+        cpu.append(time.process_time() - c0)
+        truth = r.truth.points_px()
+        for p, bb_id in zip(det.points_px(), m.ids):
+            if bb_id is None:
+                continue
+            dd = np.linalg.norm(truth - p, axis=1)
+            j = int(np.nanargmin(dd))
+            wrong += not (dd[j] < 2.0 and ph.bbs[j].id == bb_id)
+        ok += m.ok
+        if m.ok:
+            matched += m.matched
+            rms.append(m.rms_px)
+        present += sum(b.inside_field and not b.overlapped and not b.occluded for b in r.truth.bbs)
+    print(f"| sample fleet renders -> detect -> match (view from tags) | {len(cpu)} | {ok} | {len(cpu) - ok} | {wrong} | "
+          f"{matched}/{present} | {1000 * np.median(cpu):.0f} / {1000 * np.percentile(cpu, 90):.0f} / {1000 * max(cpu):.0f} | "
+          f"- | RMS p50 {np.median(rms):.3f} px, max {max(rms):.3f} px |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="100 cases per main scenario")
+    ap.add_argument("--fleet", type=int, default=0, metavar="N",
+                    help="also render N sample-fleet images and run the real detector before matching")
     args = ap.parse_args()
     n = 100 if args.quick else 500
     default = default_phantom()
@@ -103,6 +141,8 @@ def main() -> None:
     scenario("default phantom, pincushion ~3 px at the corner (k1 = 0.18)", default, n // 5, 5, k1=0.18)
     scenario("default phantom, pincushion ~8 px at the corner (k1 = 0.5)", default, n // 5, 6, k1=0.5)
     scenario("wrong phantom (other random 36-BB phantom)", other, n // 10, 7, reference=default)
+    if args.fleet:
+        fleet(args.fleet)
 
 
 if __name__ == "__main__":
