@@ -56,6 +56,9 @@ DEFAULT_SID_MM = DEFAULT_F_PX * DEFAULT_PIXEL_SPACING_MM  # 1008 mm
 _DEFAULT_SIDE_PX = 1024
 #: a smaller image cannot hold a BB phantom
 MIN_IMAGE_SIDE_PX = 64
+#: a larger frame is no radiograph; refusing it before decoding keeps a small file that claims
+#: 65535 x 65535 pixels from allocating gigabytes (compressed DICOM, PNG)
+MAX_IMAGE_PIXELS = 8192 * 8192
 #: a positioner angle within this many degrees of 0/180 (AP) or +-90 (LAT) implies the view
 VIEW_TOLERANCE_DEG = 20.0
 
@@ -296,6 +299,14 @@ def load_image(path: str | Path, *, frame: int | None = None) -> LoadedImage:
     return LoadedImage(pixels=pixels, meta=meta)
 
 
+def _check_size(p: Path, rows: int, cols: int) -> None:
+    if rows * cols > MAX_IMAGE_PIXELS:
+        raise InputError(
+            f"{p} announces {cols} x {rows} pixels, more than carmcheck reads (8192 x 8192)",
+            hint="export the image at the detector's own size",
+        )
+
+
 def _frame_index(frame: int | None, frames: int, p: Path) -> int:
     idx = 0 if frame is None else frame
     if idx >= frames:
@@ -324,6 +335,8 @@ def _to_grey(arr: np.ndarray, order: str) -> np.ndarray:
 def _load_raster(raw: bytes, p: Path, digest: str, kind: str, frame: int | None):
     import cv2
 
+    if kind == "png" and len(raw) >= 24:
+        _check_size(p, int.from_bytes(raw[20:24], "big"), int.from_bytes(raw[16:20], "big"))
     buf = np.frombuffer(raw, dtype=np.uint8)
     frames = 1
     img = None
@@ -498,6 +511,7 @@ def _decode_dicom(ds, raw: bytes, p: Path, digest: str, frame: int | None):
         have = len(ds.PixelData or b"")
         if have < expected:
             raise _corrupt(p, f"pixel data has {have} of the {expected} bytes the header announces")
+    _check_size(p, int(ds.Rows), int(ds.Columns))
     idx = _frame_index(frame, frames, p)
     try:
         arr = pixel_array(ds, index=idx if frames > 1 else None)
