@@ -580,21 +580,27 @@ def detect_bbs(
     thr = max(_log_noise(sig_lo) * 5.0, 0.02 * range_n)
     blobs = blob_log(
         norm.astype(np.float32), min_sigma=sig_lo, max_sigma=sig_hi, num_sigma=num_sigma,
-        threshold=thr, overlap=0.5, exclude_border=False,
+        threshold=thr, overlap=0.9, exclude_border=False,  # near duplicates only: BBs can be close
     )
     if len(blobs):
         # metal BBs are the strongest compact features of a phantom image: candidates with a
         # small fraction of the contrast of the 5th strongest are anatomy or noise, not BBs
         # blob_log can pick too large a scale for a small BB on a dark patch of anatomy: take the
         # scale (down to the smallest searched) at which the blob has most contrast
+        # (a centre found at the wrong scale may be off by an overview pixel or two)
         best = _overview_contrast(norm, blobs)
+        base = blobs.copy()
         for f in (0.7, 0.5, 0.35):
-            trial = blobs.copy()
-            trial[:, 2] = np.maximum(blobs[:, 2] * f, sig_lo)
-            con_f = _overview_contrast(norm, trial)
-            better = con_f > best
-            best = np.where(better, con_f, best)
-            blobs[better, 2] = trial[better, 2]
+            for oy in (-1, 0, 1):
+                for ox in (-1, 0, 1):
+                    trial = base.copy()
+                    trial[:, 2] = np.maximum(base[:, 2] * f, sig_lo)
+                    trial[:, 0] += oy * np.maximum(1.0, f * base[:, 2])
+                    trial[:, 1] += ox * np.maximum(1.0, f * base[:, 2])
+                    con_f = _overview_contrast(norm, trial)
+                    better = con_f > best
+                    best = np.where(better, con_f, best)
+                    blobs[better] = trial[better]
         con = best
         ref_con = float(np.sort(con)[::-1][min(4, len(con) - 1)])
         # ... and at least half the per-pixel contrast-to-noise a BB needs (the overview's noise
