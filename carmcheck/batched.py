@@ -32,6 +32,7 @@ Everything is float64. :func:`run_level_batched` processes trials in chunks to b
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -50,6 +51,7 @@ __all__ = [
     "rmse_batch",
     "reprojection_batch",
     "run_level_batched",
+    "run_levels_batched",
     "DEFAULT_MAX_ITER",
     "DEFAULT_STEP_TOL",
 ]
@@ -61,15 +63,12 @@ DEFAULT_STEP_TOL = 1e-9
 #: Marquardt damping (relative to diag(J^T J)): start, floor, and the ceiling past which a trial
 #: counts as stalled; small steps count as convergence only while the damping is below _MU_GN
 _MU0, _MU_MIN, _MU_MAX, _MU_GN = 1e-6, 1e-15, 1e8, 1e-2
-#: J^T J is reused (a chord step) after an accepted step shorter than this: J then is that close
-#: to its value at the solution, and the chord step converges about as fast as a fresh one
-_CHORD_FROM = 1e-3
 #: rounding allowance when comparing a trial's cost before and after a step (normalised units)
 _COST_RTOL, _COST_ATOL = 1e-10, 1e-28
 #: triangulation: Rayleigh-quotient updates until the points move less than this (mm)
 _TRI_MAX_ITER, _TRI_TOL_MM = 12, 1e-11
 #: trials x points per chunk, so the working arrays stay in cache
-_CHUNK_POINTS = 40000
+_CHUNK_POINTS = 64_000
 #: a 2D point set counts as possibly collinear below this singular-value ratio; the reference's
 #: own test (carmcheck.pnp, 1e-3) then decides, so this only has to be the looser of the two
 _COLLINEAR_SCREEN = 2e-3
@@ -92,11 +91,19 @@ def _as_batch(a: np.ndarray, T: int, shape: tuple[int, ...]) -> np.ndarray:
 def _camera_points(R: np.ndarray, t: np.ndarray, XT: np.ndarray) -> np.ndarray:
     """``R @ X + t`` for every trial, (T, 3, N), from R (T, 3, 3), t (T, 3) and XT (3, N).
 
-    The object points are shared, so this is one matrix product for the whole batch.
+    Written out elementwise rather than as one matrix product: faster for an inner dimension of
+    3, and every trial's numbers are then computed the same way wherever it sits in the batch
+    (a BLAS kernel may round a row differently at a tile edge), so results do not depend on how
+    trials are batched, chunked or spread over processes.
     """
-    T = R.shape[0]
-    P = (np.ascontiguousarray(R).reshape(3 * T, 3) @ XT).reshape(T, 3, -1)
-    P += t[:, :, None]
+    T, N = R.shape[0], XT.shape[1]
+    P = np.empty((T, 3, N))
+    for i in range(3):
+        p = P[:, i]
+        np.multiply(R[:, i, 0, None], XT[0], out=p)
+        p += R[:, i, 1, None] * XT[1]
+        p += R[:, i, 2, None] * XT[2]
+        p += t[:, i, None]
     return P
 
 
@@ -104,7 +111,20 @@ def _camera_points_any(R: np.ndarray, t: np.ndarray, X: np.ndarray) -> np.ndarra
     """:func:`_camera_points` for X (N, 3) shared or (T, N, 3) per trial."""
     if X.ndim == 2:
         return _camera_points(R, t, np.ascontiguousarray(X.T))
-    return R @ np.swapaxes(X, 1, 2) + t[:, :, None]
+    P = np.empty((X.shape[0], 3, X.shape[1]))
+    for i in range(3):
+        P[:, i] = R[:, i, 0, None] * X[:, :, 0] + R[:, i, 1, None] * X[:, :, 1]
+        P[:, i] += R[:, i, 2, None] * X[:, :, 2]
+        P[:, i] += t[:, i, None]
+    return P
+
+
+def _twice(a, batch_ndim: int):
+    """A one-trial batch doubled along the trial axis; shared (unbatched) arrays unchanged."""
+    a = np.asarray(a, dtype=float)
+    if a.ndim < batch_ndim:
+        return a
+    return np.concatenate([a, a], axis=0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -197,7 +217,7 @@ class _Batch:
     #: per-trial arrays gathered and scattered together when only a few trials are still active
     fields = (
         "R", "t", "depth", "mu_t", "mv_t", "a", "b", "w", "eu", "ev", "cost", "damp", "prev",
-        "H", "refresh", "converged", "its",
+        "H", "converged", "its",
     )
 
     def __init__(self, **kw: np.ndarray) -> None:
@@ -282,7 +302,7 @@ def _normal_equations(
     np.multiply(bw, w, out=Q[15])
     np.multiply(s, ww, out=Q[16])
     _gradient_terms(a, b, w, ab, c1, c2, aw, bw, eu, ev, Q[17:], tmp)
-    S = (Q.reshape(23 * T, N) @ np.ones(N)).reshape(23, T)
+    S = np.einsum("ktn->kt", Q)  # numpy's own loop: the same arithmetic for every trial
     Hp = np.zeros((T, 21))
     for i, j, k, sign in _H_ENTRIES:
         Hp[:, _PACK[i][j]] = S[k] if sign > 0 else -S[k]
@@ -310,25 +330,6 @@ def _gradient_terms(a, b, w, ab, c1, c2, aw, bw, eu, ev, out, tmp) -> None:
 def _gradient_from_sums(S: np.ndarray) -> np.ndarray:
     """``J^T e`` (T, 6) from the six sums (6, T) of :func:`_gradient_terms`."""
     return np.stack([-S[0], S[1], S[2], S[3], S[4], -S[5]], axis=1)
-
-
-def _gradient(
-    a: np.ndarray, b: np.ndarray, w: np.ndarray, eu: np.ndarray, ev: np.ndarray
-) -> np.ndarray:
-    """``J^T e`` (T, 6) alone (a chord step; see :func:`_normal_equations`)."""
-    T, N = a.shape
-    Q = np.empty((6, T, N))
-    tmp = np.empty((T, N))
-    ab = a * b
-    c1 = a * a
-    c1 += 1.0
-    c2 = b * b
-    c2 += 1.0
-    aw = a * w
-    bw = b * w
-    _gradient_terms(a, b, w, ab, c1, c2, aw, bw, eu, ev, Q, tmp)
-    S = (Q.reshape(6 * T, N) @ np.ones(N)).reshape(6, T)
-    return _gradient_from_sums(S)
 
 
 def _jacobian_rows(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -420,8 +421,9 @@ def _try_step(st: _Batch, step: np.ndarray, XT: np.ndarray, step_tol: float,
               active: np.ndarray | None = None) -> None:
     """Apply ``step`` where it does not raise the cost; update damping, convergence (in place).
 
-    ``active`` marks the trials whose iteration counts and convergence this step decides (the
-    others -- already converged -- may ride along: a tiny step does them no harm).
+    ``active`` marks the trials this step is for; the others (already converged) ride along in
+    the arithmetic but keep their state untouched, so a trial's result never depends on which
+    other trials share its batch.
     """
     finite = np.all(np.isfinite(step), axis=1)
     step = np.where(finite[:, None], step, 0.0)
@@ -429,6 +431,8 @@ def _try_step(st: _Batch, step: np.ndarray, XT: np.ndarray, step_tol: float,
     # "not worse" up to rounding: at the minimum a short step can leave the sum unchanged or a
     # few ulps higher, and rejecting it would stall the trial at a needlessly high damping
     better = finite & (cand["cost"] <= st.cost * (1.0 + _COST_RTOL) + _COST_ATOL)
+    if active is not None:
+        better &= active
     if better.all():
         for k, v in cand.items():
             setattr(st, k, v)
@@ -444,15 +448,16 @@ def _try_step(st: _Batch, step: np.ndarray, XT: np.ndarray, step_tol: float,
         left = size * rate / (1.0 - rate)
     done = gn & (size <= step_tol)
     done |= gn & better & np.isfinite(st.prev) & (rate < 0.5) & (left <= step_tol)
+    damp = np.where(better, np.maximum(st.damp * 0.1, _MU_MIN), st.damp * 10.0)
     if active is None:
         st.converged |= done
         st.its += 1
+        st.damp = damp
     else:
         st.converged |= done & active
         st.its += active
-    st.refresh = ~better | ~(size <= _CHORD_FROM)
+        st.damp = np.where(active, damp, st.damp)
     st.prev = np.where(better, size, st.prev)
-    st.damp = np.where(better, np.maximum(st.damp * 0.1, _MU_MIN), st.damp * 10.0)
 
 
 def solve_pnp_batch(
@@ -474,8 +479,7 @@ def solve_pnp_batch(
     Minimises the sum of squared reprojection errors (pixels) over ``(R, t)``, like
     ``cv2.solvePnPRefineLM``, for every trial at once. Each iteration solves the Marquardt-damped
     normal equations of each trial; a step that raises the trial's error is rejected and its
-    damping raised tenfold, an accepted one lowers it tenfold. Near the solution (after a step
-    shorter than 1e-3) ``J^T J`` is reused and only the gradient is recomputed. A trial has
+    damping raised tenfold, an accepted one lowers it tenfold. A trial has
     converged when a Gauss-Newton-like step (damping <= 1e-2) is shorter than ``step_tol``, or
     when the rate at which its steps shrink says the remaining distance is. The pixels are square
     (one focal length per trial).
@@ -510,6 +514,18 @@ def solve_pnp_batch(
     max_err_px = DEFAULT_MAX_ERR_PX if max_err_px is None else float(max_err_px)
     f = np.asarray(f_px, float).reshape(-1)
     T = f.shape[0]
+    if T == 1:
+        # numpy picks other loops for a batch of one (a trivial axis), which round differently;
+        # solve two copies so a trial gives the same bits alone as in any batch
+        two = solve_pnp_batch(
+            X_mm, _twice(points_px, 3), _twice(f, 1), _twice(cx_px, 1), _twice(cy_px, 1),
+            _twice(R0, 3), _twice(t0, 2), max_iter=max_iter, step_tol=step_tol,
+            max_rms_px=max_rms_px, max_err_px=max_err_px,
+        )
+        return PoseBatch(
+            two.R[:1], two.t[:1], two.rms_px[:1], two.max_px[:1], two.iterations[:1],
+            two.converged[:1], two.ok[:1], two.reasons[:1],
+        )
     cx = np.broadcast_to(np.asarray(cx_px, float), (T,))
     cy = np.broadcast_to(np.asarray(cy_px, float), (T,))
     X = np.asarray(X_mm, float).reshape(-1, 3)
@@ -533,13 +549,13 @@ def solve_pnp_batch(
 
     st = _Batch(
         depth=depth, mu_t=mu_t, mv_t=mv_t, damp=np.full(T, _MU0), prev=np.full(T, np.inf),
-        H=np.zeros((T, 21)), refresh=np.ones(T, dtype=bool), converged=np.zeros(T, dtype=bool),
+        H=np.zeros((T, 21)), converged=np.zeros(T, dtype=bool),
         its=np.zeros(T, dtype=int),
     )
     for k, v in st.evaluate(R, t, XT).items():
         setattr(st, k, v)
 
-    if shared_start and T > 1 and np.isfinite(st.cost[0]):
+    if shared_start and np.isfinite(st.cost[0]):
         # same start for every trial: one Jacobian, the trials differ only in their residuals
         J = _jacobian_rows(st.a[0], st.b[0], st.w[0])
         with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
@@ -547,11 +563,10 @@ def solve_pnp_batch(
                 G = np.linalg.solve(J.T @ J, J.T).T
             except np.linalg.LinAlgError:
                 G = np.linalg.pinv(J).T
-        step = -(np.concatenate([st.eu, st.ev], axis=1) @ G)
+        step = -np.einsum("tn,nk->tk", np.concatenate([st.eu, st.ev], axis=1), G)
         damp = st.damp.copy()
         _try_step(st, step, XT, step_tol)
         st.damp = damp  # the shared step is undamped: it says nothing about the damping
-        st.refresh[:] = True
 
     for _ in range(max_iter):
         active = ~st.converged & (st.damp <= _MU_MAX)
@@ -560,18 +575,10 @@ def solve_pnp_batch(
             break
         # a few trials left: gather them; otherwise the converged ones ride along
         idx = np.flatnonzero(active) if n_active < T // 2 else None
+        if idx is not None and idx.size == 1:
+            idx = np.repeat(idx, 2)  # never a batch of one (see above)
         sub = st if idx is None else st.take(idx)
-        # J^T J is rebuilt only where the last step was rejected or long; elsewhere the last one
-        # is reused with the new gradient (a chord step: same fixed point, a third of the cost)
-        fresh = sub.refresh
-        if fresh.all():
-            sub.H, g = _normal_equations(sub.a, sub.b, sub.w, sub.eu, sub.ev)
-        else:
-            g = _gradient(sub.a, sub.b, sub.w, sub.eu, sub.ev)
-            if fresh.any():
-                sub.H[fresh] = _normal_equations(
-                    sub.a[fresh], sub.b[fresh], sub.w[fresh], sub.eu[fresh], sub.ev[fresh]
-                )[0]
+        sub.H, g = _normal_equations(sub.a, sub.b, sub.w, sub.eu, sub.ev)
         step = _solve_damped(sub.H, g, sub.damp)
         _try_step(sub, step, XT, step_tol, None if idx is not None else active)
         if idx is not None:
@@ -678,19 +685,31 @@ def triangulate_batch(P: list[np.ndarray], points_px: list[np.ndarray]) -> np.nd
     c22, c23, c33 = B[2, 2], B[2, 3], B[3, 3]
     lam = 0.0
     x0 = x1 = x2 = None
+    done = None
     with np.errstate(invalid="ignore", over="ignore"):
         for _ in range(_TRI_MAX_ITER):
             y0, y1, y2 = _solve_sym3(
                 c00 - lam, c01, c02, c11 - lam, c12, c22 - lam, -c03, -c13, -c23
             )
             nx = y0 * y0 + y1 * y1 + y2 * y2
-            lam = (lam * nx + c03 * y0 + c13 * y1 + c23 * y2 + c33) / (nx + 1.0)
-            if x0 is not None:
-                change = np.abs(y0 - x0) + np.abs(y1 - x1) + np.abs(y2 - x2)
-                if not np.any(change > _TRI_TOL_MM):  # NaN (degenerate) rows do not hold it up
-                    x0, x1, x2 = y0, y1, y2
-                    break
-            x0, x1, x2 = y0, y1, y2
+            lam_new = (lam * nx + c03 * y0 + c13 * y1 + c23 * y2 + c33) / (nx + 1.0)
+            if x0 is None:
+                x0, x1, x2, lam = y0, y1, y2, lam_new
+                continue
+            change = np.abs(y0 - x0) + np.abs(y1 - x1) + np.abs(y2 - x2)
+            # a point that has settled stays as it is (its value then depends on its own
+            # iterates only, never on how long the rest of the batch takes); NaN counts as settled
+            if done is None:
+                x0, x1, x2, lam = y0, y1, y2, lam_new
+                done = ~(change > _TRI_TOL_MM)
+            else:
+                x0 = np.where(done, x0, y0)
+                x1 = np.where(done, x1, y1)
+                x2 = np.where(done, x2, y2)
+                lam = np.where(done, lam, lam_new)
+                done |= ~(change > _TRI_TOL_MM)
+            if done.all():
+                break
     return np.stack([x0, x1, x2], axis=-1)
 
 
@@ -737,8 +756,7 @@ def kabsch_batch(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np
         q0 = np.broadcast_to(Qt.mean(axis=0), (T, 3))
         Qc = Qt - Qt.mean(axis=0)
         # sum_m p_m (q_m - q_bar)^T: the source centroid drops out because Qc sums to zero
-        H = (np.ascontiguousarray(np.swapaxes(S, 1, 2)).reshape(3 * T, M) @ Qc).reshape(T, 3, 3)
-        H -= p0[:, :, None] * Qc.sum(axis=0)[None, None, :]
+        H = np.einsum("tmi,mj->tij", S, Qc)  # numpy's loop, no BLAS: see _camera_points
     else:
         q0 = Qt.mean(axis=1)
         H = np.einsum("tmi,tmj->tij", S - p0[:, None], Qt - q0[:, None])
@@ -780,8 +798,10 @@ def _polar(Y: np.ndarray, *, max_iter: int = 30) -> np.ndarray:
             inv = 0.5 / (det * zeta)
             new = [half_z * a + c * inv for a, c in zip(y, cof)]
             change = np.max(np.abs(np.stack(new) - np.stack(y)), axis=0)
-            done = ~(change >= 1e-14)  # NaN rows (bad input) do not hold the loop up
-            y = new
+            # a settled trial stays as it is, whatever the rest of the batch still needs;
+            # NaN rows (bad input) count as settled so they do not hold the loop up
+            y = [np.where(done, a, b) for a, b in zip(y, new)]
+            done |= ~(change >= 1e-14)
     R = np.stack(y, axis=1).reshape(T, 3, 3)
     R[~(good & done)] = np.nan
     return R
@@ -853,7 +873,7 @@ def _screen_collinear_2d(obs: np.ndarray) -> np.ndarray:
         return ~(np.sqrt(l0) > 1e-12) | ~(np.sqrt(l1) >= _COLLINEAR_SCREEN * np.sqrt(l0))
 
 
-def _view_intrinsics(K: np.ndarray, u: np.ndarray, focal_px: float, pp_px: float):
+def _view_intrinsics(K: np.ndarray, u: np.ndarray, focal_px: np.ndarray, pp_px: np.ndarray):
     """Per-trial (f, cx, cy) of one view, (T,) each, as :func:`montecarlo.perturbed_intrinsics`."""
     if not (K[0, 0] == K[1, 1] and K[0, 1] == 0 and K[1, 0] == 0):
         raise ValueError("the batched engine needs square pixels and no skew (K[0,0] == K[1,1])")
@@ -895,7 +915,7 @@ def run_level_batched(
     max_rms_px, max_err_px : float, optional
         PnP residual limits (the reference's defaults).
     chunk : int, optional
-        Trials per batch (default: about 40 000 points per batch).
+        Trials per batch (default: about 64 000 points per batch).
     fallback : bool
         Re-solve the trials the batch flags with the reference PnP.
     max_iter, step_tol : see :func:`solve_pnp_batch`.
@@ -904,13 +924,100 @@ def run_level_batched(
     -------
     TrialMetrics
     """
+    return run_levels_batched(
+        pair, [(focal_px, pp_px)], draws, noise=noise, max_rms_px=max_rms_px,
+        max_err_px=max_err_px, chunk=chunk, fallback=fallback, max_iter=max_iter,
+        step_tol=step_tol,
+    )[0]
+
+
+def run_levels_batched(
+    pair: PairData,
+    levels: Sequence[tuple[float, float]],
+    draws: np.ndarray,
+    *,
+    noise: ObservationNoise | None = None,
+    max_rms_px: float | None = None,
+    max_err_px: float | None = None,
+    chunk: int | None = None,
+    fallback: bool = True,
+    max_iter: int = DEFAULT_MAX_ITER,
+    step_tol: float = DEFAULT_STEP_TOL,
+) -> list[TrialMetrics]:
+    """:func:`run_level_batched` for several levels sharing the draws, in one batch.
+
+    The trials of all levels go through the engine together, in chunks of ``chunk`` trials
+    whatever level they belong to: fewer, larger array operations (a level of a few hundred
+    trials alone leaves numpy's per-call overhead dominant). Each level's result is exactly what
+    :func:`run_level_batched` gives for it alone.
+
+    Parameters
+    ----------
+    pair : PairData
+    levels : sequence of (focal_px, pp_px)
+        Level scales, pixels (each >= 0).
+    draws : (T, 2, 3) ndarray
+        Unit draws shared by every level.
+    noise : ObservationNoise, optional
+        Per-trial observation noise, shared by every level (trial ``i`` of every level has the
+        same detections).
+    max_rms_px, max_err_px, chunk, fallback, max_iter, step_tol
+        See :func:`run_level_batched`.
+
+    Returns
+    -------
+    list of TrialMetrics
+        One per level, in order.
+    """
     from carmcheck.montecarlo import TrialMetrics
+
+    draws = np.asarray(draws, dtype=float)
+    T = draws.shape[0]
+    L = len(levels)
+    if L == 0:
+        return []
+    fp = np.array([float(f) for f, _ in levels])
+    cp = np.array([float(c) for _, c in levels])
+    # trial k of the flat batch is trial k % T of level k // T
+    trial = np.tile(np.arange(T), L)
+    focal = np.repeat(fp, T)
+    pp = np.repeat(cp, T)
+    out = _run_trials(
+        pair, draws, trial, focal, pp, noise=noise, max_rms_px=max_rms_px,
+        max_err_px=max_err_px, chunk=chunk, fallback=fallback, max_iter=max_iter,
+        step_tol=step_tol,
+    )
+    rmse, e_ap, e_lat, failed, reasons = out
+    return [
+        TrialMetrics(
+            rmse[i * T:(i + 1) * T], e_ap[i * T:(i + 1) * T], e_lat[i * T:(i + 1) * T],
+            failed[i * T:(i + 1) * T], tuple(reasons[i * T:(i + 1) * T]),
+        )
+        for i in range(L)
+    ]
+
+
+def _run_trials(
+    pair: PairData,
+    draws: np.ndarray,
+    trial: np.ndarray,
+    focal: np.ndarray,
+    pp: np.ndarray,
+    *,
+    noise: ObservationNoise | None,
+    max_rms_px: float | None,
+    max_err_px: float | None,
+    chunk: int | None,
+    fallback: bool,
+    max_iter: int,
+    step_tol: float,
+):
+    """The engine on a flat batch: row k is draw ``trial[k]`` at scales ``focal[k], pp[k]``."""
     from carmcheck.pnp import DEFAULT_MAX_ERR_PX, DEFAULT_MAX_RMS_PX, MIN_POINTS, _collinear
 
     max_rms_px = DEFAULT_MAX_RMS_PX if max_rms_px is None else float(max_rms_px)
     max_err_px = DEFAULT_MAX_ERR_PX if max_err_px is None else float(max_err_px)
-    draws = np.asarray(draws, dtype=float)
-    T = draws.shape[0]
+    n_all = trial.shape[0]
     views = (pair.ap, pair.lat)
     names = ("AP", "LAT")
     n_max = max(pair.ap.X_mm.shape[0], pair.lat.X_mm.shape[0], pair.eval_X_mm.shape[0])
@@ -925,43 +1032,48 @@ def run_level_batched(
             or not (np.all(np.isfinite(X)) and np.all(np.isfinite(view.K)))
             or bool(_collinear(X))
         )
+    # without noise the 2D point sets are the same in every trial: screen them once
+    static_collinear = [bool(_screen_collinear_2d(v.points_px[None])[0]) for v in views]
 
-    rmse = np.full(T, np.nan)
-    e_ap = np.full(T, np.nan)
-    e_lat = np.full(T, np.nan)
-    failed = np.zeros(T, dtype=bool)
-    reasons: list[str | None] = [None] * T
-    for lo in range(0, T, chunk):
-        hi = min(T, lo + chunk)
+    rmse = np.full(n_all, np.nan)
+    e_ap = np.full(n_all, np.nan)
+    e_lat = np.full(n_all, np.nan)
+    failed = np.zeros(n_all, dtype=bool)
+    reasons: list[str | None] = [None] * n_all
+    for lo in range(0, n_all, chunk):
+        hi = min(n_all, lo + chunk)
         n = hi - lo
+        rows = trial[lo:hi]
+        u_all = draws[rows]
         fail_why: list[str | None] = [None] * n
         fs, cxs, cys, Rs, ts = [], [], [], [], []
         for v, (name, view) in enumerate(zip(names, views)):
-            f, cx, cy = _view_intrinsics(view.K, draws[lo:hi, v], focal_px, pp_px)
+            f, cx, cy = _view_intrinsics(view.K, u_all[:, v], focal[lo:hi], pp[lo:hi])
             obs = view.points_px
             if noise is not None:
-                obs = obs + (noise.fit_ap_px if v == 0 else noise.fit_lat_px)[lo:hi]
-            obs_b = np.broadcast_to(obs, (n, *view.points_px.shape))
+                obs = obs + (noise.fit_ap_px if v == 0 else noise.fit_lat_px)[rows]
             pre = np.full(n, static_bad[v]) | ~(f > 0) | ~np.isfinite(f)
-            pre |= ~np.all(np.isfinite(obs_b.reshape(n, -1)), axis=1) | ~np.isfinite(cx) | ~np.isfinite(cy)
-            pre |= _screen_collinear_2d(obs_b) if obs.ndim == 3 else _screen_collinear_2d(obs[None])[0]
+            pre |= ~np.isfinite(cx) | ~np.isfinite(cy)
+            if obs.ndim == 3:
+                pre |= ~np.all(np.isfinite(obs.reshape(n, -1)), axis=1) | _screen_collinear_2d(obs)
+            else:
+                pre |= static_collinear[v]
             f_safe = np.where(pre, 1.0, f)
             pose = solve_pnp_batch(
                 view.X_mm, obs, f_safe, cx, cy, view.R0, view.t0,
                 max_iter=max_iter, step_tol=step_tol, max_rms_px=max_rms_px, max_err_px=max_err_px,
             )
-            R, t = pose.R.copy(), pose.t.copy()
-            flagged = pre | ~pose.ok
-            for i in np.flatnonzero(flagged):
+            R, t = pose.R, pose.t
+            for i in np.flatnonzero(pre | ~pose.ok):
                 if fail_why[i] is not None:
                     continue  # the AP view already failed this trial
                 if fallback:
                     from carmcheck.montecarlo import perturbed_intrinsics
                     from carmcheck.pnp import solve_pnp
 
-                    K = perturbed_intrinsics(view.K, draws[lo + i, v], focal_px, pp_px)
+                    K = perturbed_intrinsics(view.K, u_all[i, v], focal[lo + i], pp[lo + i])
                     res = solve_pnp(
-                        K, view.X_mm, obs_b[i], R0=view.R0, t0=view.t0,
+                        K, view.X_mm, obs if obs.ndim == 2 else obs[i], R0=view.R0, t0=view.t0,
                         max_rms_px=max_rms_px, max_err_px=max_err_px,
                     )
                     if res.ok:
@@ -977,42 +1089,71 @@ def run_level_batched(
             Rs.append(R)
             ts.append(t)
 
-        good = np.array([w is None for w in fail_why])
-        gi = np.flatnonzero(good)
+        gi = np.array([k for k, w in enumerate(fail_why) if w is None], dtype=int)
         if gi.size:
             ev = [pair.eval_ap_px, pair.eval_lat_px]
             if noise is not None:
-                ev = [ev[0] + noise.eval_ap_px[lo:hi][gi], ev[1] + noise.eval_lat_px[lo:hi][gi]]
-            Ps = []
-            for v in range(2):
-                K = np.zeros((gi.size, 3, 3))
-                K[:, 0, 0] = K[:, 1, 1] = fs[v][gi]
-                K[:, 0, 2] = cxs[v][gi]
-                K[:, 1, 2] = cys[v][gi]
-                K[:, 2, 2] = 1.0
-                Rt = np.concatenate([Rs[v][gi], ts[v][gi][:, :, None]], axis=2)
-                Ps.append(K @ Rt)
-            X_hat = triangulate_batch(Ps, ev)
-            finite = np.all(np.isfinite(X_hat.reshape(gi.size, -1)), axis=1)
-            r_ap = reprojection_batch(fs[0][gi], cxs[0][gi], cys[0][gi], Rs[0][gi], ts[0][gi], X_hat, ev[0])
-            r_lat = reprojection_batch(fs[1][gi], cxs[1][gi], cys[1][gi], Rs[1][gi], ts[1][gi], X_hat, ev[1])
-            in_front = np.isfinite(r_ap) & np.isfinite(r_lat)
-            scored = finite & in_front
-            X_safe = np.where(scored[:, None, None], X_hat, pair.eval_X_mm)
-            Ra, ta = kabsch_batch(X_safe, pair.eval_X_mm)
-            aligned = X_safe @ np.swapaxes(Ra, 1, 2) + ta[:, None, :]
-            r = rmse_batch(aligned, pair.eval_X_mm)
-            rmse[lo + gi[scored]] = r[scored]
-            e_ap[lo + gi[scored]] = r_ap[scored]
-            e_lat[lo + gi[scored]] = r_lat[scored]
-            for k in np.flatnonzero(~scored):
-                fail_why[gi[k]] = (
-                    "triangulation gave non-finite points"
-                    if not finite[k]
-                    else "triangulated points lie behind a source"
-                )
-        for i, why in enumerate(fail_why):
-            if why is not None:
+                ev = [ev[0] + noise.eval_ap_px[rows[gi]], ev[1] + noise.eval_lat_px[rows[gi]]]
+            r, r_ap, r_lat, why = _score(
+                pair.eval_X_mm, ev, [f[gi] for f in fs], [c[gi] for c in cxs],
+                [c[gi] for c in cys], [R[gi] for R in Rs], [t[gi] for t in ts],
+            )
+            rmse[lo + gi] = r
+            e_ap[lo + gi] = r_ap
+            e_lat[lo + gi] = r_lat
+            for k in np.flatnonzero(why):
+                fail_why[gi[k]] = _SCORE_REASONS[why[k]]
+        for i, w in enumerate(fail_why):
+            if w is not None:
                 failed[lo + i] = True
-                reasons[lo + i] = why
-    return TrialMetrics(rmse, e_ap, e_lat, failed, tuple(reasons))
+                reasons[lo + i] = w
+                rmse[lo + i] = e_ap[lo + i] = e_lat[lo + i] = np.nan
+    return rmse, e_ap, e_lat, failed, reasons
+
+
+#: why a reconstruction could not be scored (codes of :func:`_score`), the reference's words
+_SCORE_REASONS = {1: "triangulation gave non-finite points", 2: "triangulated points lie behind a source"}
+
+
+def _score(X_true, ev, fs, cxs, cys, Rs, ts):
+    """Triangulate, align and score a batch of trials (the reference's ``score_trial``).
+
+    Returns RMSE (mm), AP and LAT mean reprojection (px), each (T,), and a failure code per
+    trial (0 scored, 1 non-finite triangulation, 2 a point behind a source).
+    """
+    n = fs[0].shape[0]
+    if n == 1:  # never a batch of one (see solve_pnp_batch)
+        out = _score(
+            X_true, [_twice(e, 3) for e in ev], [_twice(x, 1) for x in fs],
+            [_twice(x, 1) for x in cxs], [_twice(x, 1) for x in cys],
+            [_twice(x, 3) for x in Rs], [_twice(x, 2) for x in ts],
+        )
+        return tuple(o[:1] for o in out)
+    Ps = []
+    for v in range(2):
+        P = np.empty((n, 3, 4))
+        P[:, :, :3] = Rs[v]
+        P[:, :, 3] = ts[v]
+        # K [R | t] with K = [[f, 0, cx], [0, f, cy], [0, 0, 1]]
+        P[:, 0] = fs[v][:, None] * P[:, 0] + cxs[v][:, None] * P[:, 2]
+        P[:, 1] = fs[v][:, None] * P[:, 1] + cys[v][:, None] * P[:, 2]
+        Ps.append(P)
+    X_hat = triangulate_batch(Ps, ev)
+    finite = np.all(np.isfinite(X_hat.reshape(n, -1)), axis=1)
+    reproj = [
+        reprojection_batch(fs[v], cxs[v], cys[v], Rs[v], ts[v], X_hat, ev[v]) for v in range(2)
+    ]
+    in_front = np.isfinite(reproj[0]) & np.isfinite(reproj[1])
+    scored = finite & in_front
+    X_safe = np.where(scored[:, None, None], X_hat, X_true) if not scored.all() else X_hat
+    Ra, ta = kabsch_batch(X_safe, X_true)
+    aligned = np.empty_like(X_safe)
+    for i in range(3):  # R X + t written out (see _camera_points)
+        a = aligned[:, :, i]
+        np.multiply(Ra[:, i, 0, None], X_safe[:, :, 0], out=a)
+        a += Ra[:, i, 1, None] * X_safe[:, :, 1]
+        a += Ra[:, i, 2, None] * X_safe[:, :, 2]
+        a += ta[:, i, None]
+    r = rmse_batch(aligned, X_true)
+    why = np.where(~finite, 1, np.where(~in_front, 2, 0))
+    return r, reproj[0], reproj[1], why

@@ -457,6 +457,23 @@ def run_levels(
     if map_fn is not None:  # issue 7: levels in parallel processes
         tasks = [(pair, float(f), float(c), draws, noise, engine) for f, c in levels]
         return list(map_fn(_level_task, tasks))
+    if engine == "batched":
+        # issue 7: groups of levels in one batch of >= ~4000 trials (larger arrays, fewer numpy
+        # calls; each level's result is the same as alone)
+        from carmcheck.batched import run_levels_batched
+
+        levels = [(float(f), float(c)) for f, c in levels]
+        for f, c in levels:
+            draws = _check_level_args(f, c, draws)
+        group = max(1, -(-4096 // draws.shape[0]))
+        out = []
+        for k in range(0, len(levels), group):
+            part = levels[k:k + group]
+            for (f, c), m in zip(part, run_levels_batched(pair, part, draws, noise=noise)):
+                out.append(summarise_level(f, c, m))
+                if on_level is not None:
+                    on_level()
+        return out
     out = []
     for focal_px, pp_px in levels:
         metrics = run_level(pair, focal_px, pp_px, draws, noise=noise, engine=engine)

@@ -129,7 +129,6 @@ def test_analytic_normal_equations_match_finite_differences(rng):
     Hp, grad = B._normal_equations(a[None], b[None], w[None], (a - m[:, 0])[None], (b - m[:, 1])[None])
     np.testing.assert_allclose(_unpack(Hp)[0], J.T @ J, rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(grad[0], J.T @ e, rtol=1e-6, atol=1e-12)
-    np.testing.assert_allclose(B._gradient(a[None], b[None], w[None], (a - m[:, 0])[None], (b - m[:, 1])[None]), grad, atol=1e-15)
     np.testing.assert_allclose(B._jacobian_rows(a, b, w), J, rtol=1e-6, atol=1e-9)
 
 
@@ -414,3 +413,20 @@ def test_cli_start_up_imports_no_heavy_library(argv, also):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.splitlines()[-1] == "HEAVY []"
+
+
+@pytest.mark.parametrize("which", ["sim", "real"])
+def test_a_trials_result_does_not_depend_on_its_batch(sim_pair, which):
+    """Bit for bit: alone, in chunks of 7, or among all levels at once (what makes --jobs exact)."""
+    pair = sim_pair if which == "sim" else real_like_pair(holdout=5)
+    rngs = mc.study_rngs(4)
+    draws = mc.draw_perturbations(rngs.perturbations, 23)
+    noise = None if which == "sim" else mc.draw_noise(rngs.noise, 23, pair, 0.3)
+    levels = [(100.0, 20.0), (700.0, 200.0), (300.0, 50.0)]
+    together = B.run_levels_batched(pair, levels, draws, noise=noise)
+    for (f, c), m in zip(levels, together):
+        for chunk in (None, 7, 1):
+            alone = B.run_level_batched(pair, f, c, draws, noise=noise, chunk=chunk)
+            assert np.array_equal(alone.rmse_mm, m.rmse_mm)
+            assert np.array_equal(alone.reproj_ap_px, m.reproj_ap_px)
+            assert np.array_equal(alone.reproj_lat_px, m.reproj_lat_px)
