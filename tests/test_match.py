@@ -448,3 +448,19 @@ def test_pose_and_focal_refinement_matches_a_reference_solver():
     _, _, _, r = _refine(R0, t0, K[0, 0], c, X, x, free_f=False, iters=60)
     pnp = solve_pnp(K, X, x, max_rms_px=math.inf, max_err_px=math.inf)
     assert np.sqrt(np.mean(np.sum(r**2, 1))) == pytest.approx(pnp.rms_px, rel=1e-6)
+
+
+def test_phantom_upside_down_needs_the_orientation_prior_off(phantom):
+    rng = np.random.default_rng(21)
+    case = make_case(rng, phantom, view="AP", n_distractors=(2, 2))
+    # the same detections as if the phantom had been turned over: X -> (x, -y, -z) flips the beam
+    flipped = Phantom(
+        name="flipped",
+        bbs=[BB(id=b.id, xyz_mm=(b.xyz_mm[0], -b.xyz_mm[1], -b.xyz_mm[2]), diameter_mm=b.diameter_mm) for b in phantom.bbs],
+    )
+    refused = run(case, flipped, max_hypotheses=10_000)
+    assert not refused.ok and wrong_ids(refused, case["truth"]) == 0
+    found = run(case, flipped, max_tilt_deg=None)
+    assert found.ok and wrong_ids(found, case["truth"]) == 0
+    # the beam (third row of R) runs along -z of the flipped phantom's frame
+    assert np.array(found.R)[2] @ np.array([0.0, 0.0, 1.0]) < -0.8
