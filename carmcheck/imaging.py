@@ -519,7 +519,8 @@ def _decode_dicom(ds, raw: bytes, p: Path, digest: str, frame: int | None):
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise _corrupt(p, first[:160]) from exc
     except RuntimeError as exc:
-        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        # pydicom lists each plugin's failure on the following lines: keep the first, unpunctuated
+        first = (str(exc).splitlines()[0] if str(exc) else type(exc).__name__).rstrip(": ")
         if "plugin" in first.lower() or "decod" in first.lower():
             pkgs = _DECODER_PACKAGES.get(str(ts), "pylibjpeg with its plugins, or python-gdcm")
             raise InputError(
