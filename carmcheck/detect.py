@@ -604,8 +604,8 @@ def detect_bbs(
         con = best
         ref_con = float(np.sort(con)[::-1][min(4, len(con) - 1)])
         # ... and at least half the per-pixel contrast-to-noise a BB needs (the overview's noise
-        # is s times lower than a pixel's)
-        keep = con >= max(0.2 * ref_con, 0.5 * snr_min * s, 3.0)
+        # is between sqrt(s) and s times lower than a pixel's, depending on its correlation)
+        keep = con >= max(0.2 * ref_con, 0.5 * snr_min * math.sqrt(s), 3.0)
         blobs, con = blobs[keep], con[keep]
         if len(blobs) > MAX_CANDIDATES:  # bound the work on pathological images
             top = np.sort(np.argsort(-con, kind="stable")[:MAX_CANDIDATES])
