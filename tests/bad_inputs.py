@@ -239,6 +239,22 @@ def build_bad_files(root: Path) -> dict[str, Path]:
     jls.save_as(buf, enforce_file_format=True)
     f["jpegls_dcm"].write_bytes(buf.getvalue())
 
+    # JPEG 2000 (a decoder is installed: pillow) whose fragment is garbage
+    j2k = pydicom.dcmread(good)
+    j2k.PixelData = encapsulate([b"\x00" * 100])
+    j2k["PixelData"].VR = "OB"
+    j2k.file_meta.TransferSyntaxUID = pydicom.uid.JPEG2000Lossless
+    f["j2k_garbage_dcm"] = root / "j2k_garbage.dcm"
+    j2k.save_as(f["j2k_garbage_dcm"], enforce_file_format=True)
+
+    # a small RLE file announcing 1000 frames of 65535 x 65535 pixels
+    bomb = pydicom.dcmread(good)
+    bomb.compress(pydicom.uid.RLELossless, generate_instance_uid=False)
+    bomb.Rows = bomb.Columns = 65535
+    bomb.NumberOfFrames = 1000
+    f["bomb_dcm"] = root / "bomb.dcm"
+    bomb.save_as(f["bomb_dcm"], enforce_file_format=True)
+
     # more frames announced than stored
     multi = pydicom.dcmread(good)
     multi.NumberOfFrames = 4
@@ -286,6 +302,9 @@ def build_bad_files(root: Path) -> dict[str, Path]:
     f["ph_binary"] = root / "phantom_binary.json"
     f["ph_binary"].write_bytes(b"\x89\xff\xfe binary")
     f["ph_list"] = ph_file("phantom_list.yaml", "- 1\n- 2\n")
+    other = json.loads(json.dumps(d))
+    other["name"] = "another-phantom"
+    f["ph_other"] = ph_file("phantom_other.json", other)
     # a YAML "billion laughs": aliases expanding to 10^9 BB entries
     laughs = "a: &a [{id: x, xyz_mm: [0, 0, 0], diameter_mm: 2}, {id: x, xyz_mm: [0, 0, 0], diameter_mm: 2}]\n"
     prev = "a"

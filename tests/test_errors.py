@@ -137,6 +137,15 @@ def _registries(world, where: Path) -> dict[str, str]:
     return out
 
 
+def _matches(template: str, values: dict, err: str) -> bool:
+    """``err`` is the one line of ``template`` with its placeholders filled ({n}, {detail}: any)."""
+    wild = {"n": "\0N\0", "detail": "\0D\0"}
+    text = template.format(**values, **wild)
+    pattern = re.escape(text).replace(re.escape("\0N\0"), r"[0-9a-f]+").replace(
+        re.escape("\0D\0"), r"(?: \([^;]*\))?")
+    return re.fullmatch(pattern + "\n", err) is not None
+
+
 def _invoke(args: list[str], *, as_nobody: bool) -> tuple[int, str, str]:
     from typer.testing import CliRunner
 
@@ -176,7 +185,7 @@ def test_row(row, world, tmp_path, monkeypatch):
     regs = _registries(world, Path(world["root"]) / "regs" / re.sub(r"\W+", "_", row["case"]))
     values = {**world["files"], **regs}
     args = [a.format(**values) for a in shlex.split(row["command"])]
-    message = row["message"].format(n="{n}", **values)
+    message = row["message"].format(n="{n}", detail="{detail}", **values)
     db_key = next((k for k in ("db", "db_newer", "db_garbage", "db_readonly", "db_unreadable")
                    if "{" + k + "}" in row["command"]), None)
     db = Path(values[db_key]) if db_key else None
@@ -189,11 +198,8 @@ def test_row(row, world, tmp_path, monkeypatch):
     assert code == row["exit"], f"exit {code}\nstdout: {out[:500]}\nstderr: {err}"
     if row["exit"] == 0:
         assert message in err.splitlines(), err
-    elif "{n}" in row["message"]:  # a count that depends on the detector's tuning
-        parts = [re.escape(part.format(**values)) for part in row["message"].split("{n}")]
-        assert re.fullmatch(r"\d+".join(parts) + "\n", err), err
     else:
-        assert err == message + "\n"
+        assert any(_matches(alt, values, err) for alt in row["message"].split("` or `")), err
     if row["stdout"] == "empty":
         assert out == ""
     elif row["stdout"] == "json":
