@@ -107,6 +107,46 @@ def _camera_points(R: np.ndarray, t: np.ndarray, XT: np.ndarray) -> np.ndarray:
     return P
 
 
+def _sum_points(x: np.ndarray) -> np.ndarray:
+    """Sum of (N, T) over the points, (T,), in an order fixed by N alone.
+
+    A pairwise tree of whole-row additions. numpy's own reduction picks its summation order from
+    the array's shape, so a trial's sum would change in the last bits with the batch size; here
+    every trial's sum is the same arithmetic whatever batch it is in.
+    """
+    while x.shape[0] > 1:
+        n = x.shape[0]
+        h = n // 2
+        y = x[:h] + x[h:2 * h]
+        if n % 2:
+            y[0] += x[2 * h]
+        x = y
+    return x[0]
+
+
+def _camera_points_pm(R: np.ndarray, t: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """``R @ X + t`` point-major: (3, N, T) from R (T, 3, 3), t (T, 3) and X (N, 3).
+
+    The engine keeps per-point arrays as (points, trials): a trial's parameter then broadcasts
+    along the long contiguous axis, and sums over points are additions of whole rows, done in
+    the same order for every trial (no BLAS, so a trial's bits do not depend on its batch).
+    """
+    T, N = R.shape[0], X.shape[0]
+    Rc = np.ascontiguousarray(R.reshape(T, 9).T)
+    tc = np.ascontiguousarray(t.T)
+    P = np.empty((3, N, T))
+    tmp = np.empty((N, T))
+    for i in range(3):
+        p = P[i]
+        np.multiply(X[:, 0, None], Rc[3 * i], out=p)
+        np.multiply(X[:, 1, None], Rc[3 * i + 1], out=tmp)
+        p += tmp
+        np.multiply(X[:, 2, None], Rc[3 * i + 2], out=tmp)
+        p += tmp
+        p += tc[i]
+    return P
+
+
 def _camera_points_any(R: np.ndarray, t: np.ndarray, X: np.ndarray) -> np.ndarray:
     """:func:`_camera_points` for X (N, 3) shared or (T, N, 3) per trial."""
     if X.ndim == 2:
@@ -212,39 +252,57 @@ class PoseBatch:
 
 
 class _Batch:
-    """The Levenberg-Marquardt state of a set of trials (arrays with the trials first)."""
+    """The Levenberg-Marquardt state of a set of trials.
 
-    #: per-trial arrays gathered and scattered together when only a few trials are still active
-    fields = (
-        "R", "t", "depth", "mu_t", "mv_t", "a", "b", "w", "eu", "ev", "cost", "damp", "prev",
-        "H", "converged", "its",
-    )
+    Per-trial arrays have the trials first; per-point arrays are point-major, (N, T).
+    """
+
+    trial_fields = ("R", "t", "depth", "cost", "damp", "prev", "H", "converged", "its")
+    point_fields = ("mu_t", "mv_t", "a", "b", "w", "eu", "ev")
 
     def __init__(self, **kw: np.ndarray) -> None:
         self.__dict__.update(kw)
 
-    def evaluate(self, R: np.ndarray, t: np.ndarray, XT: np.ndarray) -> dict[str, np.ndarray]:
+    def evaluate(self, R: np.ndarray, t: np.ndarray, X: np.ndarray) -> dict[str, np.ndarray]:
         """Normalised coordinates, residuals and cost of poses ``(R, t)`` for these trials."""
-        P = _camera_points(R, t, XT)
+        P = _camera_points_pm(R, t, X)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            inv = 1.0 / P[:, 2]
-            a = P[:, 0] * inv
-            b = P[:, 1] * inv
-            inv *= self.depth[:, None]
+            inv = 1.0 / P[2]
+            a = P[0] * inv
+            b = P[1] * inv
+            inv *= self.depth
             eu = a - self.mu_t
             ev = b - self.mv_t
-            cost = np.einsum("tn,tn->t", eu, eu) + np.einsum("tn,tn->t", ev, ev)
+            e2 = eu * eu
+            e2 += ev * ev
+            cost = _sum_points(e2)
         # points behind the source are not tested here: a step through z = 0 has a huge cost
         # and is rejected; the final check of solve_pnp_batch catches anything left
         cost[~np.isfinite(cost)] = np.inf
         return {"R": R, "t": t, "a": a, "b": b, "w": inv, "eu": eu, "ev": ev, "cost": cost}
 
+    def accept(self, cand: dict[str, np.ndarray], better: np.ndarray) -> None:
+        """Take ``cand``'s values for the trials ``better``."""
+        if better.all():
+            for k, v in cand.items():
+                setattr(self, k, v)
+        elif better.any():
+            for k, v in cand.items():
+                if k in self.point_fields:
+                    getattr(self, k)[:, better] = v[:, better]
+                else:
+                    getattr(self, k)[better] = v[better]
+
     def take(self, idx: np.ndarray) -> _Batch:
-        return _Batch(**{k: getattr(self, k)[idx] for k in self.fields})
+        kw = {k: getattr(self, k)[idx] for k in self.trial_fields}
+        kw.update({k: getattr(self, k)[:, idx] for k in self.point_fields})
+        return _Batch(**kw)
 
     def put(self, idx: np.ndarray, other: _Batch) -> None:
-        for k in self.fields:
+        for k in self.trial_fields:
             getattr(self, k)[idx] = getattr(other, k)
+        for k in self.point_fields:
+            getattr(self, k)[:, idx] = getattr(other, k)
 
 
 #: packed upper triangle of a symmetric 6x6 matrix, row by row: _PACK[i][j] is the column index
@@ -265,70 +323,95 @@ _H_ENTRIES = (
 def _normal_equations(
     a: np.ndarray, b: np.ndarray, w: np.ndarray, eu: np.ndarray, ev: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``J^T J`` packed (T, 21) and ``J^T e`` (T, 6) of the normalised residuals.
+    """``J^T J`` packed (T, 21) and ``J^T e`` (T, 6) from (N, T) per-point arrays.
 
     Columns of J: rotation (3, radians), translation over depth (3). Per point, with
     ``c1 = 1 + a^2``, ``c2 = 1 + b^2``, ``w = d / z``:
-    ``J_u = [-ab, c1, -b, w, 0, -aw]``, ``J_v = [-c2, ab, a, 0, w, -bw]``. The 17 distinct sums
-    of ``J^T J`` and the 6 of ``J^T e`` are one matrix-vector product over the points.
+    ``J_u = [-ab, c1, -b, w, 0, -aw]``, ``J_v = [-c2, ab, a, 0, w, -bw]``. ``J^T J`` has 17
+    distinct sums of short polynomials over the points, ``J^T e`` 6; each term is formed in one
+    scratch array (kept in cache) and summed over the points at once.
     """
-    T, N = a.shape
-    Q = np.empty((23, T, N))
-    Q[3] = a
-    Q[4] = b
+    T = a.shape[1]
+    S = np.empty((23, T))
+    tmp = np.empty_like(a)
+
+    def put(k: int, x: np.ndarray) -> None:
+        S[k] = _sum_points(x)
+
     ab = a * b
     c1 = a * a
     c2 = b * b
-    s = np.add(c1, c2, out=Q[5])
+    s = c1 + c2
+    put(5, s)
     c1 += 1.0
     c2 += 1.0
-    tmp = ab * ab
-    np.multiply(c2, c2, out=Q[0])
-    Q[0] += tmp
-    np.multiply(c1, c1, out=Q[1])
-    Q[1] += tmp
-    np.add(c1, c2, out=Q[2])
-    Q[2] *= ab
-    np.multiply(ab, w, out=Q[6])
-    np.multiply(c2, w, out=Q[7])
-    np.multiply(c1, w, out=Q[8])
-    bw = np.multiply(b, w, out=Q[11])
-    aw = np.multiply(a, w, out=Q[12])
-    np.add(s, 1.0, out=tmp)
-    np.multiply(bw, tmp, out=Q[9])
-    np.multiply(aw, tmp, out=Q[10])
-    ww = np.multiply(w, w, out=Q[13])
-    np.multiply(aw, w, out=Q[14])
-    np.multiply(bw, w, out=Q[15])
-    np.multiply(s, ww, out=Q[16])
-    _gradient_terms(a, b, w, ab, c1, c2, aw, bw, eu, ev, Q[17:], tmp)
-    S = np.einsum("ktn->kt", Q)  # numpy's own loop: the same arithmetic for every trial
+    abab = ab * ab
+    np.multiply(c2, c2, out=tmp)
+    tmp += abab
+    put(0, tmp)
+    np.multiply(c1, c1, out=tmp)
+    tmp += abab
+    put(1, tmp)
+    np.add(c1, c2, out=tmp)
+    tmp *= ab
+    put(2, tmp)
+    put(3, a)
+    put(4, b)
+    np.multiply(ab, w, out=tmp)
+    put(6, tmp)
+    np.multiply(c2, w, out=tmp)
+    put(7, tmp)
+    np.multiply(c1, w, out=tmp)
+    put(8, tmp)
+    bw = b * w
+    aw = a * w
+    put(11, bw)
+    put(12, aw)
+    s += 1.0
+    np.multiply(bw, s, out=tmp)
+    put(9, tmp)
+    np.multiply(aw, s, out=tmp)
+    put(10, tmp)
+    np.multiply(w, w, out=tmp)
+    put(13, tmp)
+    np.multiply(aw, w, out=tmp)
+    put(14, tmp)
+    np.multiply(bw, w, out=tmp)
+    put(15, tmp)
+    np.multiply(aw, aw, out=tmp)  # s w^2 = (aw)^2 + (bw)^2
+    np.multiply(bw, bw, out=abab)
+    tmp += abab
+    put(16, tmp)
+    # J^T e (abab is free now: scratch)
+    t2 = abab
+    np.multiply(ab, eu, out=tmp)
+    np.multiply(c2, ev, out=t2)
+    tmp += t2
+    put(17, tmp)
+    np.multiply(c1, eu, out=tmp)
+    np.multiply(ab, ev, out=t2)
+    tmp += t2
+    put(18, tmp)
+    np.multiply(a, ev, out=tmp)
+    np.multiply(b, eu, out=t2)
+    tmp -= t2
+    put(19, tmp)
+    np.multiply(w, eu, out=tmp)
+    put(20, tmp)
+    np.multiply(w, ev, out=tmp)
+    put(21, tmp)
+    np.multiply(aw, eu, out=tmp)
+    np.multiply(bw, ev, out=t2)
+    tmp += t2
+    put(22, tmp)
     Hp = np.zeros((T, 21))
     for i, j, k, sign in _H_ENTRIES:
         Hp[:, _PACK[i][j]] = S[k] if sign > 0 else -S[k]
     return Hp, _gradient_from_sums(S[17:])
 
 
-def _gradient_terms(a, b, w, ab, c1, c2, aw, bw, eu, ev, out, tmp) -> None:
-    """The six per-point terms of ``J^T e`` into ``out`` (6, T, N) (``tmp`` is scratch)."""
-    np.multiply(ab, eu, out=out[0])
-    np.multiply(c2, ev, out=tmp)
-    out[0] += tmp
-    np.multiply(c1, eu, out=out[1])
-    np.multiply(ab, ev, out=tmp)
-    out[1] += tmp
-    np.multiply(a, ev, out=out[2])
-    np.multiply(b, eu, out=tmp)
-    out[2] -= tmp
-    np.multiply(w, eu, out=out[3])
-    np.multiply(w, ev, out=out[4])
-    np.multiply(aw, eu, out=out[5])
-    np.multiply(bw, ev, out=tmp)
-    out[5] += tmp
-
-
 def _gradient_from_sums(S: np.ndarray) -> np.ndarray:
-    """``J^T e`` (T, 6) from the six sums (6, T) of :func:`_gradient_terms`."""
+    """``J^T e`` (T, 6) from its six sums (6, T) (see :func:`_normal_equations`)."""
     return np.stack([-S[0], S[1], S[2], S[3], S[4], -S[5]], axis=1)
 
 
@@ -417,7 +500,7 @@ def _solve_damped(Hp: np.ndarray, g: np.ndarray, damp: np.ndarray) -> np.ndarray
     return np.stack(x, axis=1)
 
 
-def _try_step(st: _Batch, step: np.ndarray, XT: np.ndarray, step_tol: float,
+def _try_step(st: _Batch, step: np.ndarray, X: np.ndarray, step_tol: float,
               active: np.ndarray | None = None) -> None:
     """Apply ``step`` where it does not raise the cost; update damping, convergence (in place).
 
@@ -427,18 +510,13 @@ def _try_step(st: _Batch, step: np.ndarray, XT: np.ndarray, step_tol: float,
     """
     finite = np.all(np.isfinite(step), axis=1)
     step = np.where(finite[:, None], step, 0.0)
-    cand = st.evaluate(*_apply_step(st.R, st.t, step, st.depth), XT)
+    cand = st.evaluate(*_apply_step(st.R, st.t, step, st.depth), X)
     # "not worse" up to rounding: at the minimum a short step can leave the sum unchanged or a
     # few ulps higher, and rejecting it would stall the trial at a needlessly high damping
     better = finite & (cand["cost"] <= st.cost * (1.0 + _COST_RTOL) + _COST_ATOL)
     if active is not None:
         better &= active
-    if better.all():
-        for k, v in cand.items():
-            setattr(st, k, v)
-    elif better.any():
-        for k, v in cand.items():
-            getattr(st, k)[better] = v[better]
+    st.accept(cand, better)
     size = np.sqrt(np.einsum("ti,ti->t", step, step))
     gn = finite & (st.damp <= _MU_GN)  # a Gauss-Newton-like step, not a damped crawl
     # converged: the step is below the tolerance, or it was accepted and the linear rate seen
@@ -528,23 +606,25 @@ def solve_pnp_batch(
         )
     cx = np.broadcast_to(np.asarray(cx_px, float), (T,))
     cy = np.broadcast_to(np.asarray(cy_px, float), (T,))
-    X = np.asarray(X_mm, float).reshape(-1, 3)
+    X = np.ascontiguousarray(np.asarray(X_mm, float).reshape(-1, 3))
     N = X.shape[0]
-    XT = np.ascontiguousarray(X.T)
     obs = np.asarray(points_px, float)
     if obs.shape == (N, 2):
-        obs = obs[None]
-    elif obs.shape != (T, N, 2):
+        ox, oy = obs[:, 0, None], obs[:, 1, None]
+    elif obs.shape == (T, N, 2):
+        ox, oy = obs[:, :, 0].T, obs[:, :, 1].T
+    else:
         raise ValueError(f"points_px must be (N, 2) or (T, N, 2), got {obs.shape}")
     shared_start = np.asarray(R0).ndim == 2 and np.asarray(t0).ndim == 1
     R = np.array(_as_batch(R0, T, (3, 3)))
     t = np.array(_as_batch(t0, T, (3,)))
     with np.errstate(divide="ignore", invalid="ignore"):
-        mu_t = np.array(np.broadcast_to((obs[:, :, 0] - cx[:, None]) / f[:, None], (T, N)))
-        mv_t = np.array(np.broadcast_to((obs[:, :, 1] - cy[:, None]) / f[:, None], (T, N)))
-        depth = np.abs(_camera_points(R[:1] if shared_start else R, t[:1] if shared_start else t,
-                                      XT)[:, 2].mean(axis=1))
-    depth = np.array(np.broadcast_to(depth, (T,)))
+        inv_f = 1.0 / f
+        mu_t = (ox - cx) * inv_f  # (N, T)
+        mv_t = (oy - cy) * inv_f
+        first = slice(0, 2) if shared_start else slice(None)
+        depth = np.abs(_sum_points(_camera_points_pm(R[first], t[first], X)[2]) / N)
+    depth = np.array(np.broadcast_to(depth[0], (T,))) if shared_start else depth
     depth[~(depth > 0) | ~np.isfinite(depth)] = 1.0
 
     st = _Batch(
@@ -552,20 +632,24 @@ def solve_pnp_batch(
         H=np.zeros((T, 21)), converged=np.zeros(T, dtype=bool),
         its=np.zeros(T, dtype=int),
     )
-    for k, v in st.evaluate(R, t, XT).items():
+    for k, v in st.evaluate(R, t, X).items():
         setattr(st, k, v)
 
     if shared_start and np.isfinite(st.cost[0]):
         # same start for every trial: one Jacobian, the trials differ only in their residuals
-        J = _jacobian_rows(st.a[0], st.b[0], st.w[0])
+        J = _jacobian_rows(st.a[:, 0], st.b[:, 0], st.w[:, 0])
         with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
             try:  # (2N, 6): the Gauss-Newton step is -[eu | ev] @ G
                 G = np.linalg.solve(J.T @ J, J.T).T
             except np.linalg.LinAlgError:
                 G = np.linalg.pinv(J).T
-        step = -np.einsum("tn,nk->tk", np.concatenate([st.eu, st.ev], axis=1), G)
+        step = np.empty((T, 6))
+        for k in range(6):  # written out, not BLAS (see _camera_points_pm)
+            acc = G[:N, k, None] * st.eu
+            acc += G[N:, k, None] * st.ev
+            step[:, k] = -_sum_points(acc)
         damp = st.damp.copy()
-        _try_step(st, step, XT, step_tol)
+        _try_step(st, step, X, step_tol)
         st.damp = damp  # the shared step is undamped: it says nothing about the damping
 
     for _ in range(max_iter):
@@ -580,19 +664,19 @@ def solve_pnp_batch(
         sub = st if idx is None else st.take(idx)
         sub.H, g = _normal_equations(sub.a, sub.b, sub.w, sub.eu, sub.ev)
         step = _solve_damped(sub.H, g, sub.damp)
-        _try_step(sub, step, XT, step_tol, None if idx is not None else active)
+        _try_step(sub, step, X, step_tol, None if idx is not None else active)
         if idx is not None:
             st.put(idx, sub)
 
     R, t, converged = st.R, st.t, st.converged
     e2 = st.eu * st.eu + st.ev * st.ev
     with np.errstate(invalid="ignore", over="ignore"):
-        rms = f * np.sqrt(e2.mean(axis=1))
-        mx = f * np.sqrt(e2.max(axis=1))
+        rms = f * np.sqrt(_sum_points(e2) / N)
+        mx = f * np.sqrt(e2.max(axis=0))
     finite_pose = np.all(np.isfinite(R.reshape(T, 9)), axis=1) & np.all(np.isfinite(t), axis=1)
     safe_R = np.where(finite_pose[:, None, None], R, np.eye(3))
     safe_t = np.where(finite_pose[:, None], t, 0.0)
-    behind = np.sum(~(_camera_points(safe_R, safe_t, XT)[:, 2] > 0), axis=1)
+    behind = np.sum(~(_camera_points_pm(safe_R, safe_t, X)[2] > 0), axis=0)
     with np.errstate(invalid="ignore"):
         ok_rms = rms <= max_rms_px
         ok_max = mx <= max_err_px

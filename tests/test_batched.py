@@ -126,7 +126,8 @@ def test_analytic_normal_equations_match_finite_differences(rng):
     e = residual(np.zeros(6))
     P = X @ R.T + t
     a, b, w = P[:, 0] / P[:, 2], P[:, 1] / P[:, 2], depth / P[:, 2]
-    Hp, grad = B._normal_equations(a[None], b[None], w[None], (a - m[:, 0])[None], (b - m[:, 1])[None])
+    col = lambda v: v[:, None]  # noqa: E731 - per-point arrays are (N, T)
+    Hp, grad = B._normal_equations(col(a), col(b), col(w), col(a - m[:, 0]), col(b - m[:, 1]))
     np.testing.assert_allclose(_unpack(Hp)[0], J.T @ J, rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(grad[0], J.T @ e, rtol=1e-6, atol=1e-12)
     np.testing.assert_allclose(B._jacobian_rows(a, b, w), J, rtol=1e-6, atol=1e-9)
