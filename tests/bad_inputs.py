@@ -44,6 +44,7 @@ PATIENT = {
     "OperatorsName": "QZXOPERATOR^BOB",
     "InstitutionName": "QZXINSTITUTE GENERAL",
     "InstitutionAddress": "QZX 1 HOSPITAL ROAD",
+    "StationName": "QZXSTATION7",
     "PatientSex": "F",  # too short to search for; filled because real exports carry it
     "PatientAge": "087Y",
 }

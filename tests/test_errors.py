@@ -4,8 +4,9 @@ The table is parsed from the document itself, so the document and the test canno
 row's command runs in-process (typer's CliRunner) with its placeholders replaced by files built by
 tests/bad_inputs.py, and the test asserts the exit code, stderr being exactly the row's one-line
 message, stdout as the row says, no traceback, and the registry unchanged (row counts of every
-table and the file bytes) where the row says so. Rows naming ``{db_readonly}`` or
-``{db_unreadable}`` run in a forked child as user nobody, since root ignores file modes.
+table and the file bytes) where the row says so. Rows naming ``{db_readonly}``,
+``{db_unreadable}`` or ``{db_locked_dir}`` run in a forked child as user nobody, since root
+ignores file modes.
 
 The real images (E0284's fleet pair 1) are detected once per session (tests/bad_inputs.py,
 ``memoise_detection``); loading, matching and everything after run for real in every row.
@@ -31,6 +32,8 @@ import fleet_fixture as ff  # noqa: E402
 
 DOC = bi.REPO / "docs" / "errors.md"
 NOBODY = 65534
+#: rows run as user nobody: root ignores file modes
+_AS_NOBODY = ("db_readonly", "db_unreadable", "db_locked_dir")
 
 
 def parse_table(text: str) -> list[dict]:
@@ -130,6 +133,11 @@ def _registries(world, where: Path) -> dict[str, str]:
     unread = ff.copy_registry(world["studied"], where / "unread")
     for p in [where, *where.rglob("*")]:
         p.chmod(0o755 if p.is_dir() else 0o644)
+    locked = where / "locked"
+    locked.mkdir()
+    locked.chmod(0o555)
+    out["db_locked_dir"] = str(locked / "registry.sqlite")
+    out["db_locked_dir_parent"] = str(locked)
     ro.chmod(0o444)
     unread.chmod(0o200)
     out["db_readonly"] = str(ro)
@@ -191,7 +199,7 @@ def test_row(row, world, tmp_path, monkeypatch):
     db = Path(values[db_key]) if db_key else None
     before = bi.registry_state(db) if db is not None and row["registry"] == "unchanged" else None
 
-    as_nobody = "{db_readonly}" in row["command"] or "{db_unreadable}" in row["command"]
+    as_nobody = any("{%s}" % k in row["command"] for k in _AS_NOBODY)
     code, out, err = _invoke(args, as_nobody=as_nobody)
 
     assert "Traceback" not in out + err, err
