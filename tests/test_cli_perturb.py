@@ -60,11 +60,28 @@ def test_same_seed_gives_identical_json(db):
     assert a.stdout == b.stdout and a.stdout != c.stdout
 
 
+def _same(a, b, path="$"):
+    """Equal structure and values; floats equal to 1e-12 relative (BLAS may sum in another
+    order in a worker process with another thread count)."""
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), path
+        for k in a:
+            _same(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _same(x, y, f"{path}[{i}]")
+    elif isinstance(a, float):
+        assert a == pytest.approx(b, rel=1e-12, abs=1e-15), path
+    else:
+        assert a == b, path
+
+
 def test_jobs_give_the_same_result(db):
     one = _perturb(db, "--focal", "200", "--pp", "50", "--trials", "10", "--json")
     two = _perturb(db, "--focal", "200", "--pp", "50", "--trials", "10", "--json", "--jobs", "2")
     assert one.exit_code == two.exit_code == 0
-    assert one.stdout == two.stdout
+    _same(json.loads(one.stdout), json.loads(two.stdout))
 
 
 def test_strict_criterion_fails_with_exit_1_and_is_stored(db, tmp_path):
