@@ -131,6 +131,8 @@ def render_cmd(
 
     if out is None:
         raise typer.BadParameter("an output file is needed (or --fleet DIR)", param_hint="'--out'")
+    if out.is_dir():
+        raise typer.BadParameter(f"{out} is a directory; give a file name", param_hint="'--out'")
     _check(pair is None, "--pair", "applies to --fleet only")
     serial = serial or "SIM0001"
     _check(width >= 16 and height >= 16 and width <= 8192 and height <= 8192,
