@@ -105,6 +105,8 @@ def render_cmd(
     if fleet is not None:
         if out is not None:
             raise typer.BadParameter("give either --out FILE or --fleet DIR, not both", param_hint="'--fleet'")
+        if fleet.exists() and not fleet.is_dir():
+            raise typer.BadParameter(f"{fleet} is a file; give a directory", param_hint="'--fleet'")
         from carmcheck.export import write_fleet
         from carmcheck.fleet import PAIRS_PER_UNIT, SERIALS
         from carmcheck.phantom import load_phantom
