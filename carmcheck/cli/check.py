@@ -96,6 +96,13 @@ def check_pair(reg: Any, serial: str, acq: dict, *, phantom_file: Path | None,
             hint=f"run carmcheck perturb --serial {serial} --focal 500 first",
         )
     bound = study_bound(study)
+    import logging
+
+    logging.getLogger("carmcheck.check").debug(
+        "check %s: baseline calibrations %s, tolerance study %d (bound %s px), images %s",
+        serial, [recs[v].id for v in ("AP", "LAT")], study.id, bound.bound_focal_px,
+        [acq[v].sha256[:12] for v in ("AP", "LAT")],
+    )
     obs = {v: observation_from_acquisition(acq[v], v) for v in ("AP", "LAT")}
     result = run_check(serial, obs["AP"], obs["LAT"], phantom, baseline_views(recs), bound,
                        criteria=CheckCriteria(max_rmse_mm=max_rmse_mm))

@@ -223,6 +223,13 @@ def perturb_command(
         recs = require_baselines(reg, serial)
         phantom = load_phantom_for(phantom_file, recs)
         pairs, notes = study_pairs(reg, serial, recs)
+        import logging
+
+        logging.getLogger("carmcheck.perturb").debug(
+            "perturb %s: %d stored pairs from calibrations %s, %d x %d levels, %d trials, "
+            "engine %s, jobs %d", serial, len(pairs), [recs[v].id for v in ("AP", "LAT")],
+            len(f_levels), len(p_levels), n_trials, eng, n_jobs,
+        )
         for n in notes:
             notice(f"carmcheck perturb: {n}")
         criteria = PerturbCriteria(max_rmse_mm=rmse_crit, max_reproj_px=reproj_crit)

@@ -70,6 +70,9 @@ def build_serial_report(reg: Any, serial: str, *, now: dt.datetime, max_age_days
     from carmcheck.errors import InputError
     from carmcheck.reports.build import serial_report
 
+    import logging
+
+    logging.getLogger("carmcheck.report").debug("report %s from registry %s", serial, reg.path)
     device = reg.device(serial)
     if device is None:
         raise InputError(f"serial {serial} is not in the registry", hint=known_serials_hint(reg))
