@@ -744,19 +744,33 @@ def triangulate_batch(P: list[np.ndarray], points_px: list[np.ndarray]) -> np.nd
     """
     if len(P) < 2 or len(P) != len(points_px):
         raise ValueError("triangulation needs at least two views, one observation set each")
-    B = {}
-    for Pv, xv in zip(P, points_px):
-        Pv = np.asarray(Pv, float)
-        xv = np.asarray(xv, float)
-        if xv.ndim == 2:
-            xv = xv[None]
-        for coord, base in ((0, 0), (1, 1)):
-            x = xv[:, :, coord]
-            r = [x * Pv[:, 2, j, None] - Pv[:, base, j, None] for j in range(4)]
-            n2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2] + r[3] * r[3]
+    obs = [_obs_pm(np.asarray(x, float)) for x in points_px]
+    x0, x1, x2 = _triangulate_pm([np.asarray(p, float) for p in P], obs)
+    return np.stack([x0.T, x1.T, x2.T], axis=-1)
+
+
+def _obs_pm(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Observations (M, 2) or (T, M, 2) as point-major columns: (M, 1) or (M, T) each."""
+    if x.ndim == 2:
+        return x[:, 0, None], x[:, 1, None]
+    return np.ascontiguousarray(x[:, :, 0].T), np.ascontiguousarray(x[:, :, 1].T)
+
+
+def _triangulate_pm(P: list[np.ndarray], obs: list[tuple[np.ndarray, np.ndarray]]):
+    """:func:`triangulate_batch` on point-major arrays: the three coordinates, (M, T) each."""
+    B: dict[tuple[int, int], np.ndarray] = {}
+    for Pv, (ox, oy) in zip(P, obs):
+        T = Pv.shape[0]
+        Pc = np.ascontiguousarray(Pv.reshape(T, 12).T)  # (12, T): row-major entries of P
+        for x, base in ((ox, 0), (oy, 1)):
+            r = [x * Pc[8 + j] - Pc[4 * base + j] for j in range(4)]
+            n2 = r[0] * r[0]
+            for j in range(1, 4):
+                n2 += r[j] * r[j]
             with np.errstate(divide="ignore", invalid="ignore"):
                 inv = 1.0 / np.sqrt(n2)
-            r = [rj * inv for rj in r]
+            for rj in r:
+                rj *= inv
             for i in range(4):
                 for j in range(i, 4):
                     term = r[i] * r[j]
@@ -794,7 +808,7 @@ def triangulate_batch(P: list[np.ndarray], points_px: list[np.ndarray]) -> np.nd
                 done |= ~(change > _TRI_TOL_MM)
             if done.all():
                 break
-    return np.stack([x0, x1, x2], axis=-1)
+    return x0, x1, x2
 
 
 # --------------------------------------------------------------------------------------------
@@ -835,15 +849,11 @@ def kabsch_batch(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np
     S = np.asarray(source, float)
     Qt = np.asarray(target, float)
     T, M, _ = S.shape
-    p0 = S.mean(axis=1)
     if Qt.ndim == 2:
-        q0 = np.broadcast_to(Qt.mean(axis=0), (T, 3))
-        Qc = Qt - Qt.mean(axis=0)
-        # sum_m p_m (q_m - q_bar)^T: the source centroid drops out because Qc sums to zero
-        H = np.einsum("tmi,mj->tij", S, Qc)  # numpy's loop, no BLAS: see _camera_points
-    else:
-        q0 = Qt.mean(axis=1)
-        H = np.einsum("tmi,tmj->tij", S - p0[:, None], Qt - q0[:, None])
+        return _kabsch_pm([np.ascontiguousarray(S[:, :, i].T) for i in range(3)], Qt)
+    p0 = S.mean(axis=1)  # per-trial targets (not used by the engine): plain numpy
+    q0 = Qt.mean(axis=1)
+    H = np.einsum("tmi,tmj->tij", S - p0[:, None], Qt - q0[:, None])
     R = _polar(np.swapaxes(H, 1, 2))
     bad = ~np.all(np.isfinite(R.reshape(T, 9)), axis=1)
     if bad.any():
@@ -1199,6 +1209,42 @@ def _run_trials(
 _SCORE_REASONS = {1: "triangulation gave non-finite points", 2: "triangulated points lie behind a source"}
 
 
+def _kabsch_pm(x: list[np.ndarray], X_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`kabsch_batch` of point-major source coordinates (3 of (M, T)) onto (M, 3)."""
+    M, T = x[0].shape
+    p0 = [_sum_points(c) / M for c in x]
+    q0 = X_true.mean(axis=0)
+    Qc = X_true - q0
+    xc = [c - p for c, p in zip(x, p0)]
+    H = np.empty((T, 3, 3))
+    for i in range(3):
+        for j in range(3):
+            H[:, i, j] = _sum_points(xc[i] * Qc[:, j, None])
+    R = _polar(np.swapaxes(H, 1, 2))
+    bad = ~np.all(np.isfinite(R.reshape(T, 9)), axis=1)
+    if bad.any():
+        Hb = H[bad]
+        ok_b = np.all(np.isfinite(Hb.reshape(-1, 9)), axis=1)
+        Rb = np.full((Hb.shape[0], 3, 3), np.nan)
+        if ok_b.any():
+            Rb[ok_b] = _kabsch_svd(Hb[ok_b])
+        R[bad] = Rb
+    p0a = np.stack(p0, axis=1)
+    return R, q0 - np.einsum("tij,tj->ti", R, p0a)
+
+
+def _rigid_pm(R: np.ndarray, t: np.ndarray, x: list[np.ndarray]) -> list[np.ndarray]:
+    """``R x + t`` for point-major coordinates (3 of (M, T)), per-trial R (T, 3, 3), t (T, 3)."""
+    out = []
+    for i in range(3):
+        y = x[0] * R[:, i, 0]
+        y += x[1] * R[:, i, 1]
+        y += x[2] * R[:, i, 2]
+        y += t[:, i]
+        out.append(y)
+    return out
+
+
 def _score(X_true, ev, fs, cxs, cys, Rs, ts):
     """Triangulate, align and score a batch of trials (the reference's ``score_trial``).
 
@@ -1213,6 +1259,7 @@ def _score(X_true, ev, fs, cxs, cys, Rs, ts):
             [_twice(x, 3) for x in Rs], [_twice(x, 2) for x in ts],
         )
         return tuple(o[:1] for o in out)
+    M = X_true.shape[0]
     Ps = []
     for v in range(2):
         P = np.empty((n, 3, 4))
@@ -1222,22 +1269,30 @@ def _score(X_true, ev, fs, cxs, cys, Rs, ts):
         P[:, 0] = fs[v][:, None] * P[:, 0] + cxs[v][:, None] * P[:, 2]
         P[:, 1] = fs[v][:, None] * P[:, 1] + cys[v][:, None] * P[:, 2]
         Ps.append(P)
-    X_hat = triangulate_batch(Ps, ev)
-    finite = np.all(np.isfinite(X_hat.reshape(n, -1)), axis=1)
-    reproj = [
-        reprojection_batch(fs[v], cxs[v], cys[v], Rs[v], ts[v], X_hat, ev[v]) for v in range(2)
-    ]
-    in_front = np.isfinite(reproj[0]) & np.isfinite(reproj[1])
+    obs = [_obs_pm(np.asarray(e, float)) for e in ev]
+    x = list(_triangulate_pm(Ps, obs))
+    finite = np.isfinite(x[0]).all(axis=0) & np.isfinite(x[1]).all(axis=0) & np.isfinite(x[2]).all(axis=0)
+    reproj, in_front = [], np.ones(n, dtype=bool)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for v in range(2):
+            px, py, pz = _rigid_pm(Rs[v], ts[v], x)
+            in_front &= (pz > 0).all(axis=0)
+            inv = fs[v] / pz
+            du = px * inv
+            du += cxs[v]
+            du -= obs[v][0]
+            dv = py * inv
+            dv += cys[v]
+            dv -= obs[v][1]
+            reproj.append(_sum_points(np.hypot(du, dv)) / M)
     scored = finite & in_front
-    X_safe = np.where(scored[:, None, None], X_hat, X_true) if not scored.all() else X_hat
-    Ra, ta = kabsch_batch(X_safe, X_true)
-    aligned = np.empty_like(X_safe)
-    for i in range(3):  # R X + t written out (see _camera_points)
-        a = aligned[:, :, i]
-        np.multiply(Ra[:, i, 0, None], X_safe[:, :, 0], out=a)
-        a += Ra[:, i, 1, None] * X_safe[:, :, 1]
-        a += Ra[:, i, 2, None] * X_safe[:, :, 2]
-        a += ta[:, i, None]
-    r = rmse_batch(aligned, X_true)
+    if not scored.all():
+        x = [np.where(scored, c, X_true[:, i, None]) for i, c in enumerate(x)]
+    Ra, ta = _kabsch_pm(x, X_true)
+    aligned = _rigid_pm(Ra, ta, x)
+    d2 = (aligned[0] - X_true[:, 0, None]) ** 2
+    d2 += (aligned[1] - X_true[:, 1, None]) ** 2
+    d2 += (aligned[2] - X_true[:, 2, None]) ** 2
+    r = np.sqrt(_sum_points(d2) / M)
     why = np.where(~finite, 1, np.where(~in_front, 2, 0))
     return r, reproj[0], reproj[1], why
