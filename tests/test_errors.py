@@ -221,3 +221,20 @@ def test_row(row, world, tmp_path, monkeypatch):
 
         with Registry.open(db, readonly=True) as reg:
             assert reg.counts()["calibrations"] > 0
+
+
+def test_debug_adds_the_traceback_and_keeps_the_line(world, monkeypatch):
+    """--debug (anywhere) prints the traceback first; the last line is still the row's message."""
+    from typer.testing import CliRunner
+
+    from carmcheck.cli import app
+
+    monkeypatch.delenv("CARMCHECK_DB", raising=False)
+    f = world["files"]
+    res = CliRunner().invoke(app, ["detect", "--json", f["truncated_dcm"], "--debug"])
+    assert res.exit_code == 3
+    assert res.stdout == ""
+    assert res.stderr.startswith("Traceback (most recent call last):")
+    assert res.stderr.splitlines()[-1] == (
+        f"carmcheck: error: DICOM file {f['truncated_dcm']} is corrupt or truncated (pixel data "
+        "has 27768 of the 32768 bytes the header announces); export or copy the file again")
