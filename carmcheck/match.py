@@ -752,7 +752,7 @@ def _fail_result(n_det: int, reason: str, hint: str, **kw) -> MatchResult:
     return MatchResult(ok=False, reason=reason, hint=hint, ids=[None] * n_det, **kw)
 
 
-def match_bbs(
+def _match_once(
     points_px: np.ndarray,
     phantom: Phantom,
     K_guess: np.ndarray,
@@ -1031,6 +1031,54 @@ def match_bbs(
         if fit.rms <= max_rms_px and (runner is None or fit.n > runner.n):
             runner = fit
     return _result(scene, phantom, perm, K, best, runner, tried, n_min, max_rms_px, gate_px, ambiguity_ratio)
+
+
+def match_bbs(
+    points_px: np.ndarray,
+    phantom: Phantom,
+    K_guess: np.ndarray,
+    *,
+    diameters_px: np.ndarray | None = None,
+    view_hint: Literal["AP", "LAT"] | None = None,
+    image_shape: tuple[int, int] | None = None,
+    rng_seed: int = 0,
+    dist_coeffs: np.ndarray | None = None,
+    max_tilt_deg: float | None = DEFAULT_MAX_TILT_DEG,
+    min_matched: int | None = None,
+    min_fraction: float = DEFAULT_MIN_FRACTION,
+    max_rms_px: float = DEFAULT_MAX_RMS_PX,
+    gate_px: float = DEFAULT_GATE_PX,
+    min_gate_px: float = DEFAULT_MIN_GATE_PX,
+    ambiguity_ratio: float = DEFAULT_AMBIGUITY_RATIO,
+    max_hypotheses: int = _MAX_HYPOTHESES,
+) -> MatchResult:
+    kw = dict(
+        diameters_px=diameters_px, image_shape=image_shape, rng_seed=rng_seed, dist_coeffs=dist_coeffs,
+        max_tilt_deg=max_tilt_deg, min_matched=min_matched, min_fraction=min_fraction,
+        max_rms_px=max_rms_px, gate_px=gate_px, min_gate_px=min_gate_px,
+        ambiguity_ratio=ambiguity_ratio,
+    )
+    res = _match_once(points_px, phantom, K_guess, view_hint=view_hint, max_hypotheses=max_hypotheses, **kw)
+    if res.ok or view_hint is None or max_tilt_deg is None:
+        return res
+    if res.reason.startswith(("ambiguous", "residual")) or "BB-like blobs" in res.reason:
+        return res
+    # nothing in the view given: a mislabelled view (positioner angle, --view) is a common cause,
+    # and saying so helps more than "no pose"; the other view's match is not returned as ok
+    other = "LAT" if view_hint == "AP" else "AP"
+    alt = _match_once(points_px, phantom, K_guess, view_hint=other, max_hypotheses=max_hypotheses // 2, **kw)
+    if alt.ok:
+        return res.model_copy(
+            update=dict(
+                reason=f"the detections match phantom {phantom.name!r} in a {other} view, not the {view_hint} view given",
+                hint=f"check the view (--view) or the image's positioner angle; {alt.matched} BBs matched as {other}",
+                hypotheses=res.hypotheses + alt.hypotheses,
+            )
+        )
+    return res
+
+
+match_bbs.__doc__ = _match_once.__doc__
 
 
 def _result(scene, phantom, perm, K, fit, runner, tried, n_min, max_rms_px, gate_px, ratio) -> MatchResult:

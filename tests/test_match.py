@@ -261,7 +261,9 @@ def test_view_hint_restricts_the_search(phantom):
     case = make_case(rng, phantom, view="LAT")
     assert run(case, phantom, view_hint="LAT").ok
     wrong_view = run(case, phantom, view_hint="AP", max_hypotheses=20_000)
-    assert not wrong_view.ok and wrong_ids(wrong_view, case["truth"]) == 0
+    assert not wrong_view.ok and all(i is None for i in wrong_view.ids)
+    assert wrong_view.reason == "the detections match phantom 'test-random' in a LAT view, not the AP view given"
+    assert wrong_view.hint.startswith("check the view (--view) or the image's positioner angle;")
 
 
 # ---------------------------------------------------------------------------------------------
