@@ -257,7 +257,7 @@ def demo(
         fleet_dir = work / "fleet"
         notice("carmcheck demo: sample_data/fleet not found (not a source checkout?); rendering "
                f"the sample fleet into {fleet_dir} from its seeds (takes longer)")
-        write_fleet(fleet_dir)
+        write_fleet(fleet_dir, serials=list(serials) or None)
 
     from carmcheck.fleet import FleetSpec
 
