@@ -238,3 +238,26 @@ def test_debug_adds_the_traceback_and_keeps_the_line(world, monkeypatch):
     assert res.stderr.splitlines()[-1] == (
         f"carmcheck: error: DICOM file {f['truncated_dcm']} is corrupt or truncated (pixel data "
         "has 27768 of the 32768 bytes the header announces); export or copy the file again")
+
+
+def test_a_colour_png_of_a_radiograph_is_converted_and_used(world, tmp_path):
+    """The decision of docs/errors.md: colour is converted to grey, and a real phantom image in
+    an RGB PNG (here tinted, 16 bits per channel) is detected and matched like its DICOM."""
+    import cv2
+    import numpy as np
+    from typer.testing import CliRunner
+
+    from carmcheck.cli import app
+    from carmcheck.imaging import load_image
+
+    grey = load_image(bi.FLEET_AP).pixels.astype(np.uint16)
+    bgr = np.dstack([grey, grey, (grey * 0.9).astype(np.uint16)])  # a warm tint
+    p = tmp_path / "screenshot.png"
+    assert cv2.imwrite(str(p), bgr)
+    loaded = load_image(p)
+    assert loaded.meta.photometric == "colour (converted to grey)"
+    res = CliRunner().invoke(app, ["detect", "--json", str(p)])
+    assert res.exit_code == 0, res.stderr
+    doc = json.loads(res.stdout)
+    assert doc["match"]["matched"] >= 30
+    assert len({b["id"] for b in doc["bbs"] if b["id"]}) == doc["match"]["matched"]
