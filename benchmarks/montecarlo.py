@@ -42,6 +42,7 @@ from carmcheck.montecarlo import (  # noqa: E402
     ViewData,
     draw_perturbations,
     run_level,
+    run_levels,
     study_rngs,
 )
 from carmcheck.simulation import SimulationParams, build_scene  # noqa: E402
@@ -79,11 +80,12 @@ def sim_pair() -> PairData:
 
 
 def _time(fn, repeat: int = 1) -> tuple[float, object]:
+    """Best CPU time (process_time: the machine may be shared) of ``repeat`` runs, and the result."""
     best, out = np.inf, None
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         out = fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
     return best, out
 
 
@@ -118,23 +120,22 @@ def side_by_side(name: str, pair: PairData, trials: int, levels, seed: int = 0) 
     }
     print(
         f"  {name:<14} {row['points']:>4} pts {n:>6} trials   reference {row['ref_us']:8.1f} us/trial"
-        f"   batched {row['batched_us']:6.2f} us/trial   ratio {row['ratio']:6.1f}x"
+        f"   batched {row['batched_us']:6.2f} us/trial   ratio {row['ratio']:6.1f}x (CPU time)"
         f"   max|dRMSE| {d_rmse:.1e} mm   max|dreproj| {d_rep:.1e} px",
         flush=True,
     )
     return row
 
 
-def study_time(pairs, trials: int = 1000, focal=FOCAL_LEVELS, pp=PP_LEVELS, seed: int = 0) -> float:
-    """Seconds for every level of every pair with the batched engine (as simulate/perturb run it)."""
+def study_time(pairs, trials: int = 1000, focal=FOCAL_LEVELS, pp=PP_LEVELS, seed: int = 0) -> tuple[float, float]:
+    """(wall, CPU) seconds for every level of every pair, batched, as simulate/perturb run them."""
     draws = draw_perturbations(study_rngs(seed).perturbations, trials)
-    t0 = time.perf_counter()
+    levels = [(f, c) for c in pp for f in focal]
+    w0, c0 = time.perf_counter(), time.process_time()
     for pair in pairs:
-        for c in pp:
-            for f in focal:
-                m = run_level(pair, f, c, draws, engine="batched")
-                assert m.n_failed == 0, m.reasons
-    return time.perf_counter() - t0
+        for lv in run_levels(pair, levels, draws, engine="batched"):
+            assert lv.failed == 0
+    return time.perf_counter() - w0, time.process_time() - c0
 
 
 def main() -> None:
@@ -166,24 +167,26 @@ def main() -> None:
           f"ratio {ref_us / bat_us:.1f}x")
 
     print("\n2. paper-scale study of one unit: 7 focal x 4 pp levels x 1000 trials x 4 pairs (32 BBs)")
-    t = min(study_time(pairs) for _ in range(1 if args.quick else 2))
-    print(f"  batched: {t:.2f} s for 112 000 trials ({1e6 * t / 112000:.1f} us/trial); "
-          f"reference extrapolated: {ref_us * 112000 / 1e6:.0f} s", flush=True)
+    runs = [study_time(pairs) for _ in range(1 if args.quick else 3)]
+    wall, cpu = min(r[0] for r in runs), min(r[1] for r in runs)
+    print(f"  batched: {wall:.2f} s wall, {cpu:.2f} s CPU for 112 000 trials "
+          f"({1e6 * cpu / 112000:.1f} us CPU/trial); reference extrapolated: "
+          f"{ref_us * 112000 / 1e6:.0f} s", flush=True)
 
-    print("\n3. scaling of the batched engine (real-like pairs, focal 400 px, pp 100 px)")
+    print("\n3. scaling of the batched engine (real-like pairs, focal 400 px, pp 100 px; CPU time)")
     one = [pairs[0]]
     for T in (100, 1000, 10000) if args.quick else (100, 1000, 10000, 50000):
-        s = study_time(one, T, (400.0,), (100.0,))
+        _, s = study_time(one, T, (400.0,), (100.0,))
         print(f"  trials {T:>6}: {s * 1e3:8.1f} ms  ({1e6 * s / T:6.2f} us/trial)", flush=True)
     for n_bbs in (8, 16, 32, 64, 128):
         p = [real_like_pair(7, n_bbs=n_bbs)]
-        s = study_time(p, 2000, (400.0,), (100.0,))
-        print(f"  BBs {n_bbs:>4}: {s * 1e3:8.1f} ms per 2000 trials ({1e6 * s / 2000:6.2f} us/trial)",
+        _, s = study_time(p, 4000, (400.0,), (100.0,))
+        print(f"  BBs {n_bbs:>4}: {s * 1e3:8.1f} ms per 4000 trials ({1e6 * s / 4000:6.2f} us/trial)",
               flush=True)
     many = pairs + [real_like_pair(10 + s) for s in range(4)]
     for k in (1, 2, 4, 8):
-        s = study_time(many[:k], 1000, (400.0,), (100.0,))
-        print(f"  pairs {k}: {s * 1e3:8.1f} ms per 1000 trials each ({s / k * 1e3:6.1f} ms/pair)",
+        _, s = study_time(many[:k], 4000, (400.0,), (100.0,))
+        print(f"  pairs {k}: {s * 1e3:8.1f} ms per 4000 trials each ({s / k * 1e3:6.1f} ms/pair)",
               flush=True)
     print(f"\nload average at end: {os.getloadavg()[0]:.2f} (1 min)")
 

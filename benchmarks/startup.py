@@ -44,10 +44,11 @@ def imported(argv: list[str]) -> list[str]:
         "import sys\nfrom carmcheck.cli import main\n"
         f"sys.argv = ['carmcheck', *{argv!r}]\n"
         "try:\n    main()\nexcept SystemExit:\n    pass\n"
-        f"print(' '.join(m for m in {HEAVY!r} if m in sys.modules))"
+        f"print('HEAVY:', *(m for m in {HEAVY!r} if m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    return out.stdout.strip().splitlines()[-1].split() if out.stdout.strip() else []
+    line = [x for x in out.stdout.splitlines() if x.startswith("HEAVY:")][-1]
+    return line.split()[1:]
 
 
 def slowest_imports(n: int = 12) -> list[tuple[int, str]]:
