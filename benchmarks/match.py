@@ -115,11 +115,60 @@ def fleet(n_images: int) -> None:
           f"- | RMS p50 {np.median(rms):.3f} px, max {max(rms):.3f} px |")
 
 
+def rendered(n_images: int, seed: int = 8) -> None:
+    """Renders at full difficulty (in-plane 0-360 deg, tilts +-20 deg, shift, 600-700 mm, pincushion
+    up to ~5 px at the corner, 0-5 screws/clips) -> carmcheck.detect -> match, no view hint."""
+    import math
+
+    from carmcheck.detect import detect_bbs, expected_diameter_range_px
+    from carmcheck.geometry import intrinsics, rotation_x, rotation_y, rotation_z
+    from carmcheck.render import RenderSettings, render
+
+    ph = default_phantom()
+    rng = np.random.default_rng(seed)
+    nominal = {"AP": np.eye(3), "LAT": rotation_y(-math.pi / 2)}
+    K_guess = intrinsics(4800.0, 511.5, 511.5)
+    rng_px = expected_diameter_range_px(ph.diameters_mm, 4800.0, source_object_mm_range=(500, 800))
+    cpu_det, cpu, ok, wrong, matched, present, rms = [], [], 0, 0, 0, 0, []
+    for k in range(n_images):
+        view = ("AP", "LAT")[k % 2]
+        tilt = np.radians(rng.uniform(-20, 20, 2))
+        R = rotation_z(rng.uniform(0, 2 * math.pi)) @ rotation_x(tilt[0]) @ rotation_y(tilt[1]) @ nominal[view]
+        t = np.array([*rng.uniform(-15, 15, 2), rng.uniform(600, 700)])
+        K = intrinsics(rng.uniform(4750, 4900), 511.5 + rng.uniform(-20, 20), 511.5 + rng.uniform(-20, 20))
+        settings = RenderSettings(distractors=int(rng.integers(0, 6)), distortion_k1=float(rng.uniform(0, 0.3)))
+        r = render(ph, K, R, t, settings=settings, rng=np.random.default_rng(1000 + k))
+        c0 = time.process_time()
+        det = detect_bbs(r.image, diameter_px_range=rng_px)
+        c1 = time.process_time()
+        m = match_bbs(det.points_px(), ph, K_guess, diameters_px=det.diameters_px(), image_shape=r.image.shape)
+        cpu_det.append(c1 - c0)
+        cpu.append(time.process_time() - c1)
+        truth = r.truth.points_px()
+        for p, bb_id in zip(det.points_px(), m.ids):
+            if bb_id is None:
+                continue
+            dd = np.linalg.norm(truth - p, axis=1)
+            j = int(np.nanargmin(dd))
+            wrong += not (dd[j] < 2.0 and ph.bbs[j].id == bb_id)
+        ok += m.ok
+        if m.ok:
+            matched += m.matched
+            rms.append(m.rms_px)
+        present += sum(b.inside_field and not b.overlapped and not b.occluded for b in r.truth.bbs)
+    tot = np.array(cpu_det) + np.array(cpu)
+    print(f"| renders at full difficulty -> detect -> match (no view hint) | {n_images} | {ok} | {n_images - ok} | {wrong} | "
+          f"{matched}/{present} | {1000 * np.median(cpu):.0f} / {1000 * np.percentile(cpu, 90):.0f} / {1000 * max(cpu):.0f} | "
+          f"- | RMS p50 {np.median(rms):.3f} px, max {max(rms):.3f} px; detect + match CPU p50 {1000 * np.median(tot):.0f} ms, max {1000 * max(tot):.0f} ms |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="100 cases per main scenario")
     ap.add_argument("--fleet", type=int, default=0, metavar="N",
                     help="also render N sample-fleet images and run the real detector before matching")
+    ap.add_argument("--rendered", type=int, default=0, metavar="N",
+                    help="also render N tilted, distorted images with distractors and detect before matching")
     args = ap.parse_args()
     n = 100 if args.quick else 500
     default = default_phantom()
@@ -143,6 +192,8 @@ def main() -> None:
     scenario("wrong phantom (other random 36-BB phantom)", other, n // 10, 7, reference=default)
     if args.fleet:
         fleet(args.fleet)
+    if args.rendered:
+        rendered(args.rendered)
 
 
 if __name__ == "__main__":
