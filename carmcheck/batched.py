@@ -14,18 +14,26 @@ operations over trials ``T`` and points ``N``:
 * :func:`kabsch_batch` -- rigid alignment without scaling or reflection (polar decomposition by
   Newton's iteration; SVD with the reflection guard where that is not safe);
 * :func:`rmse_batch`, :func:`reprojection_batch` -- the scores;
-* :func:`run_level_batched` -- one level of the tolerance study, returning the reference engine's
-  :class:`~carmcheck.montecarlo.TrialMetrics`.
+* :func:`run_level_batched`, :func:`run_levels_batched` -- one level (or several sharing the
+  draws, in one batch) of the tolerance study, returning the reference engine's
+  :class:`~carmcheck.montecarlo.TrialMetrics`; trials the batch cannot vouch for are re-solved by
+  the reference PnP, so failures and their reasons are the reference's.
 
 Why the solve is cheap: with the camera-frame update ``R <- exp([dw]x) R``,
 ``t <- exp([dw]x) t + d * dtau`` (``d`` the mean depth at the start) and normalised image
 coordinates ``a = x/z``, ``b = y/z``, a point's Jacobian depends on ``(a, b, d/z)`` only (the
 image Jacobian of visual servoing), so the 6x6 normal equations are 17 sums of short polynomials
-over the points: one matrix-vector product for the whole batch. With a trial's fixed focal length
-``f`` the pixel error ``f (a - m)`` has the same minimiser as the normalised error ``a - m``, whose
-targets ``m = (u - c) / f`` carry the trial's perturbed intrinsics. When every trial starts from
-the same baseline pose, the first Gauss-Newton step shares its Jacobian: one matrix product gives
-it for all trials.
+over the points. With a trial's fixed focal length ``f`` the pixel error ``f (a - m)`` has the
+same minimiser as the normalised error ``a - m``, whose targets ``m = (u - c) / f`` carry the
+trial's perturbed intrinsics. When every trial starts from the same baseline pose, the first
+Gauss-Newton step shares its Jacobian (one 6 x 2N matrix for all trials).
+
+Layout and reproducibility: inside the engine per-point arrays are point-major, (N, T), so a
+trial's parameters broadcast along the long contiguous axis. Sums over points use a fixed
+pairwise order (:func:`_sum_points`), products are written out rather than left to BLAS, settled
+trials and points are frozen and no batch is ever a single trial: a trial's result is then the
+same bits whatever batch, chunk or process it runs in, which is what makes ``--jobs N`` return
+exactly what ``--jobs 1`` returns.
 
 Everything is float64. :func:`run_level_batched` processes trials in chunks to bound memory.
 """

@@ -431,3 +431,19 @@ def test_a_trials_result_does_not_depend_on_its_batch(sim_pair, which):
             assert np.array_equal(alone.rmse_mm, m.rmse_mm)
             assert np.array_equal(alone.reproj_ap_px, m.reproj_ap_px)
             assert np.array_equal(alone.reproj_lat_px, m.reproj_lat_px)
+
+
+def test_public_score_helpers_match_geometry(rng):
+    T, M = 5, 12
+    X = rng.uniform(-50, 50, size=(M, 3))
+    est = X + rng.normal(0, 0.3, size=(T, M, 3))
+    want = [g.rmse_mm(est[i], X) for i in range(T)]
+    np.testing.assert_allclose(B.rmse_batch(est, X), want, rtol=1e-12)
+    R = np.stack([random_rotation(rng, 5) for _ in range(T)])
+    t = np.column_stack([np.zeros(T), np.zeros(T), rng.uniform(400, 600, T)])
+    f, c = rng.uniform(4000, 5000, T), np.full(T, 511.5)
+    obs = g.project(g.intrinsics(4500, 511.5, 511.5), np.eye(3), [0, 0, 500.0], X)
+    got = B.reprojection_batch(f, c, c, R, t, est, obs)
+    for i in range(T):
+        K = g.intrinsics(f[i], c[i], c[i])
+        assert got[i] == pytest.approx(g.mean_reprojection_error_px(K, R[i], t[i], est[i], obs), rel=1e-12)
