@@ -60,6 +60,8 @@ REJECTION_REASONS = (
     "irregular",
 )
 
+#: the refined radius may grow to this multiple of the overview estimate (patch size)
+RADIUS_GROWTH = 1.2
 #: at most this many blob candidates are refined (the strongest)
 MAX_CANDIDATES = 400
 #: centroid window: 1 inside this many R, tapering to 0 over the next 0.2 R
@@ -467,6 +469,7 @@ def detect_bbs(
     edge_margin_px: float = 4.0,
     max_iter: int = 12,
     background: Literal["multiplicative", "additive"] = "multiplicative",
+    min_fraction: float = 0.12,
 ) -> DetectionResult:
     """Detect BBs and refine their centres to sub-pixel accuracy.
 
@@ -500,6 +503,10 @@ def detect_bbs(
         this, a background gradient across a BB (vignetting, anatomy) biases its centroid toward
         the brighter side by ~0.1-0.4 px. ``additive``: plain subtraction, right for log-processed
         (attenuation-like) images.
+    min_fraction : float
+        With the multiplicative model, candidates that remove less than this fraction of the
+        local fluence on the overview (anatomy, tissue edges) are dropped before refinement and
+        not reported. Steel BBs of 1.5-4 mm remove 30-80 %.
 
     Returns
     -------
@@ -582,6 +589,15 @@ def detect_bbs(
         norm.astype(np.float32), min_sigma=sig_lo, max_sigma=sig_hi, num_sigma=num_sigma,
         threshold=thr, overlap=0.9, exclude_border=False,  # near duplicates only: BBs can be close
     )
+    zero_level = None
+    if background == "multiplicative":
+        z = field.unexposed_level
+        med_field = float(np.median(ov[ov_inside]))
+        if z is None or sign * (z - med_field) <= 0:  # unexposed level not on the BB side
+            z = min(0.0, float(img.min())) if pol == "dark" else float(img.max())
+        zero_level = sign * z
+    elif background != "additive":
+        raise InputError(f"background {background!r} is not one of multiplicative, additive")
     if len(blobs):
         # metal BBs are the strongest compact features of a phantom image: candidates with a
         # small fraction of the contrast of the 5th strongest are anatomy or noise, not BBs
@@ -606,20 +622,22 @@ def detect_bbs(
         # ... and at least half the per-pixel contrast-to-noise a BB needs (the overview's noise
         # is between sqrt(s) and s times lower than a pixel's, depending on its correlation)
         keep = con >= max(0.2 * ref_con, 0.5 * snr_min * math.sqrt(s), 3.0)
+        # step edges (body, tissue) are not blobs: their ring does not fit a plane. Strong
+        # candidates stay (a touching BB pair fails the ring test too, and must be reported)
+        edge_like = _ring_step(norm, blobs) > 0.25 * np.maximum(con, 1e-12) + 2.0
+        keep &= ~(edge_like & (con < 0.6 * ref_con))
+        if zero_level is not None and min_fraction > 0:
+            # a metal BB removes a good part of the local fluence; anatomy-sized blobs of tissue
+            # do not (multiplicative model only: the zero-signal level is needed)
+            ring = _overview_contrast(norm, blobs, ring_only=True)
+            level = sign * (med_in + sign * ring * noise_ov)  # BB-positive local background
+            frac = con * noise_ov / np.maximum(np.abs(zero_level - level), 1e-12)
+            keep &= frac >= min_fraction
         blobs, con = blobs[keep], con[keep]
         if len(blobs) > MAX_CANDIDATES:  # bound the work on pathological images
             top = np.sort(np.argsort(-con, kind="stable")[:MAX_CANDIDATES])
             blobs = blobs[top]
     sig_img = sign * img  # BB-positive full-resolution signal
-    zero_level = None
-    if background == "multiplicative":
-        z = field.unexposed_level
-        med_field = float(np.median(ov[ov_inside]))
-        if z is None or sign * (z - med_field) <= 0:  # unexposed level not on the BB side
-            z = min(0.0, float(img.min())) if pol == "dark" else float(img.max())
-        zero_level = sign * z
-    elif background != "additive":
-        raise InputError(f"background {background!r} is not one of multiplicative, additive")
     if len(blobs) == 0:
         return DetectionResult(
             shape=(h, w), polarity=pol, polarity_source=pol_source, field=field,
@@ -629,7 +647,8 @@ def detect_bbs(
     blobs = blobs[order]
     cy0 = _ds_to_full(blobs[:, 0], s)
     cx0 = _ds_to_full(blobs[:, 1], s)
-    r0 = np.clip(blobs[:, 2] * math.sqrt(2.0) * s, dmin / 2.0, dmax / 2.0)
+    # the blob scale is coarse (steps of 1.5): start from the half-maximum radius on the overview
+    r0 = np.clip(_overview_radius(norm, blobs) * s, 0.75 * dmin / 2.0, 1.25 * dmax / 2.0)
 
     # blobs centred outside the field, or closer to its edge than their radius plus the margin,
     # are not analysed and not reported: the (vignetted, blurred) field edge itself answers the
@@ -668,8 +687,9 @@ def _single_thread_blas():
     return threadpool_limits(limits=1, user_api="blas")
 
 
-def _overview_contrast(norm: np.ndarray, blobs: np.ndarray) -> np.ndarray:
-    """Mean of ``norm`` inside each blob minus the mean on a ring around it, (N,) ndarray."""
+def _overview_contrast(norm: np.ndarray, blobs: np.ndarray, *, ring_only: bool = False) -> np.ndarray:
+    """Mean of ``norm`` inside each blob minus the mean on a ring around it (or the ring's mean
+    alone with ``ring_only``), (N,) ndarray."""
     oh, ow = norm.shape
     r = blobs[:, 2] * math.sqrt(2.0)
     half = int(math.ceil(2.2 * r.max())) + 1
@@ -684,7 +704,57 @@ def _overview_contrast(norm: np.ndarray, blobs: np.ndarray) -> np.ndarray:
     ring = (rho >= 1.5) & (rho <= 2.2)
     mi = np.sum(p * inner, axis=(1, 2)) / np.maximum(inner.sum(axis=(1, 2)), 1)
     mo = np.sum(p * ring, axis=(1, 2)) / np.maximum(ring.sum(axis=(1, 2)), 1)
-    return mi - mo
+    return mo if ring_only else mi - mo
+
+
+def _ring_step(norm: np.ndarray, blobs: np.ndarray) -> np.ndarray:
+    """RMS of the ring around each blob about a fitted plane, (N,) ndarray (``norm`` units).
+
+    Large for a step edge (tissue or body edges answer the blob filter all along them), small
+    for a BB, even one sitting on a gradient.
+    """
+    oh, ow = norm.shape
+    r = blobs[:, 2] * math.sqrt(2.0)
+    half = int(math.ceil(2.2 * r.max())) + 1
+    off = np.arange(-half, half + 1)
+    iy = np.rint(blobs[:, 0]).astype(np.int64)
+    ix = np.rint(blobs[:, 1]).astype(np.int64)
+    rows = np.clip(iy[:, None] + off[None, :], 0, oh - 1)
+    cols = np.clip(ix[:, None] + off[None, :], 0, ow - 1)
+    n = len(blobs)
+    p = norm[rows[:, :, None], cols[:, None, :]].reshape(n, -1)
+    gy, gx = np.meshgrid(off.astype(float), off.astype(float), indexing="ij")
+    gx, gy = gx.ravel(), gy.ravel()
+    rho = np.hypot(gx, gy)[None, :] / r[:, None]
+    ring = ((rho >= 1.5) & (rho <= 2.2)).astype(float)
+    B = np.stack([np.ones_like(gx), gx, gy], axis=1)
+    A = np.einsum("nk,kl,km->nlm", ring, B, B) + np.eye(3)[None] * 1e-9
+    b = np.einsum("nk,nk,kl->nl", ring, p, B)
+    coef = np.linalg.solve(A, b[..., None])[..., 0]
+    e = (p - coef @ B.T) * ring
+    return np.sqrt(np.sum(e**2, axis=1) / np.maximum(ring.sum(axis=1), 1))
+
+
+def _overview_radius(norm: np.ndarray, blobs: np.ndarray) -> np.ndarray:
+    """Half-maximum radius of each blob on the overview, assuming a sphere's chord profile (N,)."""
+    oh, ow = norm.shape
+    r = blobs[:, 2] * math.sqrt(2.0)
+    half = int(math.ceil(2.2 * r.max())) + 1
+    off = np.arange(-half, half + 1)
+    iy = np.rint(blobs[:, 0]).astype(np.int64)
+    ix = np.rint(blobs[:, 1]).astype(np.int64)
+    rows = np.clip(iy[:, None] + off[None, :], 0, oh - 1)
+    cols = np.clip(ix[:, None] + off[None, :], 0, ow - 1)
+    p = norm[rows[:, :, None], cols[:, None, :]]
+    rho = np.hypot(off[None, :, None], off[None, None, :]) / r[:, None, None]
+    ring = (rho >= 1.5) & (rho <= 2.2)
+    bg = np.sum(p * ring, axis=(1, 2)) / np.maximum(ring.sum(axis=(1, 2)), 1)
+    core = rho <= 0.35
+    pk = np.sum(p * core, axis=(1, 2)) / np.maximum(core.sum(axis=(1, 2)), 1)
+    above = (p - bg[:, None, None] >= 0.5 * (pk - bg)[:, None, None]) & (rho <= 1.5)
+    r50 = np.sqrt(np.count_nonzero(above, axis=(1, 2)) / math.pi)
+    out = r50 / _HALF_MAX_S
+    return np.where((pk > bg) & (out > 0), out, r)
 
 
 def _log_noise(sigma: float) -> float:
@@ -704,8 +774,8 @@ def _refine(
 ) -> dict[str, np.ndarray]:
     """Refine candidates in groups of similar size (patches sized to each group)."""
     n = len(c0)
-    # room for the background annulus (out to 1.8 R) when R grows to 1.3 r0
-    half_of = np.ceil((1.4 + ANNULUS_WIDTH) * 1.3 * np.asarray(r0) + 3.0).astype(int)
+    # room for the background annulus when R grows to RADIUS_GROWTH r0
+    half_of = np.ceil((1.4 + ANNULUS_WIDTH) * RADIUS_GROWTH * np.asarray(r0) + 3.0).astype(int)
     # round half sizes up to a few classes so that candidates share array shapes
     cls = np.ceil(half_of / 6.0).astype(int) * 6
     out: dict[str, np.ndarray] = {}
