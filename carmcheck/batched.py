@@ -73,8 +73,10 @@ DEFAULT_STEP_TOL = 1e-9
 _MU0, _MU_MIN, _MU_MAX, _MU_GN = 1e-6, 1e-15, 1e8, 1e-2
 #: rounding allowance when comparing a trial's cost before and after a step (normalised units)
 _COST_RTOL, _COST_ATOL = 1e-10, 1e-28
-#: triangulation: Rayleigh-quotient updates until the points move less than this (mm)
-_TRI_MAX_ITER, _TRI_TOL_MM = 12, 1e-11
+#: triangulation: Rayleigh-quotient updates until a point moves less than this (mm). The updates
+#: converge quadratically (each error ~0.02/mm times the previous one squared), so the point kept
+#: is ~1e-14 mm from the exact DLT answer once the step before it was this small
+_TRI_MAX_ITER, _TRI_TOL_MM = 12, 1e-6
 #: trials x points per chunk, so the working arrays stay in cache
 _CHUNK_POINTS = 64_000
 #: a 2D point set counts as possibly collinear below this singular-value ratio; the reference's
@@ -472,40 +474,36 @@ def _apply_step(
     return R_new, t_new
 
 
-def _solve_damped(Hp: np.ndarray, g: np.ndarray, damp: np.ndarray) -> np.ndarray:
-    """``-(H + damp diag(H))^-1 g`` per trial by Cholesky on the packed ``H`` (T, 21).
+#: index map from the packed upper triangle (21) to the full row-major 6x6 (36)
+_UNPACK = np.array([_PACK[i][j] for i in range(6) for j in range(6)])
 
-    Written out over the trials (21 columns of length T) because LAPACK called per 6x6 matrix
-    costs more than the arithmetic. A system that is not positive definite, or not finite, gives
-    a NaN step (rejected by the caller, whose damping then grows).
+
+def _solve_damped(Hp: np.ndarray, g: np.ndarray, damp: np.ndarray) -> np.ndarray:
+    """``-(H + damp diag(H))^-1 g`` per trial from the packed ``H`` (T, 21).
+
+    LAPACK solves each 6x6 system on its own (the same arithmetic wherever the trial sits in the
+    batch). A non-finite system gives a NaN step, an exactly singular one too; the caller rejects
+    NaN steps and raises the damping.
     """
-    L = [[None] * 6 for _ in range(6)]
-    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        for j in range(6):
-            d = Hp[:, _PACK[j][j]] * (1.0 + damp)
-            for k in range(j):
-                d = d - L[j][k] * L[j][k]
-            d = np.sqrt(np.where(d > 0, d, np.nan))
-            L[j][j] = d
-            inv = 1.0 / d
-            for i in range(j + 1, 6):
-                v = Hp[:, _PACK[i][j]]
-                for k in range(j):
-                    v = v - L[i][k] * L[j][k]
-                L[i][j] = v * inv
-        y = [None] * 6
-        for i in range(6):  # L y = -g
-            v = -g[:, i]
-            for k in range(i):
-                v = v - L[i][k] * y[k]
-            y[i] = v / L[i][i]
-        x = [None] * 6
-        for i in range(5, -1, -1):  # L^T x = y
-            v = y[i]
-            for k in range(i + 1, 6):
-                v = v - L[k][i] * x[k]
-            x[i] = v / L[i][i]
-    return np.stack(x, axis=1)
+    T = Hp.shape[0]
+    A = Hp[:, _UNPACK].reshape(T, 6, 6)
+    diag = np.einsum("tii->ti", A)
+    diag *= 1.0 + damp[:, None]
+    bad = ~(np.isfinite(Hp).all(axis=1) & np.isfinite(g).all(axis=1))
+    if bad.any():
+        A[bad] = np.eye(6)
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        try:
+            step = -np.linalg.solve(A, g[:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError:  # exactly singular somewhere: one by one
+            step = np.full(g.shape, np.nan)
+            for i in range(T):
+                try:
+                    step[i] = -np.linalg.solve(A[i], g[i])
+                except np.linalg.LinAlgError:
+                    pass
+    step[bad] = np.nan
+    return step
 
 
 def _try_step(st: _Batch, step: np.ndarray, X: np.ndarray, step_tol: float,
@@ -682,9 +680,7 @@ def solve_pnp_batch(
         rms = f * np.sqrt(_sum_points(e2) / N)
         mx = f * np.sqrt(e2.max(axis=0))
     finite_pose = np.all(np.isfinite(R.reshape(T, 9)), axis=1) & np.all(np.isfinite(t), axis=1)
-    safe_R = np.where(finite_pose[:, None, None], R, np.eye(3))
-    safe_t = np.where(finite_pose[:, None], t, 0.0)
-    behind = np.sum(~(_camera_points_pm(safe_R, safe_t, X)[2] > 0), axis=0)
+    behind = np.sum(~(st.w > 0), axis=0)  # w = depth / z of the final pose, depth > 0
     with np.errstate(invalid="ignore"):
         ok_rms = rms <= max_rms_px
         ok_max = mx <= max_err_px

@@ -133,7 +133,7 @@ def test_analytic_normal_equations_match_finite_differences(rng):
     np.testing.assert_allclose(B._jacobian_rows(a, b, w), J, rtol=1e-6, atol=1e-9)
 
 
-def test_damped_cholesky_solve_matches_numpy(rng):
+def test_damped_solve_matches_numpy(rng):
     T = 20
     A = rng.normal(size=(T, 8, 6))
     H = A.transpose(0, 2, 1) @ A
@@ -143,10 +143,12 @@ def test_damped_cholesky_solve_matches_numpy(rng):
     got = B._solve_damped(Hp, gvec, damp)
     Hd = H + damp[:, None, None] * np.einsum("tii->ti", H)[:, :, None] * np.eye(6)
     np.testing.assert_allclose(got, -np.linalg.solve(Hd, gvec[:, :, None])[:, :, 0], rtol=1e-9)
-    # not positive definite -> NaN step (rejected by the caller), never a wrong one
+    # a non-finite or singular system -> NaN step (rejected by the caller), never a wrong one
     Hp_bad = Hp.copy()
-    Hp_bad[0, B._PACK[0][0]] = -1.0
-    assert np.all(np.isnan(B._solve_damped(Hp_bad, gvec, damp)[0]))
+    Hp_bad[0, B._PACK[0][0]] = np.nan
+    Hp_bad[1] = 0.0
+    bad = B._solve_damped(Hp_bad, gvec, damp)
+    assert np.all(np.isnan(bad[:2])) and np.all(np.isfinite(bad[2:]))
 
 
 def test_pnp_batch_recovers_known_poses_from_exact_projections(rng):
