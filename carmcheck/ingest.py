@@ -78,6 +78,8 @@ class Acquisition(BaseModel):
     missing: list[str]
     match_rms_px: float | None = None
     unmatched_detections: list[tuple[float, float]]
+    #: the view the matched pose is closest to (a hint only: ``view`` never comes from it)
+    match_view: Literal["AP", "LAT"] | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -321,5 +323,6 @@ def _match(det, phantom: Phantom, K_guess: np.ndarray, view, shape, common: dict
     return Acquisition(
         **common, ok=True, matched=matched, missing=list(m.missing),
         match_rms_px=float(m.rms_px) if math.isfinite(m.rms_px) else None,
+        match_view=m.view,
         unmatched_detections=[tuple(p) for p, i in zip(pts.tolist(), m.ids) if i is None],
     )

@@ -45,7 +45,7 @@ def acq(rendered) -> Acquisition:
 def test_matched_bbs_are_the_truth(rendered, acq):
     _, truth = rendered
     assert acq.ok, acq.reason
-    assert acq.polarity == "dark"
+    assert acq.polarity == "dark" and acq.match_view == "AP"
     assert acq.view == "AP" and acq.view_source == "tags"
     assert acq.pixel_spacing_mm == SPACING and acq.spacing_source == "tags"
     assert acq.meta.serial == "E0284" and acq.shape == (512, 512)

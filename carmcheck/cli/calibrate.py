@@ -251,8 +251,9 @@ def calibrate_command(
     by_view: dict[str, list] = {v: [] for v in VIEWS}
     for a in acqs:
         if a.view is None:
+            guess = f"; the matched pose looks {a.match_view}" if a.match_view else ""
             raise InputError(
-                f"cannot tell the view of {a.path} (no usable PositionerPrimaryAngle)",
+                f"cannot tell the view of {a.path} (no usable PositionerPrimaryAngle{guess})",
                 hint="pass the file with --ap FILE or --lat FILE",
             )
         by_view[a.view].append(a)
