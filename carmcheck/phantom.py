@@ -18,7 +18,7 @@ import hashlib
 import json
 import math
 import warnings
-from functools import cached_property
+from functools import cache, cached_property
 from importlib import resources
 from pathlib import Path
 from typing import Literal
@@ -282,6 +282,7 @@ def default_phantom_path() -> Path:
     return Path(str(resources.files("carmcheck") / "data" / "phantoms" / "default.json"))
 
 
+@cache
 def default_phantom() -> Phantom:
-    """The bundled default phantom (see docs/phantom.md)."""
+    """The bundled default phantom (see docs/phantom.md); read once per process (it is frozen)."""
     return load_phantom(default_phantom_path())

@@ -166,6 +166,9 @@ def _invoke(args: list[str], *, as_nobody: bool) -> tuple[int, str, str]:
     import carmcheck.cli.qa_records  # noqa: F401
     import carmcheck.registry  # noqa: F401
     import carmcheck.tolerance  # noqa: F401
+    from carmcheck.phantom import default_phantom
+
+    default_phantom()  # package data may sit in a venv user nobody cannot read
 
     r, w = os.pipe()
     pid = os.fork()
