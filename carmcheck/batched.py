@@ -1118,7 +1118,10 @@ def _run_trials(
     n_all = trial.shape[0]
     views = (pair.ap, pair.lat)
     names = ("AP", "LAT")
-    n_max = max(pair.ap.X_mm.shape[0], pair.lat.X_mm.shape[0], pair.eval_X_mm.shape[0])
+    reg_fit = pair.registration == "fit"
+    ia, ib = pair.reg_index
+    n_max = max(pair.ap.X_mm.shape[0], pair.lat.X_mm.shape[0],
+                pair.eval_X_mm.shape[0] + ia.size)
     if chunk is None:
         chunk = max(64, _CHUNK_POINTS // max(n_max, 1))
     # per view, once: what the reference rejects for every trial alike
@@ -1144,12 +1147,13 @@ def _run_trials(
         rows = trial[lo:hi]
         u_all = draws[rows]
         fail_why: list[str | None] = [None] * n
-        fs, cxs, cys, Rs, ts = [], [], [], [], []
+        fs, cxs, cys, Rs, ts, fit_obs = [], [], [], [], [], []
         for v, (name, view) in enumerate(zip(names, views)):
             f, cx, cy = _view_intrinsics(view.K, u_all[:, v], focal[lo:hi], pp[lo:hi])
             obs = view.points_px
             if noise is not None:
                 obs = obs + (noise.fit_ap_px if v == 0 else noise.fit_lat_px)[rows]
+            fit_obs.append(obs)
             pre = np.full(n, static_bad[v]) | ~(f > 0) | ~np.isfinite(f)
             pre |= ~np.isfinite(cx) | ~np.isfinite(cy)
             if obs.ndim == 3:
@@ -1192,9 +1196,15 @@ def _run_trials(
             ev = [pair.eval_ap_px, pair.eval_lat_px]
             if noise is not None:
                 ev = [ev[0] + noise.eval_ap_px[rows[gi]], ev[1] + noise.eval_lat_px[rows[gi]]]
+            reg = None
+            if reg_fit:
+                # the registration BBs' observations are the trial's fit detections
+                reg = [o[..., idx, :] if o.ndim == 2 else o[gi][:, idx, :]
+                       for o, idx in zip(fit_obs, (ia, ib))]
             r, r_ap, r_lat, why = _score(
                 pair.eval_X_mm, ev, [f[gi] for f in fs], [c[gi] for c in cxs],
                 [c[gi] for c in cys], [R[gi] for R in Rs], [t[gi] for t in ts],
+                reg=None if reg is None else (pair.reg_X_mm, reg),
             )
             rmse[lo + gi] = r
             e_ap[lo + gi] = r_ap
@@ -1249,8 +1259,13 @@ def _rigid_pm(R: np.ndarray, t: np.ndarray, x: list[np.ndarray]) -> list[np.ndar
     return out
 
 
-def _score(X_true, ev, fs, cxs, cys, Rs, ts):
+def _score(X_true, ev, fs, cxs, cys, Rs, ts, reg=None):
     """Triangulate, align and score a batch of trials (the reference's ``score_trial``).
+
+    ``reg``: None (the rigid fit on the evaluation points), or ``(X_reg (R, 3), [AP, LAT]
+    observations (R, 2) or (T, R, 2))`` of the registration points: they are triangulated after
+    the evaluation points, the rigid fit is estimated from them and applied to the evaluation
+    points (``registration == "fit"``).
 
     Returns RMSE (mm), AP and LAT mean reprojection (px), each (T,), and a failure code per
     trial (0 scored, 1 non-finite triangulation, 2 a point behind a source).
@@ -1261,8 +1276,11 @@ def _score(X_true, ev, fs, cxs, cys, Rs, ts):
             X_true, [_twice(e, 3) for e in ev], [_twice(x, 1) for x in fs],
             [_twice(x, 1) for x in cxs], [_twice(x, 1) for x in cys],
             [_twice(x, 3) for x in Rs], [_twice(x, 2) for x in ts],
+            reg=None if reg is None else (reg[0], [_twice(o, 3) for o in reg[1]]),
         )
         return tuple(o[:1] for o in out)
+    if reg is not None:
+        return _score_fit_registration(X_true, ev, fs, cxs, cys, Rs, ts, *reg)
     M = X_true.shape[0]
     Ps = []
     for v in range(2):
@@ -1294,6 +1312,57 @@ def _score(X_true, ev, fs, cxs, cys, Rs, ts):
         x = [np.where(scored, c, X_true[:, i, None]) for i, c in enumerate(x)]
     Ra, ta = _kabsch_pm(x, X_true)
     aligned = _rigid_pm(Ra, ta, x)
+    d2 = (aligned[0] - X_true[:, 0, None]) ** 2
+    d2 += (aligned[1] - X_true[:, 1, None]) ** 2
+    d2 += (aligned[2] - X_true[:, 2, None]) ** 2
+    r = np.sqrt(_sum_points(d2) / M)
+    why = np.where(~finite, 1, np.where(~in_front, 2, 0))
+    return r, reproj[0], reproj[1], why
+
+
+def _score_fit_registration(X_true, ev, fs, cxs, cys, Rs, ts, X_reg, reg_obs):
+    """:func:`_score` with the rigid fit estimated on registration points (n >= 2 trials)."""
+    n = fs[0].shape[0]
+    M = X_true.shape[0]
+    obs = []
+    for e, r in zip(ev, reg_obs):
+        e = np.asarray(e, float)
+        r = np.asarray(r, float)
+        if e.ndim != r.ndim:  # one per trial, the other shared: both per trial
+            e = np.broadcast_to(e, (n, *e.shape[-2:]))
+            r = np.broadcast_to(r, (n, *r.shape[-2:]))
+        obs.append(_obs_pm(np.concatenate([e, r], axis=-2)))
+    Ps = []
+    for v in range(2):
+        P = np.empty((n, 3, 4))
+        P[:, :, :3] = Rs[v]
+        P[:, :, 3] = ts[v]
+        P[:, 0] = fs[v][:, None] * P[:, 0] + cxs[v][:, None] * P[:, 2]
+        P[:, 1] = fs[v][:, None] * P[:, 1] + cys[v][:, None] * P[:, 2]
+        Ps.append(P)
+    x = list(_triangulate_pm(Ps, obs))
+    finite = np.isfinite(x[0]).all(axis=0) & np.isfinite(x[1]).all(axis=0) & np.isfinite(x[2]).all(axis=0)
+    reproj, in_front = [], np.ones(n, dtype=bool)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for v in range(2):
+            px, py, pz = _rigid_pm(Rs[v], ts[v], x)
+            in_front &= (pz > 0).all(axis=0)
+            # reprojection of the evaluation points (the first M rows) only
+            inv = fs[v] / pz[:M]
+            du = px[:M] * inv
+            du += cxs[v]
+            du -= obs[v][0][:M]
+            dv = py[:M] * inv
+            dv += cys[v]
+            dv -= obs[v][1][:M]
+            reproj.append(_sum_points(np.hypot(du, dv)) / M)
+    scored = finite & in_front
+    X_both = np.vstack([X_true, X_reg])
+    if not scored.all():
+        x = [np.where(scored, c, X_both[:, i, None]) for i, c in enumerate(x)]
+    # the phantom registration from the fit BBs only, applied to the targets
+    Ra, ta = _kabsch_pm([c[M:] for c in x], X_reg)
+    aligned = _rigid_pm(Ra, ta, [c[:M] for c in x])
     d2 = (aligned[0] - X_true[:, 0, None]) ** 2
     d2 += (aligned[1] - X_true[:, 1, None]) ** 2
     d2 += (aligned[2] - X_true[:, 2, None]) ** 2

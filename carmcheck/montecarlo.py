@@ -13,6 +13,17 @@ One trial of a level ``(focal_px = Df, pp_px = Dc)``, following the seed paper:
    evaluation observations and the triangulated points reprojected with that view's perturbed K
    and re-estimated pose ("observed vs back-projected from the reconstruction").
 
+Registration (``PairData.registration``)
+----------------------------------------
+``"eval"`` (the default, the paper's protocol): the rigid fit of step 4 is estimated on the
+evaluation points themselves. ``"fit"`` (held-out targets, what a navigation system does): the
+registration points are the BBs that are fit points in *both* views (matched by their phantom
+coordinates, in AP order); they are triangulated beside the evaluation points, the rigid fit is
+estimated from them alone onto their true positions and applied to the triangulated evaluation
+points, and RMSE and reprojection are scored on the evaluation points only. Their observations
+are the views' fit observations (with the same per-trial noise: the same detections). A trial
+fails when any triangulated point (evaluation or registration) is non-finite or behind a source.
+
 A trial whose PnP (either view) or triangulation fails is marked failed with its reason, left out
 of the statistics and counted in the level's ``failed``; it is never averaged in.
 
@@ -63,9 +74,11 @@ __all__ = [
     "LevelResult",
     "summarise_level",
     "Engine",
+    "Registration",
 ]
 
 Engine = Literal["opencv", "batched"]
+Registration = Literal["eval", "fit"]
 VIEWS = ("AP", "LAT")
 
 
@@ -123,6 +136,10 @@ class PairData:
         held-out BBs when the caller keeps some out of the fit).
     eval_ap_px, eval_lat_px : (M, 2) ndarray
         Their observations in each view.
+    registration : {"eval", "fit"}
+        Which points the rigid registration onto the phantom is estimated from (see the module
+        docstring): the evaluation points themselves (default), or the points fit in both views
+        (at least 3 of them; then a single evaluation point suffices).
     """
 
     ap: ViewData
@@ -130,6 +147,7 @@ class PairData:
     eval_X_mm: np.ndarray
     eval_ap_px: np.ndarray
     eval_lat_px: np.ndarray
+    registration: Registration = "eval"
 
     def __post_init__(self) -> None:
         X = np.asarray(self.eval_X_mm, dtype=float)
@@ -137,11 +155,38 @@ class PairData:
         b = np.asarray(self.eval_lat_px, dtype=float)
         if X.ndim != 2 or X.shape[1] != 3 or a.shape != (X.shape[0], 2) or b.shape != a.shape:
             raise ValueError("PairData needs eval_X_mm (M, 3), eval_ap_px and eval_lat_px (M, 2)")
-        if X.shape[0] < 3:
-            raise ValueError("at least 3 evaluation points are needed for the rigid alignment")
+        if self.registration == "eval":
+            if X.shape[0] < 3:
+                raise ValueError("at least 3 evaluation points are needed for the rigid alignment")
+            reg = (np.zeros(0, dtype=int), np.zeros(0, dtype=int))
+        elif self.registration == "fit":
+            if X.shape[0] < 1:
+                raise ValueError("at least 1 evaluation point is needed")
+            reg = _common_rows(self.ap.X_mm, self.lat.X_mm)
+            if reg[0].size < 3:
+                raise ValueError(
+                    f"registration on the fit points needs at least 3 points fit in both views, "
+                    f"got {reg[0].size}"
+                )
+        else:
+            raise ValueError(f"registration must be 'eval' or 'fit', got {self.registration!r}")
         object.__setattr__(self, "eval_X_mm", X)
         object.__setattr__(self, "eval_ap_px", a)
         object.__setattr__(self, "eval_lat_px", b)
+        object.__setattr__(self, "_reg_index", reg)
+
+    @property
+    def reg_index(self) -> tuple[np.ndarray, np.ndarray]:
+        """Registration points as indices into the AP and into the LAT fit points, (R,) each.
+
+        Empty with ``registration == "eval"``; otherwise the points fit in both views, in AP order.
+        """
+        return self._reg_index
+
+    @property
+    def reg_X_mm(self) -> np.ndarray:
+        """(R, 3) true positions of the registration points (empty with ``"eval"``)."""
+        return self.ap.X_mm[self._reg_index[0]]
 
     @classmethod
     def same_points(cls, ap: ViewData, lat: ViewData) -> PairData:
@@ -157,6 +202,18 @@ class PairData:
         return v.X_mm.shape == self.eval_X_mm.shape and bool(
             np.array_equal(v.X_mm, self.eval_X_mm) and np.array_equal(v.points_px, obs)
         )
+
+
+def _common_rows(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Indices ``(ia, ib)`` of the rows of ``A`` (in order) that also occur in ``B`` exactly."""
+    where = {tuple(r): j for j, r in enumerate(B.tolist())}
+    ia, ib = [], []
+    for i, r in enumerate(A.tolist()):
+        j = where.get(tuple(r))
+        if j is not None:
+            ia.append(i)
+            ib.append(j)
+    return np.array(ia, dtype=int), np.array(ib, dtype=int)
 
 
 @dataclass(frozen=True)
@@ -307,8 +364,16 @@ def score_trial(
     t_lat: np.ndarray,
     eval_ap_px: np.ndarray,
     eval_lat_px: np.ndarray,
+    reg_ap_px: np.ndarray | None = None,
+    reg_lat_px: np.ndarray | None = None,
 ) -> tuple[float, float, float, str | None]:
     """Triangulate, align and score one trial from its intrinsics and re-estimated poses.
+
+    Parameters
+    ----------
+    reg_ap_px, reg_lat_px : (R, 2) ndarray, optional
+        Observations of the registration points (``pair.reg_X_mm``), needed when
+        ``pair.registration == "fit"``: the trial's fit observations at ``pair.reg_index``.
 
     Returns
     -------
@@ -317,6 +382,10 @@ def score_trial(
     reason : str or None
         Why it failed.
     """
+    if pair.registration == "fit":
+        return _score_trial_fit_registration(
+            pair, K_ap, R_ap, t_ap, K_lat, R_lat, t_lat, eval_ap_px, eval_lat_px, reg_ap_px, reg_lat_px
+        )
     X_hat = triangulate([K_ap, K_lat], [R_ap, R_lat], [t_ap, t_lat], [eval_ap_px, eval_lat_px])
     if not np.all(np.isfinite(X_hat)):
         return np.nan, np.nan, np.nan, "triangulation gave non-finite points"
@@ -329,6 +398,31 @@ def score_trial(
     rmse = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
     e_ap = float(np.mean(np.linalg.norm(p_ap - eval_ap_px, axis=1)))
     e_lat = float(np.mean(np.linalg.norm(p_lat - eval_lat_px, axis=1)))
+    return rmse, e_ap, e_lat, None
+
+
+def _score_trial_fit_registration(
+    pair, K_ap, R_ap, t_ap, K_lat, R_lat, t_lat, eval_ap_px, eval_lat_px, reg_ap_px, reg_lat_px
+):
+    """:func:`score_trial` with the registration estimated on the fit points (held-out targets)."""
+    if reg_ap_px is None or reg_lat_px is None:
+        raise ValueError("registration on the fit points needs reg_ap_px and reg_lat_px")
+    M = pair.eval_X_mm.shape[0]
+    obs_ap = np.vstack([eval_ap_px, reg_ap_px])
+    obs_lat = np.vstack([eval_lat_px, reg_lat_px])
+    X_all = triangulate([K_ap, K_lat], [R_ap, R_lat], [t_ap, t_lat], [obs_ap, obs_lat])
+    if not np.all(np.isfinite(X_all)):
+        return np.nan, np.nan, np.nan, "triangulation gave non-finite points"
+    p_ap = project(K_ap, R_ap, t_ap, X_all)
+    p_lat = project(K_lat, R_lat, t_lat, X_all)
+    if not (np.all(np.isfinite(p_ap)) and np.all(np.isfinite(p_lat))):
+        return np.nan, np.nan, np.nan, "triangulated points lie behind a source"
+    # the phantom registration comes from the fit BBs only; the targets just follow it
+    R, t = kabsch(X_all[M:], pair.reg_X_mm)
+    d = X_all[:M] @ R.T + t - pair.eval_X_mm
+    rmse = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+    e_ap = float(np.mean(np.linalg.norm(p_ap[:M] - eval_ap_px, axis=1)))
+    e_lat = float(np.mean(np.linalg.norm(p_lat[:M] - eval_lat_px, axis=1)))
     return rmse, e_ap, e_lat, None
 
 
@@ -359,12 +453,13 @@ def _run_level_opencv(
     reasons: list[str | None] = [None] * T
     views = (pair.ap, pair.lat)
     for i in range(T):
-        Ks, poses, why = [], [], None
+        Ks, poses, fit_obs, why = [], [], [], None
         for v, (name, view) in enumerate(zip(VIEWS, views)):
             K = perturbed_intrinsics(view.K, draws[i, v], focal_px, pp_px)
             obs = view.points_px
             if noise is not None:
                 obs = obs + (noise.fit_ap_px if v == 0 else noise.fit_lat_px)[i]
+            fit_obs.append(obs)
             res = solve_pnp(
                 K, view.X_mm, obs, R0=view.R0, t0=view.t0, max_rms_px=max_rms_px, max_err_px=max_err_px
             )
@@ -378,8 +473,12 @@ def _run_level_opencv(
             if noise is not None:
                 ev_ap = ev_ap + noise.eval_ap_px[i]
                 ev_lat = ev_lat + noise.eval_lat_px[i]
+            reg = {}
+            if pair.registration == "fit":
+                ia, ib = pair.reg_index
+                reg = {"reg_ap_px": fit_obs[0][ia], "reg_lat_px": fit_obs[1][ib]}
             r, a, b, why = score_trial(
-                pair, Ks[0], *poses[0], Ks[1], *poses[1], ev_ap, ev_lat
+                pair, Ks[0], *poses[0], Ks[1], *poses[1], ev_ap, ev_lat, **reg
             )
             if why is None:
                 rmse[i], e_ap[i], e_lat[i] = r, a, b

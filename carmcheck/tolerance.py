@@ -26,10 +26,13 @@ Held-out targets (``holdout = K``)
 The paper scores the BBs that were also used for the PnP fit, which understates the error at a
 target. With ``K > 0`` the BBs seen in both views are split into folds of ``K`` (rotating through
 them in phantom order; the last fold wraps around to stay ``K`` long). Trial ``i`` uses fold
-``i mod n_folds``: PnP on every other BB of each view, RMSE and reprojection on the ``K``
-held-out BBs only. The engine aligns the held-out points onto the phantom by a rigid fit of
-those points themselves, so ``K >= 3`` is required and small ``K`` lets that fit absorb part of
-the error; ``K >= 6`` is the meaningful range.
+``i mod n_folds``, as a navigation system would use the phantom: PnP of each view on every other
+BB of that view; the BBs fit in both views are triangulated and give the rigid registration onto
+the phantom (Kabsch, ``PairData(registration="fit")``); the ``K`` held-out BBs are triangulated,
+moved by that registration, and RMSE and reprojection are scored on them only. The registration
+never sees the targets, so nothing absorbs their error and any ``K >= 1`` is meaningful (``K =
+1``: leave-one-out). ``K`` is refused when it leaves fewer than :data:`MIN_FIT_BBS` fit BBs in a
+view.
 
 Random numbers: pair ``p`` draws its ``(trials, 2, 3)`` unit perturbations from child ``p`` of
 ``SeedSequence(seed)``; the draws are shared by every level of the pair (common random
@@ -115,6 +118,9 @@ class PairSummary(BaseModel):
     lat_sha256: str | None
     fit_bbs: dict[str, int]  # view -> BBs in that view's PnP (per fold, with a hold-out)
     scored_bbs: int  # BBs triangulated and scored per trial
+    # BBs the rigid registration onto the phantom is estimated from, per trial (the scored BBs
+    # without a hold-out; the BBs fit in both views with one); None in studies stored before it
+    registered_bbs: int | None = None
     folds: int
     levels: list[PerturbLevel]
 
@@ -234,7 +240,7 @@ def build_pair_folds(
     Raises
     ------
     InputError
-        ``holdout`` is 1 or 2, or leaves fewer than :data:`MIN_FIT_BBS` fit BBs in a view.
+        ``holdout`` is negative, or leaves fewer than :data:`MIN_FIT_BBS` fit BBs in a view.
     AnalysisError
         The views share fewer than 6 BBs, or the baseline PnP of a view fails.
     """
@@ -252,12 +258,6 @@ def build_pair_folds(
             f"the {where} shares only {len(common)} matched BBs between AP and LAT; at least 6 "
             "are needed",
             hint="recalibrate with images that show the whole phantom in both views",
-        )
-    if holdout in (1, 2):
-        raise InputError(
-            f"--holdout {holdout} is too small: the held-out BBs are aligned rigidly onto the "
-            "phantom, which needs at least 3 of them",
-            hint="use --holdout 0 (off) or 3 and more (6 and more is meaningful)",
         )
     if holdout < 0:
         raise InputError("--holdout must be >= 0")
@@ -312,6 +312,8 @@ def build_pair_folds(
                 _xyz(phantom, scored),
                 np.array([pts["AP"][i] for i in scored]),
                 np.array([pts["LAT"][i] for i in scored]),
+                # held-out targets are registered with the fit BBs, never with themselves
+                registration="fit" if held else "eval",
             )
         )
     return out
@@ -343,7 +345,35 @@ def _merge(parts: list[tuple[np.ndarray, TrialMetrics]], trials: int) -> TrialMe
 
 
 def run_pair(task: _PairTask) -> list[TrialMetrics]:
-    """Every level of one pair: trial ``i`` runs on fold ``i mod n_folds`` (top level: picklable)."""
+    """Every level of one pair: trial ``i`` runs on fold ``i mod n_folds`` (top level: picklable).
+
+    With the batched engine each fold runs all its levels in one call
+    (:func:`carmcheck.batched.run_levels_batched`: large batches, and a trial's result does not
+    depend on its batch, so this is exactly the level-by-level answer); the reference engine
+    runs level by level.
+    """
+    T = task.draws.shape[0]
+    n_folds = len(task.folds)
+    per_fold = []  # (trial indices, one TrialMetrics per level)
+    for j, fold in enumerate(task.folds):
+        idx = np.arange(j, T, n_folds)
+        if idx.size == 0:
+            continue
+        if task.engine == "batched":
+            from carmcheck.batched import run_levels_batched
+            from carmcheck.montecarlo import _check_level_args
+
+            for f, c in task.levels:
+                _check_level_args(f, c, task.draws)
+            ms = run_levels_batched(fold, task.levels, task.draws[idx])
+        else:
+            ms = [run_level(fold, f, c, task.draws[idx], engine=task.engine) for f, c in task.levels]
+        per_fold.append((idx, ms))
+    return [_merge([(idx, ms[k]) for idx, ms in per_fold], T) for k in range(len(task.levels))]
+
+
+def run_pair_by_level(task: _PairTask) -> list[TrialMetrics]:
+    """:func:`run_pair` one :func:`run_level` call per level and fold (the slow reference order)."""
     T = task.draws.shape[0]
     n_folds = len(task.folds)
     out = []
@@ -483,6 +513,10 @@ def run_study(
                 lat_sha256=pair.lat.sha256,
                 fit_bbs={"AP": folds[0].ap.X_mm.shape[0], "LAT": folds[0].lat.X_mm.shape[0]},
                 scored_bbs=folds[0].eval_X_mm.shape[0],
+                registered_bbs=(
+                    folds[0].reg_X_mm.shape[0] if folds[0].registration == "fit"
+                    else folds[0].eval_X_mm.shape[0]
+                ),
                 folds=len(folds),
                 levels=[_level(f, pp, res[k], criteria) for k, (f, pp) in enumerate(levels)],
             )

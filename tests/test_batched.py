@@ -33,11 +33,14 @@ def random_rotation(rng: np.random.Generator, max_deg: float = 180.0) -> np.ndar
     return g.rodrigues(w)
 
 
-def real_like_pair(seed: int = 3, n: int = 32, noise_px: float = 0.2, holdout: int = 0) -> mc.PairData:
+def real_like_pair(
+    seed: int = 3, n: int = 32, noise_px: float = 0.2, holdout: int = 0, registration: str = "eval"
+) -> mc.PairData:
     """A pair like the paper's real data: f 4800/4850 px, n BBs, tilted views, noisy detections.
 
     The baseline pose of each view is the reference PnP with the baseline K (as ``perturb`` has
-    it). ``holdout`` BBs are scored but left out of the fit.
+    it). ``holdout`` BBs are scored but left out of the fit; ``registration`` says where the
+    rigid fit onto the phantom is estimated (``PairData.registration``).
     """
     from carmcheck.pnp import solve_pnp
 
@@ -55,7 +58,7 @@ def real_like_pair(seed: int = 3, n: int = 32, noise_px: float = 0.2, holdout: i
         views.append(mc.ViewData(K, X[fit], x[fit], res.R, res.t))
         ev.append(x)
     if holdout:
-        return mc.PairData(views[0], views[1], X[~fit], ev[0][~fit], ev[1][~fit])
+        return mc.PairData(views[0], views[1], X[~fit], ev[0][~fit], ev[1][~fit], registration)
     return mc.PairData.same_points(*views)
 
 
@@ -295,6 +298,29 @@ def test_noisy_real_like_pair_batched_equals_opencv(holdout):
         assert bat.n_failed == 0
 
 
+@pytest.mark.parametrize("holdout", [1, 4])
+@pytest.mark.parametrize("sigma", [0.0, 0.3])
+def test_fit_registration_batched_equals_opencv(holdout, sigma):
+    """Held-out targets registered with the fit BBs: the batched engine is the reference."""
+    pair = real_like_pair(holdout=holdout, registration="fit")
+    assert pair.reg_X_mm.shape == (32 - holdout, 3)
+    rngs = mc.study_rngs(6)
+    draws = mc.draw_perturbations(rngs.perturbations, 9)
+    noise = mc.draw_noise(rngs.noise, 9, pair, sigma)
+    for level in ((0.0, 0.0), (500.0, 100.0), (700.0, 200.0)):
+        ref = mc.run_level(pair, *level, draws, noise=noise, engine="opencv")
+        bat = mc.run_level(pair, *level, draws, noise=noise, engine="batched")
+        assert_same_metrics(ref, bat)
+        assert bat.n_failed == 0
+        assert bat.rmse_mm.mean() > 1e-3  # noisy detections: a wrong engine would show
+    # and it is not the eval-registration answer (which absorbs part of the error)
+    if holdout >= 3:
+        own = real_like_pair(holdout=holdout)
+        m_own = mc.run_level(own, 500.0, 100.0, draws, noise=noise, engine="batched")
+        m_fit = mc.run_level(pair, 500.0, 100.0, draws, noise=noise, engine="batched")
+        assert not np.allclose(m_own.rmse_mm, m_fit.rmse_mm)
+
+
 def test_failures_are_the_references_failures(sim_pair):
     """Residual limits and impossible intrinsics fail the same trials, with the same reasons."""
     draws = mc.draw_perturbations(mc.study_rngs(1).perturbations, 16)
@@ -418,10 +444,11 @@ def test_cli_start_up_imports_no_heavy_library(argv, also):
     assert out.stdout.splitlines()[-1] == "HEAVY []"
 
 
-@pytest.mark.parametrize("which", ["sim", "real"])
+@pytest.mark.parametrize("which", ["sim", "real", "real-fit-registration"])
 def test_a_trials_result_does_not_depend_on_its_batch(sim_pair, which):
     """Bit for bit: alone, in chunks of 7, or among all levels at once (what makes --jobs exact)."""
-    pair = sim_pair if which == "sim" else real_like_pair(holdout=5)
+    pair = {"sim": sim_pair, "real": real_like_pair(holdout=5),
+            "real-fit-registration": real_like_pair(holdout=2, registration="fit")}[which]
     rngs = mc.study_rngs(4)
     draws = mc.draw_perturbations(rngs.perturbations, 23)
     noise = None if which == "sim" else mc.draw_noise(rngs.noise, 23, pair, 0.3)

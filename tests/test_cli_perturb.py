@@ -106,6 +106,21 @@ def test_holdout_scores_held_out_bbs(db):
     assert doc["params"]["holdout"] == 6
     assert doc["per_pair"][0]["scored_bbs"] == 6 and doc["per_pair"][0]["folds"] == 6
     assert doc["per_pair"][0]["fit_bbs"] == {"AP": 30, "LAT": 30}
+    assert doc["per_pair"][0]["registered_bbs"] == 30
+
+
+def test_leave_one_out_is_accepted_and_too_large_a_holdout_is_exit_3(db):
+    # the registration comes from the fit BBs, so a single held-out target is meaningful
+    res = _perturb(db, "--focal-levels", "500", "--pp-levels", "200", "--trials", "4",
+                   "--holdout", "1", "--json")
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.stdout)
+    assert doc["per_pair"][0]["scored_bbs"] == 1 and doc["per_pair"][0]["folds"] == 36
+    assert doc["per_pair"][0]["registered_bbs"] == 35
+    res = _perturb(db, "--focal", "500", "--trials", "2", "--holdout", "31")
+    assert res.exit_code == 3, res.output
+    assert "--holdout 31 leaves 5 BBs for the AP PnP" in res.stderr
+    assert res.stderr.count("\n") == 1
 
 
 @pytest.mark.parametrize(
@@ -113,7 +128,7 @@ def test_holdout_scores_held_out_bbs(db):
     [
         (["--focal", "-5"], "'--focal': -5 is out of range"),
         (["--focal", "500", "--trials", "0"], "'--trials': 0 is out of range"),
-        (["--focal", "500", "--holdout", "2"], "'--holdout': 2 is too small"),
+        (["--focal", "500", "--holdout", "-1"], "'--holdout': -1 is out of range"),
         (["--focal", "500", "--engine", "fast"], "'--engine': 'fast' is not an engine"),
         (["--focal", "500", "--pp-levels", "20,x"], "'--pp-levels': 'x' is not a number"),
         (["--focal", "500", "--plot", "out.jpg"], "does not end in .png"),

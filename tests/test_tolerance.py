@@ -7,6 +7,8 @@ import datetime as dt
 import numpy as np
 import pytest
 
+from carmcheck import montecarlo as mc
+from carmcheck import tolerance
 from carmcheck.check import BaselineView, ViewObservation
 from carmcheck.errors import AnalysisError, InputError
 from carmcheck.montecarlo import MeanStd, ReprojStats, Stats
@@ -21,6 +23,7 @@ from carmcheck.tolerance import (
     run_study,
     tolerance_bound,
 )
+from carmcheck.phantom import Phantom
 from synthetic_pairs import observe, pose, random_phantom
 
 PH = random_phantom(32, seed=3)
@@ -156,15 +159,106 @@ def test_holdout_scores_only_held_out_bbs_and_rotates():
         assert f.ap.X_mm.shape[0] == 26 and f.eval_X_mm.shape[0] == 6
         fit = {tuple(p) for p in f.ap.X_mm}
         assert not fit & {tuple(p) for p in f.eval_X_mm}
+        # the phantom registration comes from the BBs fit in both views, never the targets
+        assert f.registration == "fit"
+        assert {tuple(p) for p in f.reg_X_mm} == fit
+    assert build_pair_folds(PAIRS[0], PH, BASE)[0].registration == "eval"  # the paper's protocol
     s = run_study("E0284", PAIRS, PH, BASE, focal_levels=[500], pp_levels=[200], trials=24,
                   seed=0, holdout=6, criteria=CRIT)
     assert s.params.holdout == 6 and s.per_pair[0].folds == 6 and s.per_pair[0].scored_bbs == 6
+    assert s.per_pair[0].registered_bbs == 26
     assert s.levels[0].failed == 0
 
 
+def _fold_rmse(pairs, holdout, level, trials=64):
+    """Per-trial RMSE of every fold of every pair, pooled (trial i on fold i mod n_folds)."""
+    out = []
+    for p in pairs:
+        folds = build_pair_folds(p, PH, BASE, holdout=holdout)
+        draws = mc.draw_perturbations(np.random.default_rng(0), trials)
+        for j, f in enumerate(folds):
+            out.append(mc.run_level(f, *level, draws[j::len(folds)], engine="batched").rmse_mm)
+    return np.concatenate(out)
+
+
+@pytest.mark.parametrize("level", [(0.0, 0.0), (500.0, 200.0)])
+def test_held_out_error_is_at_least_the_in_fit_error_with_noisy_detections(level):
+    """The point of --holdout: with noisy detections the fit BBs understate a target's error.
+
+    Compared as the RMS over trials (the pooled RMS over targets): with K = 1 a trial's RMSE is
+    one target's distance, whose mean is below its RMS whatever the registration.
+    """
+    noisy = _pairs(noise=0.3)
+
+    def rms(v):
+        return float(np.sqrt(np.mean(v * v)))
+
+    in_fit = rms(_fold_rmse(noisy, 0, level))
+    for k in (1, 4):
+        held = rms(_fold_rmse(noisy, k, level))
+        assert held > 1.05 * in_fit, (k, held, in_fit)
+    # exact detections and intrinsics: nothing to understate, both are exact
+    assert rms(_fold_rmse(_pairs(noise=0.0), 4, (0.0, 0.0), trials=8)) < 1e-6
+
+
+def test_a_displaced_target_shows_at_its_full_size():
+    """One BB sits 0.8 mm from where the model says: held out, it is scored with the registration
+    of the other (consistent) BBs, so its error is the whole 0.8 mm; a rigid fit on held-out
+    points themselves (the old protocol) would absorb part of it."""
+    d = np.array([0.8, 0.0, 0.0])
+    moved = Phantom(name=PH.name, bbs=[
+        bb.model_copy(update={"xyz_mm": tuple(np.add(bb.xyz_mm, d if bb.id == "B05" else 0.0))})
+        for bb in PH.bbs
+    ])
+    obs = {}
+    for v in ("AP", "LAT"):
+        R, t = pose(v, tilt_deg=3.0)
+        ids, x = observe(moved, BASE[v].K(), R, t)  # exact images of the real (moved) phantom
+        obs[v] = ViewObservation(view=v, ids=ids, points_px=[tuple(p) for p in x])
+    pair = StudyPair(obs["AP"], obs["LAT"])
+    folds = build_pair_folds(pair, PH, BASE, holdout=1)  # the study knows only the model PH
+    draws = mc.draw_perturbations(np.random.default_rng(0), 2)
+    j = PH.ids.index("B05")
+    assert folds[j].eval_X_mm.tolist() == [list(PH.xyz_mm[j])]
+    for engine in ("opencv", "batched"):
+        m = mc.run_level(folds[j], 0.0, 0.0, draws, engine=engine)
+        np.testing.assert_allclose(m.rmse_mm, 0.8, atol=1e-6)
+        # the view sees the BB where it really is: reprojection shows nothing
+        assert m.reproj_ap_px.max() < 1e-6 and m.reproj_lat_px.max() < 1e-6
+    # a fold of 3 holding B05: registered with the other BBs its RMSE is exactly 0.8 / sqrt(3);
+    # aligned onto themselves (the old protocol) the three absorb a good part of it (0.36 mm)
+    f3 = build_pair_folds(pair, PH, BASE, holdout=3)[j // 3]
+    assert any(np.array_equal(row, PH.xyz_mm[j]) for row in f3.eval_X_mm)
+    np.testing.assert_allclose(mc.run_level(f3, 0.0, 0.0, draws).rmse_mm, 0.8 / np.sqrt(3), atol=1e-6)
+    own = mc.PairData(f3.ap, f3.lat, f3.eval_X_mm, f3.eval_ap_px, f3.eval_lat_px)
+    assert np.all(mc.run_level(own, 0.0, 0.0, draws).rmse_mm < 0.9 * 0.8 / np.sqrt(3))
+
+
+def test_registration_on_fit_points_needs_three_common_fit_points():
+    f = build_pair_folds(PAIRS[0], PH, BASE, holdout=4)[0]
+    lat_other = mc.ViewData(f.lat.K, f.lat.X_mm + 1.0, f.lat.points_px, f.lat.R0, f.lat.t0)
+    with pytest.raises(ValueError, match="needs at least 3 points fit in both views, got 0"):
+        mc.PairData(f.ap, lat_other, f.eval_X_mm, f.eval_ap_px, f.eval_lat_px, "fit")
+    with pytest.raises(ValueError, match="registration must be 'eval' or 'fit'"):
+        mc.PairData(f.ap, f.lat, f.eval_X_mm, f.eval_ap_px, f.eval_lat_px, "eval-points")
+    with pytest.raises(ValueError, match="at least 3 evaluation points"):
+        mc.PairData(f.ap, f.lat, f.eval_X_mm[:2], f.eval_ap_px[:2], f.eval_lat_px[:2])
+
+
+@pytest.mark.parametrize("holdout", [0, 4])
+def test_all_levels_of_a_fold_in_one_batch_give_the_level_by_level_json(monkeypatch, holdout):
+    kw = dict(focal_levels=[100, 300, 500], pp_levels=[20, 200], trials=30, seed=2,
+              criteria=CRIT, holdout=holdout, engine="batched")
+    fast = run_study("E0284", PAIRS, PH, BASE, **kw).model_dump_json()
+    monkeypatch.setattr(tolerance, "run_pair", tolerance.run_pair_by_level)
+    slow = run_study("E0284", PAIRS, PH, BASE, **kw).model_dump_json()
+    assert fast == slow
+
+
 def test_bad_holdout_and_empty_input_are_refused():
-    with pytest.raises(InputError, match="--holdout 2 is too small"):
-        build_pair_folds(PAIRS[0], PH, BASE, holdout=2)
+    with pytest.raises(InputError, match="--holdout must be >= 0"):
+        build_pair_folds(PAIRS[0], PH, BASE, holdout=-1)
+    assert len(build_pair_folds(PAIRS[0], PH, BASE, holdout=1)) == 32  # leave-one-out
     with pytest.raises(InputError, match="leaves 4 BBs for the AP PnP"):
         build_pair_folds(PAIRS[0], PH, BASE, holdout=28)
     with pytest.raises(AnalysisError, match="has no stored AP/LAT pair"):

@@ -90,7 +90,8 @@ def print_study(study: Any, *, stored_id: int | None = None) -> None:
     out.print(
         f"Tolerance study of {study.serial}: {study.pairs} stored AP/LAT pairs, {p.trials} "
         f"trials per level and pair, seed {p.seed}, engine {p.engine}, hold-out "
-        f"{p.holdout or 'off (scored on the fit BBs, as the paper)'}",
+        + (f"{p.holdout} BBs per fold (PnP and phantom registration on the other BBs)"
+           if p.holdout else "off (scored on the fit BBs, as the paper)"),
         soft_wrap=True, markup=False,
     )
     for line in table(STUDY_HEADERS, study_rows(study.levels)):
@@ -152,7 +153,7 @@ def perturb_command(
     ),
     holdout: str = typer.Option(
         "0", "--holdout", metavar="K",
-        help="Fit PnP on all but K BBs and score the K held out (rotating); 0 = off, else >= 3.",
+        help="Score K held-out BBs (rotating): PnP and phantom registration on the other BBs; 0 = off.",
     ),
     phantom_file: Optional[Path] = typer.Option(
         None, "--phantom", metavar="FILE", dir_okay=False,
@@ -194,11 +195,6 @@ def perturb_command(
     rmse_crit = parse_number("--max-rmse-mm", max_rmse_mm, minimum=0, exclusive=True, unit="mm")
     reproj_crit = parse_number("--max-reproj-px", max_reproj_px, minimum=0, exclusive=True, unit="px")
     k_hold = parse_number("--holdout", holdout, integer=True, minimum=0, maximum=10_000)
-    if k_hold in (1, 2):
-        raise typer.BadParameter(
-            f"{k_hold} is too small: the held-out BBs are aligned rigidly, which needs 3; valid: "
-            "0 (off) or an integer >= 3", param_hint="'--holdout'",
-        )
     n_jobs = parse_number("--jobs", jobs, integer=True, minimum=1, maximum=256)
     eng = engine or default_engine()
     if eng not in ENGINES:
