@@ -13,7 +13,9 @@ operations over trials ``T`` and points ``N``:
   smallest right singular vector), in closed form for all trials and points;
 * :func:`kabsch_batch` -- rigid alignment without scaling or reflection (polar decomposition by
   Newton's iteration; SVD with the reflection guard where that is not safe);
-* :func:`rmse_batch`, :func:`reprojection_batch` -- the scores;
+* :func:`rmse_batch`, :func:`reprojection_batch` -- the scores; with
+  ``PairData.registration == "fit"`` (held-out targets) the registration BBs are triangulated
+  after the targets and the rigid fit is estimated on them alone, then applied to the targets;
 * :func:`run_level_batched`, :func:`run_levels_batched` -- one level (or several sharing the
   draws, in one batch) of the tolerance study, returning the reference engine's
   :class:`~carmcheck.montecarlo.TrialMetrics`; trials the batch cannot vouch for are re-solved by
