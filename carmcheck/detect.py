@@ -669,11 +669,30 @@ def detect_bbs(
         ref = _refine(
             sig_img, np.column_stack([cx0, cy0]), r0, max_iter=max_iter, zero_level=zero_level, inside=inside_px
         )
-    return _classify(
-        ref, img, sig_img, field, (h, w), pol, pol_source, (dmin, dmax), s, noise_ov,
-        snr_min=snr_min, roundness_min=roundness_min, shape_excess_max=shape_excess_max,
-        edge_margin_px=edge_margin_px,
-    )
+        result = _classify(
+            ref, img, sig_img, field, (h, w), pol, pol_source, (dmin, dmax), s, noise_ov,
+            snr_min=snr_min, roundness_min=roundness_min, shape_excess_max=shape_excess_max,
+            edge_margin_px=edge_margin_px,
+        )
+        return _refit(result, ref, sig_img, zero_level=zero_level, inside=inside_px)
+
+
+def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, inside) -> DetectionResult:
+    """Final centres of the accepted BBs from the forward-model fit (:func:`_fit_profile`)."""
+    if not result.bbs:
+        return result
+    c0 = result.points_px()
+    r0 = result.diameters_px() / 2.0
+    fin = np.all(np.isfinite(ref["centre"]), axis=1)
+    fit = _fit_profile(sig, c0, r0, zero_level=zero_level, inside=inside,
+                       others_xy=ref["centre"][fin], others_r=ref["radius"][fin])
+    bbs = []
+    for i, b in enumerate(result.bbs):
+        if fit["ok"][i]:
+            b = b.model_copy(update={"x": float(fit["centre"][i, 0]), "y": float(fit["centre"][i, 1])})
+        bbs.append(b)
+    bbs.sort(key=lambda b: (b.y, b.x))
+    return result.model_copy(update={"bbs": bbs})
 
 
 def _single_thread_blas():
@@ -1114,3 +1133,253 @@ def _classify(
         diameter_px_range=(float(dmin), float(dmax)), downsample=s, noise=float(noise_ov * s),
         bbs=bbs, rejected=rejected,
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# forward-model fit
+
+
+#: background terms of the fit: 6 = quadratic, 10 = cubic (a quadratic leaves the anatomy's
+#: curvature: noise-free floor 0.018 px against 0.011)
+_FIT_BG_TERMS = 10
+#: when a dict, each fit group appends its final Jacobian, mask and model (benchmarks: CRLB)
+_FIT_TRACE: dict | None = None
+#: fit window radius, multiples of the BB radius (plus 2 px)
+FIT_WINDOW = 1.8
+
+
+def _fit_profile(
+    sig: np.ndarray, c0: np.ndarray, r0: np.ndarray, *, zero_level: float | None,
+    inside: np.ndarray | None, others_xy: np.ndarray, others_r: np.ndarray, iters: int = 6,
+) -> dict[str, np.ndarray]:
+    """Least-squares fit of a BB shadow forward model, vectorised over BBs (Levenberg-Marquardt).
+
+    The model of the fluence-like signal ``d = zero_level - sig`` (``-sig`` when additive) is
+
+        d(p) = a(p) (1 - Q) + S Q,
+        Q(rho) = G_sigma * q0,   q0(rho) = 1 - exp(-k sqrt(1 - rho^2 / R^2))   (rho < R)
+
+    i.e. the local background ``a`` (a cubic surface: primary plus scatter) times the
+    Beer-Lambert transmission of a sphere's chord ``2 sqrt(R^2 - rho^2)``, blurred by a Gaussian
+    (focal spot, detector, pixel area; applied along the radius on a fine grid by FFT, exact for
+    the centre by symmetry), where the BB removes the primary ``a - S`` but not the scatter ``S``
+    (locally constant: scatter is far smoother than a BB). One scatter level instead of a free
+    plane of contrast keeps the Cramer-Rao bound low (the plane's slope trades against the
+    centre) while still following a fluence gradient across the BB, which biases a centroid.
+    Parameters: centre, R, sigma, k, 10 background terms, S, by Levenberg-Marquardt from the
+    centroid's estimate. Pixels are weighted by their Poisson variance (proportional to ``d``,
+    from the model after the first pass); pixels outside the field, on a neighbouring
+    candidate's shadow, or outliers (a screw crossing the window; 4.5 robust sigma, twice) have
+    weight 0.
+
+    Parameters
+    ----------
+    sig : (H, W) ndarray
+        BB-positive signal.
+    c0 : (N, 2) ndarray
+        Starting centres (x, y), px.
+    r0 : (N,) ndarray
+        Starting radii, px (window size).
+    zero_level : float or None
+        BB-positive signal where no X-rays arrive (multiplicative model), or None (additive).
+    inside : (H, W) bool ndarray, optional
+        Pixels usable as background (inside the field).
+    others_xy, others_r : (K, 2), (K,) ndarray
+        Every candidate's centre and radius; those near a BB (not itself) are masked out.
+
+    Returns
+    -------
+    dict with centre (N, 2), radius, sigma, k, ok (finite, moved < 1.5 px, positive primary)
+    and chi (weighted RMS residual), all (N,).
+    """
+    n = len(c0)
+    half_of = np.ceil(FIT_WINDOW * np.asarray(r0) + 4.0).astype(int)
+    cls = np.ceil(half_of / 4.0).astype(int) * 4
+    out = {"centre": np.array(c0, dtype=float, copy=True), "radius": np.array(r0, dtype=float, copy=True),
+           "sigma": np.full(n, np.nan), "k": np.full(n, np.nan), "ok": np.zeros(n, bool),
+           "chi": np.full(n, np.nan)}
+    for hs in np.unique(cls):
+        idx = np.nonzero(cls == hs)[0]
+        part = _fit_group(sig, c0[idx], r0[idx], idx, half=int(hs), zero_level=zero_level, inside=inside,
+                          others_xy=others_xy, others_r=others_r, iters=iters)
+        for key, v in part.items():
+            out[key][idx] = v
+    return out
+
+
+def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_r, iters):
+    h, w = sig.shape
+    n = len(c0)
+    off = np.arange(-half, half + 1)
+    gy, gx = np.meshgrid(off.astype(float), off.astype(float), indexing="ij")
+    disc = np.hypot(gx, gy) <= half
+    gx, gy = gx[disc], gy[disc]  # (M,)
+    ix = np.clip(np.rint(c0[:, 0]).astype(np.int64), 0, w - 1)
+    iy = np.clip(np.rint(c0[:, 1]).astype(np.int64), 0, h - 1)
+    rows = np.clip(iy[:, None] + gy.astype(np.int64)[None, :], 0, h - 1)
+    cols = np.clip(ix[:, None] + gx.astype(np.int64)[None, :], 0, w - 1)
+    s = sig[rows, cols].astype(np.float64)
+    d = (zero_level - s) if zero_level is not None else -s
+    ox0 = c0[:, 0] - ix
+    oy0 = c0[:, 1] - iy
+    rho0 = np.hypot(gx[None] - ox0[:, None], gy[None] - oy0[:, None])
+    m = rho0 <= (FIT_WINDOW * r0 + 2.0)[:, None]
+    m &= (rows >= 0) & (rows < h)
+    if inside is not None:
+        m &= inside[rows, cols]
+    # neighbouring candidates' shadows (and their blur) are no part of this BB's background
+    for j in range(len(others_xy)):
+        dj = np.hypot(others_xy[j, 0] - c0[:, 0], others_xy[j, 1] - c0[:, 1])
+        near = (dj > 0.5 * r0) & (dj < half + others_r[j] + 4.0)
+        for i in np.nonzero(near)[0]:
+            px = ix[i] + gx - others_xy[j, 0]
+            py = iy[i] + gy - others_xy[j, 1]
+            m[i] &= np.hypot(px, py) > 1.15 * others_r[j] + 3.0
+    # background basis: cubic a(p), plane b(p); coordinates scaled for conditioning
+    u, v = gx / half, gy / half
+    A = np.stack([np.ones_like(u), u, v, u * u, u * v, v * v, u**3, u * u * v, u * v * v, v**3], axis=1)
+    A = A[:, :_FIT_BG_TERMS]
+    na, nb = A.shape[1], 1
+
+    # the blurred radial profile on a fine grid (FFT convolution, the Gaussian's transform is
+    # analytic), interpolated at each pixel's radius: exact up to the 1-D (radial) blur
+    step_u = 0.1
+    umax = float(half) + 2.0 + 4.0 * 4.0  # window radius + the widest blur; no wrap-around
+    L = 1 << int(math.ceil(math.log2(2.0 * umax / step_u)))
+    uu = (np.arange(L) - L * (np.arange(L) >= L // 2)) * step_u  # FFT order: 0, h, ..., -h
+    fq = np.fft.rfftfreq(L, d=step_u)
+
+    def profile(ox, oy, R, sg, k, derivs=True):
+        dx = gx[None] - ox[:, None]
+        dy = gy[None] - oy[:, None]
+        rho = np.hypot(dx, dy)
+        qn = np.abs(uu)[None, :] / R[:, None]
+        ch = np.sqrt(np.clip(1.0 - qn * qn, 0.0, None))
+        e = np.exp(-k[:, None] * ch)
+        q0 = np.where(qn < 1.0, 1.0 - e, 0.0)
+        G = np.exp(-2.0 * math.pi**2 * (sg[:, None] * fq[None, :]) ** 2)
+        F0 = np.fft.rfft(q0, axis=1) * G
+        pos = rho / step_u
+        i0 = np.minimum(pos.astype(np.int64), L // 2 - 2)
+        fr = pos - i0
+        rows_ = np.arange(n)[:, None]
+
+        def at(tab):
+            return tab[rows_, i0] * (1.0 - fr) + tab[rows_, i0 + 1] * fr
+
+        T0 = np.fft.irfft(F0, n=L, axis=1)
+        Q = at(T0)
+        if not derivs:
+            return (Q,)
+        Tr = np.fft.irfft(F0 * (2j * math.pi * fq[None, :]), n=L, axis=1)
+        Ts = np.fft.irfft(F0 * (-4.0 * math.pi**2 * sg[:, None] * fq[None, :] ** 2), n=L, axis=1)
+        Tk = np.fft.irfft(np.fft.rfft(np.where(qn < 1.0, ch * e, 0.0), axis=1) * G, n=L, axis=1)
+        Qr, Qs, Qk = at(Tr), at(Ts), at(Tk)
+        QR = -(rho * Qr + sg[:, None] * Qs) / R[:, None]
+        safe = np.maximum(rho, 1e-9)
+        Qx = -Qr * dx / safe
+        Qy = -Qr * dy / safe
+        return Q, Qx, Qy, QR, Qs, Qk
+
+    # initial linear parameters: weighted LS with the initial profile
+    R = np.asarray(r0, dtype=float) * 0.95
+    sg = np.full(n, 1.0)
+    k = np.full(n, 2.0)
+    ox, oy = ox0.copy(), oy0.copy()
+    dpos = np.where(m, d, np.nan)
+    floor = 1e-3 * np.nanmax(np.abs(dpos), axis=1, initial=0.0)[:, None] + 1e-12 if zero_level is not None else None
+
+    def weights(level):
+        if zero_level is None:
+            return m.astype(float)
+        return m / np.maximum(level, floor)
+
+    Wt = weights(d)
+
+    def lin_cols(Q):
+        return np.concatenate([A[None] * (1.0 - Q)[..., None], Q[..., None]], axis=2)
+
+    def primary(lin):
+        return lin[:, :na] @ A.T - lin[:, na:]
+
+    def solve_linear(Q, Wt):
+        Jl = lin_cols(Q)
+        JW = Jl * Wt[..., None]
+        JWt = JW.transpose(0, 2, 1)
+        H = JWt @ Jl + np.eye(na + nb)[None] * 1e-9
+        g = (JWt @ d[..., None])[..., 0]
+        return np.linalg.solve(H, g[..., None])[..., 0]
+
+    Q, = profile(ox, oy, R, sg, k, derivs=False)
+    lin = solve_linear(Q, Wt)
+
+    def model(lin, Q):
+        return (lin[:, :na] @ A.T) * (1.0 - Q) + lin[:, na:] * Q
+
+
+    def cost(res, Wt):
+        return np.sum(Wt * res * res, axis=1)
+
+    lam = np.full(n, 1e-3)
+    npar = 5 + na + nb
+    cur = cost(d - model(lin, Q), Wt)
+    for it in range(iters):
+        Q, Qx, Qy, QR, Qs, Qk = profile(ox, oy, R, sg, k)
+        bq = primary(lin)  # (N, M)
+        res = d - model(lin, Q)
+        if it in (1, 3):
+            # reweight with the model (unbiased variance), and drop outliers (dense objects,
+            # the edge of a neighbouring shadow) at 4.5 robust sigma; the floor (1 % of the
+            # background) keeps a noise-free image from clipping the profile's own small misfit
+            mod = d - res
+            Wt = weights(mod)
+            z = res * np.sqrt(Wt)
+            sd = _masked_mad(z, m)
+            lvl = np.sqrt(np.abs(np.nanmedian(np.where(m, mod, np.nan), axis=1)))
+            if zero_level is None:
+                lvl = lvl**2
+            bad = np.abs(z) > 4.5 * np.maximum(sd, 0.01 * lvl)[:, None]
+            m = m & ~bad
+            Wt = weights(mod)
+            cur = cost(res, Wt)
+        J = np.concatenate([
+            np.stack([-bq * Qx, -bq * Qy, -bq * QR, -bq * Qs, -bq * Qk], axis=2),
+            lin_cols(Q),
+        ], axis=2)
+        JW = J * Wt[..., None]
+        JWt = JW.transpose(0, 2, 1)
+        H = JWt @ J
+        g = (JWt @ res[..., None])[..., 0]
+        dg = np.einsum("nii->ni", H)
+        step = None
+        for _ in range(3):
+            Hd = H + (lam[:, None] * np.maximum(dg, 1e-12))[:, :, None] * np.eye(npar)[None] + np.eye(npar)[None] * 1e-12
+            step = np.linalg.solve(Hd, g[..., None])[..., 0]
+            nox, noy = ox + step[:, 0], oy + step[:, 1]
+            nR = np.clip(R + step[:, 2], 0.5 * r0, 1.5 * r0)
+            nsg = np.clip(sg + step[:, 3], 0.3, 4.0)
+            nk = np.clip(k + step[:, 4], 0.05, 8.0)
+            nlin = lin + step[:, 5:]
+            Qn, = profile(nox, noy, nR, nsg, nk, derivs=False)
+            new = cost(d - model(nlin, Qn), Wt)
+            better = new <= cur
+            ox = np.where(better, nox, ox); oy = np.where(better, noy, oy)
+            R = np.where(better, nR, R); sg = np.where(better, nsg, sg); k = np.where(better, nk, k)
+            lin = np.where(better[:, None], nlin, lin)
+            cur = np.where(better, new, cur)
+            lam = np.where(better, np.maximum(lam / 4.0, 1e-7), lam * 8.0)
+            if np.all(better):
+                break
+    if _FIT_TRACE is not None:
+        # the Jacobian at a blur reduced by "deblur" (the part applied after the quantum noise)
+        sg = np.sqrt(np.maximum(sg**2 - _FIT_TRACE.get("deblur", 0.0) ** 2, 0.04))
+        Q, Qx, Qy, QR, Qs, Qk = profile(ox, oy, R, sg, k)
+        bq = primary(lin)
+        J = np.concatenate([np.stack([-bq * Qx, -bq * Qy, -bq * QR, -bq * Qs, -bq * Qk], axis=2),
+                            lin_cols(Q)], axis=2)
+        _FIT_TRACE.setdefault("fits", []).append({"J": J, "m": m, "d": d, "model": model(lin, Q)})
+    centre = np.column_stack([ix + ox, iy + oy])
+    moved = np.hypot(centre[:, 0] - c0[:, 0], centre[:, 1] - c0[:, 1])
+    chi = np.sqrt(cur / np.maximum(m.sum(axis=1), 1))
+    ok = np.all(np.isfinite(centre), axis=1) & (moved < 1.5) & (lin[:, 0] - lin[:, na] > 0)
+    return {"centre": centre, "radius": R, "sigma": sg, "k": k, "ok": ok, "chi": chi}

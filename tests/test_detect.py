@@ -202,3 +202,50 @@ def test_rendered_image_with_distractors():
     assert len(found) >= 0.9 * len(usable)
     assert np.sqrt(np.mean(d[np.isin(j, list(usable))] ** 2)) < 0.2
     assert det.field.kind == "circle" and det.field.radius_px == pytest.approx(245, abs=2.5)
+
+
+def test_profile_fit_recovers_centres_on_a_fluence_gradient():
+    # noise-free spheres of two sizes on strong multiplicative shading plus an offset (scatter-
+    # like): the forward-model fit is within 0.02 px from a start 0.3 px off (0.004-0.016 measured)
+    from carmcheck.detect import _fit_profile
+
+    rng = np.random.default_rng(11)
+    centres = grid(n=3, step=100, start=70, rng=rng)
+    radii = np.where(np.arange(len(centres)) % 2 == 0, 7.0, 15.0)
+    img = synth((300, 300), centres, radii, shading=0.6, mu_per_px=0.25, blur=0.85, offset=300.0)
+    start = centres + rng.uniform(-0.3, 0.3, centres.shape)
+    fit = _fit_profile(-img.astype(np.float64), start, radii * 1.05, zero_level=0.0, inside=None,
+                       others_xy=start, others_r=radii)
+    assert fit["ok"].all()
+    err = np.hypot(*(fit["centre"] - centres).T)
+    assert err.max() < 0.02, err
+    assert np.allclose(fit["radius"], radii, rtol=0.02)
+
+
+def test_profile_fit_noise_matches_its_cramer_rao_scale():
+    # Poisson noise: the fit's scatter over repeated noise draws stays within 1.5x of the spread
+    # implied by its own Gauss-Newton covariance (weights ~ 1 / variance), i.e. no excess noise
+    import carmcheck.detect as D
+
+    c = np.array([[60.37, 59.81]])
+    errs = []
+    for seed in range(12):
+        img = synth((120, 120), c, [9.0], mu_per_px=0.25, blur=0.85, I0=2000.0, rng=np.random.default_rng(seed))
+        f = D._fit_profile(-img.astype(np.float64), c + 0.2, np.array([9.5]), zero_level=0.0, inside=None,
+                           others_xy=c, others_r=np.array([9.0]))
+        errs.append(f["centre"][0] - c[0])
+    D._FIT_TRACE = {}
+    try:
+        clean = synth((120, 120), c, [9.0], mu_per_px=0.25, blur=0.85, I0=2000.0)
+        D._fit_profile(-clean.astype(np.float64), c, np.array([9.0]), zero_level=0.0, inside=None,
+                       others_xy=c, others_r=np.array([9.0]))
+        t = D._FIT_TRACE["fits"][0]
+    finally:
+        D._FIT_TRACE = None
+    # Poisson variance of the unblurred counts; the blur after the noise is left in the model,
+    # so this bound is slightly loose (conservative)
+    var = np.maximum(t["model"], 1.0)
+    H = np.einsum("nmi,nm,nmj->nij", t["J"], t["m"] / var, t["J"])
+    crlb = float(np.sqrt(np.linalg.inv(H)[0, 0, 0] + np.linalg.inv(H)[0, 1, 1]))
+    rms = float(np.sqrt(np.mean(np.sum(np.square(errs), axis=1))))
+    assert 0.3 * crlb < rms < 1.5 * crlb, (rms, crlb)
