@@ -4,6 +4,9 @@ Run from the repository root::
 
     python benchmarks/detect.py            # 6 images per condition (a few minutes on a loaded machine)
     python benchmarks/detect.py --quick    # 2 images per condition
+    python benchmarks/detect.py --crlb     # also the Cramer-Rao bound of the BB centres
+
+The seeds here are the held-out set: the detector was tuned on other seeds (7000-series renders).
 
 Images are rendered with truth (``carmcheck.render``) in the fleet geometry (1024 x 1024, f = 4800 /
 4850 px, source-to-isocentre 650 mm, the bundled 36-BB phantom with 2 and 4 mm BBs, II field radius
@@ -103,12 +106,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--images", type=int, default=None)
+    ap.add_argument("--crlb", action="store_true", help="also print the Cramer-Rao bound of the centres")
     args = ap.parse_args()
     n = args.images or (2 if args.quick else 6)
     ph = default_phantom()
     drange = expected_diameter_range_px(ph.diameters_mm, 4800.0, source_object_mm_range=(0.85 * SOURCE_ISO_MM, 1.2 * SOURCE_ISO_MM), tolerance=0.15)
     print(f"# {n} images per condition, diameter range {drange[0]:.1f}-{drange[1]:.1f} px, "
-          f"single-threaded BLAS; CPU ms per image")
+          f"single-threaded BLAS; CPU ms per image; load average {os.getloadavg()[0]:.1f}")
+    if args.crlb:
+        crlb(drange)
     header = ("condition", "method", "RMS px", "p95 px", "recall", "false det", "false match",
               "matched", "refused", "detect ms", "match ms")
     print(" | ".join(header))
@@ -169,6 +175,58 @@ def main() -> None:
                         row += ["", "", "", "", ""]
                     rows.append(row)
                     print(" | ".join(row), flush=True)
+
+    print(f"# load average at the end {os.getloadavg()[0]:.1f}")
+
+
+def crlb(drange: tuple[float, float], images: int = 4) -> None:
+    """Cramer-Rao bound of the BB centres at the default and a quarter dose.
+
+    Fisher information of the detector's own forward model (centre, R, blur, attenuation, cubic
+    background, scatter level: the nuisance parameters it must estimate) at its fit to a
+    noise-free render, with the Poisson variance of the counts before the detector blur (the blur
+    after the noise is invertible and adds no information; its part is taken out of the fitted
+    blur). The gain (image units per photon) comes from a noisy and a noise-free render of the
+    same scene. Also the bound with every nuisance parameter known (centre only).
+    """
+    import carmcheck.detect as D
+
+    g1 = np.exp(-np.arange(-3, 4) ** 2 / (2 * 0.6**2))
+    g1 /= g1.sum()
+    blur_var = float((g1**2).sum()) ** 2  # variance kept by the 0.6 px detector blur
+    full, centre_only = [], []
+    for k in range(images):
+        rng = np.random.default_rng(900 + k)
+        view = "AP" if k % 2 == 0 else "LAT"
+        pl = Placement(shift_mm=tuple(rng.uniform(-10, 10, 3)), tilt_deg=(0, 0, rng.uniform(0, 360)))
+        R, t = view_pose(view, placement=pl)
+        K = intrinsics(NOMINAL_F_PX[view], 511.5, 511.5)
+        clean, noisy = (render(default_phantom(), K, R, t, settings=RenderSettings(noise=nz),
+                               rng=np.random.default_rng(5)).image.astype(np.float64) for nz in (False, True))
+        yy, xx = np.mgrid[:1024, :1024]
+        cen = np.hypot(xx - 511.5, yy - 511.5) < 300
+        black = RenderSettings().black_level
+        gain = float(np.var((noisy - clean)[cen]) / np.mean(clean[cen] - black)) / blur_var
+        det = detect_bbs(clean.astype(np.float32), diameter_px_range=drange)
+        D._FIT_TRACE = {"deblur": RenderSettings().detector_blur_px}
+        try:
+            D._fit_profile(-clean, det.points_px(), det.diameters_px() / 2, zero_level=0.0, inside=None,
+                           others_xy=det.points_px(), others_r=det.diameters_px() / 2)
+            fits = D._FIT_TRACE["fits"]
+        finally:
+            D._FIT_TRACE = None
+        for f in fits:
+            var = gain * np.maximum(f["model"] - black, 1.0)
+            H = np.einsum("nmi,nm,nmj->nij", f["J"], f["m"] / var, f["J"])
+            C = np.linalg.inv(H)
+            full += list(C[:, 0, 0] + C[:, 1, 1])
+            C2 = np.linalg.inv(H[:, :2, :2])
+            centre_only += list(C2[:, 0, 0] + C2[:, 1, 1])
+    for scale, name in ((1.0, "default dose"), (4.0, "quarter dose")):
+        a = math.sqrt(scale * float(np.mean(full)))
+        b = math.sqrt(scale * float(np.mean(centre_only)))
+        print(f"# CRLB ({name}, {len(full)} BBs in {images} renders): radial RMS {a:.4f} px with the "
+              f"model's nuisance parameters, {b:.4f} px with all of them known")
 
 
 if __name__ == "__main__":

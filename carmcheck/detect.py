@@ -948,7 +948,7 @@ def _refine_group(
             patch, ix, iy = extract(c)
             res = None
             recentred += 1
-        converged = (shift < 1e-3) & ok
+        converged = (shift < 0.02) & ok  # the forward-model fit takes it from here
         if it >= 2 and np.all(converged | ~upd):
             break
 
@@ -1243,7 +1243,7 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
 
     # the blurred radial profile on a fine grid (FFT convolution, the Gaussian's transform is
     # analytic), interpolated at each pixel's radius: exact up to the 1-D (radial) blur
-    step_u = 0.1
+    step_u = 0.2
     umax = float(half) + 2.0 + 4.0 * 4.0  # window radius + the widest blur; no wrap-around
     L = 1 << int(math.ceil(math.log2(2.0 * umax / step_u)))
     uu = (np.arange(L) - L * (np.arange(L) >= L // 2)) * step_u  # FFT order: 0, h, ..., -h
