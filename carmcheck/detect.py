@@ -678,21 +678,64 @@ def detect_bbs(
 
 
 def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, inside) -> DetectionResult:
-    """Final centres of the accepted BBs from the forward-model fit (:func:`_fit_profile`)."""
-    if not result.bbs:
-        return result
-    c0 = result.points_px()
-    r0 = result.diameters_px() / 2.0
+    """Final centres of the accepted BBs from the forward-model fit (:func:`_fit_profile`).
+
+    BBs rejected as "touching another blob" by the conservative pre-fit test (radii from the
+    half-maximum, which run 5-10 % high) are fitted too, with the neighbour's shadow masked out,
+    and accepted when the fitted shadows leave at least 1 px of background between them
+    (``TOUCH_GAP_PX``) and the fit is as good as the accepted BBs' fits.
+    """
     fin = np.all(np.isfinite(ref["centre"]), axis=1)
-    fit = _fit_profile(sig, c0, r0, zero_level=zero_level, inside=inside,
-                       others_xy=ref["centre"][fin], others_r=ref["radius"][fin])
+    cand_c = ref["centre"][fin]
+    cand_r = ref["radius"][fin]
+    touching = [r for r in result.rejected if r.reason == "touching another blob"]
+    if not result.bbs and not touching:
+        return result
+    c0 = np.vstack([result.points_px(), np.array([[r.x, r.y] for r in touching]).reshape(-1, 2)])
+    r0 = np.concatenate([result.diameters_px() / 2.0, [r.diameter_px / 2.0 for r in touching]])
+    fit = _fit_profile(sig, c0, r0, zero_level=zero_level, inside=inside, others_xy=cand_c, others_r=cand_r)
+    nb = len(result.bbs)
     bbs = []
     for i, b in enumerate(result.bbs):
         if fit["ok"][i]:
             b = b.model_copy(update={"x": float(fit["centre"][i, 0]), "y": float(fit["centre"][i, 1])})
         bbs.append(b)
+    rejected = [r for r in result.rejected if r.reason != "touching another blob"]
+    if touching:
+        chi_ref = float(np.median(fit["chi"][:nb][fit["ok"][:nb]])) if np.any(fit["ok"][:nb]) else math.nan
+        # every candidate's radius: the fitted one where there is a fit, else the half-maximum one
+        # scaled to the geometric radius (it runs up to 10 % high)
+        fc, fr = fit["centre"], np.where(fit["ok"], fit["radius"], r0)
+        for j, r in enumerate(touching):
+            i = nb + j
+            near_fit = np.hypot(*(fc - fc[i]).T)
+            near_cand = np.hypot(*(cand_c - c0[i]).T)
+            own = np.argmin(near_cand) if len(near_cand) else -1
+            gaps_fit = np.delete(near_fit - fr - fr[i], i)
+            # candidates that were not fitted (rejected for another reason, or weak)
+            unfitted = np.ones(len(cand_c), bool)
+            if own >= 0:
+                unfitted[own] = False
+            for k in range(len(fc)):
+                unfitted &= np.hypot(*(cand_c - fc[k]).T) > 0.5 * fr[k]
+            gaps_cand = (near_cand - cand_r / 1.1 - fr[i])[unfitted]
+            gap = min(gaps_fit.min(initial=math.inf), gaps_cand.min(initial=math.inf))
+            good = bool(fit["ok"][i]) and math.isfinite(chi_ref) and fit["chi"][i] <= 1.5 * chi_ref
+            if good and gap >= TOUCH_GAP_PX:
+                k = own
+                peak = float(ref["peak"][fin][k])
+                bbs.append(Detection(
+                    x=float(fc[i, 0]), y=float(fc[i, 1]), diameter_px=float(r.diameter_px), contrast=peak,
+                    snr=float(r.snr), roundness=float(ref["roundness"][fin][k]),
+                    fit_residual=float(ref["fit_rms"][fin][k] / max(abs(peak), 1e-12)),
+                    shape_excess=0.0,
+                    field_distance_px=float(result.field.inside_distance_px(fc[i:i + 1], result.shape)[0]),
+                ))
+            else:
+                rejected.append(r)
     bbs.sort(key=lambda b: (b.y, b.x))
-    return result.model_copy(update={"bbs": bbs})
+    rejected.sort(key=lambda r: (r.y, r.x))
+    return result.model_copy(update={"bbs": bbs, "rejected": rejected})
 
 
 def _single_thread_blas():
@@ -1144,6 +1187,8 @@ def _classify(
 _FIT_BG_TERMS = 10
 #: when a dict, each fit group appends its final Jacobian, mask and model (benchmarks: CRLB)
 _FIT_TRACE: dict | None = None
+#: shadows closer than this (fitted radii) are touching: their blurred rims overlap
+TOUCH_GAP_PX = 1.0
 #: fit window radius, multiples of the BB radius (plus 2 px)
 FIT_WINDOW = 1.8
 
@@ -1234,7 +1279,7 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         for i in np.nonzero(near)[0]:
             px = ix[i] + gx - others_xy[j, 0]
             py = iy[i] + gy - others_xy[j, 1]
-            m[i] &= np.hypot(px, py) > 1.15 * others_r[j] + 3.0
+            m[i] &= np.hypot(px, py) > 1.05 * others_r[j] + 3.0
     # background basis: cubic a(p), plane b(p); coordinates scaled for conditioning
     u, v = gx / half, gy / half
     A = np.stack([np.ones_like(u), u, v, u * u, u * v, v * v, u**3, u * u * v, u * v * v, v**3], axis=1)

@@ -249,3 +249,18 @@ def test_profile_fit_noise_matches_its_cramer_rao_scale():
     crlb = float(np.sqrt(np.linalg.inv(H)[0, 0, 0] + np.linalg.inv(H)[0, 1, 1]))
     rms = float(np.sqrt(np.mean(np.sum(np.square(errs), axis=1))))
     assert 0.3 * crlb < rms < 1.5 * crlb, (rms, crlb)
+
+
+def test_close_pair_with_background_between_is_kept(rng):
+    # 21 px apart with radii 9 and the blur 0.7: 3 px of background between the shadows. The
+    # conservative pre-fit test calls them touching; the fit, with the neighbour masked out,
+    # keeps both and locates them (a 0.5 px gap stays rejected: the test above)
+    c = np.array([[80.0, 80.0], [200.0, 80.0], [80.0, 200.0], [200.0, 200.0]])
+    pair = np.array([[130.3, 140.0], [151.3, 140.4]])
+    truth = np.vstack([c, pair])
+    img = synth((280, 280), truth, np.full(len(truth), 9.0), rng=rng)
+    det = detect_bbs(img, diameter_px_range=(12, 30))
+    d, j = nearest(det, truth)
+    assert len(det.bbs) == len(truth)
+    assert set(j) == set(range(len(truth)))
+    assert d.max() < 0.15, d
