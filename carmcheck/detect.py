@@ -1189,6 +1189,8 @@ _FIT_BG_TERMS = 10
 _FIT_TRACE: dict | None = None
 #: shadows closer than this (fitted radii) are touching: their blurred rims overlap
 TOUCH_GAP_PX = 1.0
+#: Levenberg-Marquardt trials per iteration (damping raised after a rejected step)
+_LM_TRIALS = 3
 #: fit window radius, multiples of the BB radius (plus 2 px)
 FIT_WINDOW = 1.8
 
@@ -1396,8 +1398,10 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         H = JWt @ J
         g = (JWt @ res[..., None])[..., 0]
         dg = np.einsum("nii->ni", H)
-        step = None
-        for _ in range(3):
+        done = np.zeros(n, bool)
+        moved_xy = np.zeros(n)
+        for _ in range(_LM_TRIALS):
+            # each trial steps from this iteration's point, for the BBs whose step was not taken yet
             Hd = H + (lam[:, None] * np.maximum(dg, 1e-12))[:, :, None] * np.eye(npar)[None] + np.eye(npar)[None] * 1e-12
             step = np.linalg.solve(Hd, g[..., None])[..., 0]
             nox, noy = ox + step[:, 0], oy + step[:, 1]
@@ -1407,14 +1411,19 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
             nlin = lin + step[:, 5:]
             Qn, = profile(nox, noy, nR, nsg, nk, derivs=False)
             new = cost(d - model(nlin, Qn), Wt)
-            better = new <= cur
+            better = (new <= cur) & ~done
+            moved_xy = np.where(better, np.hypot(step[:, 0], step[:, 1]), moved_xy)
             ox = np.where(better, nox, ox); oy = np.where(better, noy, oy)
             R = np.where(better, nR, R); sg = np.where(better, nsg, sg); k = np.where(better, nk, k)
             lin = np.where(better[:, None], nlin, lin)
             cur = np.where(better, new, cur)
-            lam = np.where(better, np.maximum(lam / 4.0, 1e-7), lam * 8.0)
-            if np.all(better):
+            lam = np.where(done, lam, np.where(better, np.maximum(lam / 4.0, 1e-7), lam * 8.0))
+            done |= better
+            if np.all(done):
                 break
+        # converged: no centre moves by more than 1e-4 px (after the last outlier pass)
+        if it > 3 and np.all(moved_xy < 1e-4):
+            break
     if _FIT_TRACE is not None:
         # the Jacobian at a blur reduced by "deblur" (the part applied after the quantum noise)
         sg = np.sqrt(np.maximum(sg**2 - _FIT_TRACE.get("deblur", 0.0) ** 2, 0.04))
