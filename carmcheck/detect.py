@@ -1259,7 +1259,7 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     n = len(c0)
     off = np.arange(-half, half + 1)
     gy, gx = np.meshgrid(off.astype(float), off.astype(float), indexing="ij")
-    disc = np.hypot(gx, gy) <= half
+    disc = np.hypot(gx, gy) <= float(np.max(FIT_WINDOW * r0 + 2.0)) + 1.5  # the widest window, + a centre move
     gx, gy = gx[disc], gy[disc]  # (M,)
     ix = np.clip(np.rint(c0[:, 0]).astype(np.int64), 0, w - 1)
     iy = np.clip(np.rint(c0[:, 1]).astype(np.int64), 0, h - 1)
