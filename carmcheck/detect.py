@@ -1309,10 +1309,12 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         pos = rho / step_u
         i0 = np.minimum(pos.astype(np.int64), L // 2 - 2)
         fr = pos - i0
-        rows_ = np.arange(n)[:, None]
+        flat = i0 + (np.arange(n) * L)[:, None]
 
-        def at(tab):
-            return tab[rows_, i0] * (1.0 - fr) + tab[rows_, i0 + 1] * fr
+        def at(tab):  # linear interpolation; flat take() is several times faster than 2-D indexing
+            t = tab.ravel()
+            lo = t.take(flat)
+            return lo + (t.take(flat + 1) - lo) * fr
 
         T0 = np.fft.irfft(F0, n=L, axis=1)
         Q = at(T0)
