@@ -194,7 +194,7 @@ def crlb(drange: tuple[float, float], images: int = 4) -> None:
     g1 = np.exp(-np.arange(-3, 4) ** 2 / (2 * 0.6**2))
     g1 /= g1.sum()
     blur_var = float((g1**2).sum()) ** 2  # variance kept by the 0.6 px detector blur
-    full, centre_only = [], []
+    full, centre_only, shared = [], [], []
     for k in range(images):
         rng = np.random.default_rng(900 + k)
         view = "AP" if k % 2 == 0 else "LAT"
@@ -220,13 +220,18 @@ def crlb(drange: tuple[float, float], images: int = 4) -> None:
             H = np.einsum("nmi,nm,nmj->nij", f["J"], f["m"] / var, f["J"])
             C = np.linalg.inv(H)
             full += list(C[:, 0, 0] + C[:, 1, 1])
+            keep = [i for i in range(H.shape[1]) if i not in (3, 4)]  # blur and attenuation known
+            C3 = np.linalg.inv(H[:, keep][:, :, keep])
+            shared += list(C3[:, 0, 0] + C3[:, 1, 1])
             C2 = np.linalg.inv(H[:, :2, :2])
             centre_only += list(C2[:, 0, 0] + C2[:, 1, 1])
     for scale, name in ((1.0, "default dose"), (4.0, "quarter dose")):
         a = math.sqrt(scale * float(np.mean(full)))
         b = math.sqrt(scale * float(np.mean(centre_only)))
+        c = math.sqrt(scale * float(np.mean(shared)))
         print(f"# CRLB ({name}, {len(full)} BBs in {images} renders): radial RMS {a:.4f} px with the "
-              f"model's nuisance parameters, {b:.4f} px with all of them known")
+              f"model's nuisance parameters, {c:.4f} px with blur and attenuation known, "
+              f"{b:.4f} px with all of them known")
 
 
 if __name__ == "__main__":

@@ -20,6 +20,13 @@ Pure: arrays in, pydantic out. The pipeline (:func:`detect_bbs`):
    blob's own radially symmetric profile), saturation; blobs outside the field or at its edge,
    of the wrong size, low contrast, saturated, elongated, touching another blob, or irregular
    are returned in ``rejected`` with that reason and never in ``bbs``.
+7. **Forward-model fit** (:func:`_fit_profile`): the final centre of every accepted BB is a
+   Poisson-weighted least-squares fit of the physics of its shadow (Beer-Lambert transmission of
+   a sphere's chord, Gaussian blur, local cubic background of which a constant scatter level is
+   not attenuated), vectorised over BBs, with neighbouring shadows and outliers masked out. It
+   halves the centroid's systematic error and comes within ~5-15 % of the Cramer-Rao bound (see
+   docs/benchmarks.md). BBs that step 6 called touching are fitted too and kept when the fitted
+   shadows leave at least ``TOUCH_GAP_PX`` of background between them.
 
 The result is deterministic: no randomness, stable sorts, bbs ordered by (y, x).
 """
