@@ -89,6 +89,44 @@ _COLLINEAR_SCREEN = 2e-3
 # --------------------------------------------------------------------------------------------
 # helpers
 
+#: glibc mallopt parameters (malloc.h) and the values the engine sets (bytes)
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+_MALLOC_TUNING = ((_M_MMAP_THRESHOLD, 32 << 20), (_M_TRIM_THRESHOLD, 128 << 20), (_M_TOP_PAD, 64 << 20))
+_allocator_tuned = False
+
+
+def _tune_allocator() -> None:
+    """Keep freed numpy temporaries in the heap instead of handing them back to the kernel.
+
+    The engine makes thousands of short-lived arrays of ~100 kB - 1 MB per batch. With glibc's
+    defaults each one above 128 kB is a fresh ``mmap`` (or the heap top is trimmed after it is
+    freed and grown again), so every temporary pays page faults and zeroing: measured here, the
+    elementwise arithmetic ran ~5x slower per element at 500 trials x 32 points than at 250.
+    Raising the mmap and trim thresholds (once per process, best effort, glibc only) removes that;
+    the arithmetic -- and so every result bit -- is unchanged. The process keeps up to ~64 MB of
+    freed heap for reuse.
+    """
+    global _allocator_tuned
+    if _allocator_tuned:
+        return
+    _allocator_tuned = True
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc (musl has no mallopt): nothing to tune
+        return
+    mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
+    mallopt.restype = ctypes.c_int
+    for param, value in _MALLOC_TUNING:
+        mallopt(param, value)
+
+
 
 def _as_batch(a: np.ndarray, T: int, shape: tuple[int, ...]) -> np.ndarray:
     """``a`` of shape ``shape`` or ``(T, *shape)`` as ``(T, *shape)`` float64 (broadcast view)."""
@@ -483,27 +521,52 @@ _UNPACK = np.array([_PACK[i][j] for i in range(6) for j in range(6)])
 def _solve_damped(Hp: np.ndarray, g: np.ndarray, damp: np.ndarray) -> np.ndarray:
     """``-(H + damp diag(H))^-1 g`` per trial from the packed ``H`` (T, 21).
 
-    LAPACK solves each 6x6 system on its own (the same arithmetic wherever the trial sits in the
-    batch). A non-finite system gives a NaN step, an exactly singular one too; the caller rejects
-    NaN steps and raises the damping.
+    A hand-written LDL^T (Cholesky without square roots) on the 21 packed entries as (T,) rows:
+    about 130 elementwise operations on short contiguous arrays instead of a LAPACK call per
+    trial (4x less time), and each trial's arithmetic is the same wherever it sits in the batch.
+    ``H`` is a Gauss-Newton matrix ``J^T J`` (positive semi-definite), damped, so no pivoting
+    is needed. A non-finite system, or one with a pivot that is not positive (singular), gives a
+    NaN step; the caller rejects NaN steps and raises the damping.
     """
     T = Hp.shape[0]
-    A = Hp[:, _UNPACK].reshape(T, 6, 6)
-    diag = np.einsum("tii->ti", A)
-    diag *= 1.0 + damp[:, None]
-    bad = ~(np.isfinite(Hp).all(axis=1) & np.isfinite(g).all(axis=1))
-    if bad.any():
-        A[bad] = np.eye(6)
+    a = np.ascontiguousarray(Hp.T)  # (21, T)
+    gc = np.ascontiguousarray(g.T)  # (6, T)
+    scale = 1.0 + damp
+    P = _PACK
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
-        try:
-            step = -np.linalg.solve(A, g[:, :, None])[:, :, 0]
-        except np.linalg.LinAlgError:  # exactly singular somewhere: one by one
-            step = np.full(g.shape, np.nan)
-            for i in range(T):
-                try:
-                    step[i] = -np.linalg.solve(A[i], g[i])
-                except np.linalg.LinAlgError:
-                    pass
+        d = [None] * 6
+        inv_d = [None] * 6
+        L = [[None] * 6 for _ in range(6)]  # L[i][k], i > k
+        for j in range(6):
+            # v_k = L_jk d_k, d_j = A_jj - sum_k L_jk v_k
+            v = [L[j][k] * d[k] for k in range(j)]
+            dj = a[P[j][j]] * scale
+            for k in range(j):
+                dj = dj - L[j][k] * v[k]
+            d[j] = dj
+            inv_d[j] = 1.0 / dj
+            for i in range(j + 1, 6):
+                x = a[P[i][j]]
+                for k in range(j):
+                    x = x - L[i][k] * v[k]
+                L[i][j] = x * inv_d[j]
+        z = [None] * 6
+        for i in range(6):
+            x = gc[i]
+            for k in range(i):
+                x = x - L[i][k] * z[k]
+            z[i] = x
+        out = np.empty((6, T))
+        for i in range(5, -1, -1):
+            x = z[i] * inv_d[i]
+            for k in range(i + 1, 6):
+                x = x - L[k][i] * out[k]
+            out[i] = x
+        pos = d[0] > 0
+        for j in range(1, 6):
+            pos &= d[j] > 0
+    step = -out.T
+    bad = ~(pos & np.isfinite(out).all(axis=0))
     step[bad] = np.nan
     return step
 
@@ -596,6 +659,7 @@ def solve_pnp_batch(
     """
     from carmcheck.pnp import DEFAULT_MAX_ERR_PX, DEFAULT_MAX_RMS_PX
 
+    _tune_allocator()
     max_rms_px = DEFAULT_MAX_RMS_PX if max_rms_px is None else float(max_rms_px)
     max_err_px = DEFAULT_MAX_ERR_PX if max_err_px is None else float(max_err_px)
     f = np.asarray(f_px, float).reshape(-1)
@@ -1115,6 +1179,7 @@ def _run_trials(
     """The engine on a flat batch: row k is draw ``trial[k]`` at scales ``focal[k], pp[k]``."""
     from carmcheck.pnp import DEFAULT_MAX_ERR_PX, DEFAULT_MAX_RMS_PX, MIN_POINTS, _collinear
 
+    _tune_allocator()
     max_rms_px = DEFAULT_MAX_RMS_PX if max_rms_px is None else float(max_rms_px)
     max_err_px = DEFAULT_MAX_ERR_PX if max_err_px is None else float(max_err_px)
     n_all = trial.shape[0]
@@ -1371,3 +1436,4 @@ def _score_fit_registration(X_true, ev, fs, cxs, cys, Rs, ts, X_reg, reg_obs):
     r = np.sqrt(_sum_points(d2) / M)
     why = np.where(~finite, 1, np.where(~in_front, 2, 0))
     return r, reproj[0], reproj[1], why
+
