@@ -1046,15 +1046,23 @@ def _central_mean(res: np.ndarray, rho: np.ndarray, R: np.ndarray) -> np.ndarray
     return np.sum(res * m, axis=1) / np.maximum(m.sum(axis=1), 1)
 
 
+def _masked_median(v: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Median of ``v`` over ``mask`` per row, NaN for an empty row, (N,) ndarray.
+
+    One sort of the whole array (``np.nanmedian`` along an axis loops over rows in Python).
+    """
+    cnt = mask.sum(axis=1)
+    srt = np.sort(np.where(mask, v, np.inf), axis=1)
+    rows = np.arange(len(v))
+    lo = srt[rows, np.maximum(cnt - 1, 0) // 2]
+    hi = srt[rows, np.minimum(cnt // 2, v.shape[1] - 1)]
+    return np.where(cnt > 0, (lo + hi) / 2.0, np.nan)
+
+
 def _masked_mad(res: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Robust std (1.4826 MAD) of ``res`` over ``mask`` per candidate, (N,) ndarray."""
-    import warnings
-
-    v = np.where(mask, res, np.nan)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(v, axis=1)
-        mad = np.nanmedian(np.abs(v - med[:, None]), axis=1)
+    med = _masked_median(res, mask)
+    mad = _masked_median(np.abs(res - np.nan_to_num(med)[:, None]), mask)
     return np.nan_to_num(1.4826 * mad, nan=0.0)
 
 
@@ -1391,7 +1399,7 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
             Wt = weights(mod)
             z = res * np.sqrt(Wt)
             sd = _masked_mad(z, m)
-            lvl = np.sqrt(np.abs(np.nanmedian(np.where(m, mod, np.nan), axis=1)))
+            lvl = np.sqrt(np.abs(np.nan_to_num(_masked_median(mod, m))))
             if zero_level is None:
                 lvl = lvl**2
             bad = np.abs(z) > 4.5 * np.maximum(sd, 0.01 * lvl)[:, None]

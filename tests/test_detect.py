@@ -264,3 +264,20 @@ def test_close_pair_with_background_between_is_kept(rng):
     assert len(det.bbs) == len(truth)
     assert set(j) == set(range(len(truth)))
     assert d.max() < 0.15, d
+
+
+def test_masked_median_equals_nanmedian():
+    # the one-sort masked median against numpy's reference, empty rows included
+    import warnings
+
+    from carmcheck.detect import _masked_median
+
+    g = np.random.default_rng(3)
+    for _ in range(40):
+        v = g.normal(size=(6, 31))
+        m = g.random((6, 31)) < g.random()
+        m[0] = False
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            ref = np.nanmedian(np.where(m, v, np.nan), axis=1)
+        np.testing.assert_array_equal(_masked_median(v, m), ref)
