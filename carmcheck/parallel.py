@@ -30,7 +30,7 @@ def effective_jobs(jobs: int, n_items: int) -> int:
 
 
 @contextlib.contextmanager
-def _single_threaded_children() -> Iterator[None]:
+def single_threaded_children() -> Iterator[None]:
     """Set the thread-count variables to 1 (where unset) while workers are being spawned.
 
     A spawned worker copies the parent's environment when it starts and its numpy reads the
@@ -97,7 +97,7 @@ def parallel_map(
     ctx = multiprocessing.get_context("spawn")
     pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx)
     try:
-        with _single_threaded_children():
+        with single_threaded_children():
             futures = [pool.submit(fn, x) for x in tasks]  # workers start here
         out = []
         for fut in futures:

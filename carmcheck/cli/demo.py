@@ -23,7 +23,6 @@ from carmcheck.cli.app import app
 
 #: trials per level and pair in the demo (perturb's own default is 1000)
 DEMO_TRIALS = 200
-_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
 
 
 def locate_fleet(data: Path | None) -> Path | None:
@@ -176,21 +175,13 @@ def _map_serials(tasks: list, jobs: int):
             yield _serial_pipeline(t)
         return
     import multiprocessing
-    import os
     from concurrent.futures import ProcessPoolExecutor
 
-    saved = {v: os.environ.get(v) for v in _THREAD_VARS}
-    for v in _THREAD_VARS:
-        os.environ.setdefault(v, "1")
-    try:
+    from carmcheck.parallel import single_threaded_children
+
+    with single_threaded_children():
         pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
         futures = [pool.submit(_serial_pipeline, t) for t in tasks]
-    finally:
-        for v, old in saved.items():
-            if old is None:
-                os.environ.pop(v, None)
-            else:
-                os.environ[v] = old
     try:
         for fut in futures:
             yield fut.result()
