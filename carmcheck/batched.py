@@ -78,7 +78,7 @@ _COST_RTOL, _COST_ATOL = 1e-10, 1e-28
 #: triangulation: Rayleigh-quotient updates until a point moves less than this (mm). The updates
 #: converge quadratically (each error ~0.02/mm times the previous one squared), so the point kept
 #: is ~1e-14 mm from the exact DLT answer once the step before it was this small
-_TRI_MAX_ITER, _TRI_TOL_MM = 12, 1e-6
+_TRI_MAX_ITER, _TRI_TOL_MM = 12, 1e-8
 #: trials x points per chunk, so the working arrays stay in cache
 _CHUNK_POINTS = 64_000
 #: a 2D point set counts as possibly collinear below this singular-value ratio; the reference's
@@ -160,18 +160,18 @@ def _camera_points(R: np.ndarray, t: np.ndarray, XT: np.ndarray) -> np.ndarray:
 def _sum_points(x: np.ndarray) -> np.ndarray:
     """Sum of (N, T) over the points, (T,), in an order fixed by N alone.
 
-    A pairwise tree of whole-row additions. numpy's own reduction picks its summation order from
-    the array's shape, so a trial's sum would change in the last bits with the batch size; here
-    every trial's sum is the same arithmetic whatever batch it is in.
+    numpy reduces the outer axis of a C-contiguous (N, T) array with T >= 2 row by row,
+    ``((x0 + x1) + x2) + ...``, each trial in its own lane: a trial's sum is the same arithmetic
+    whatever batch it is in (checked bit for bit by the tests). Along a contiguous axis numpy
+    sums pairwise in blocks chosen from the length, so a lone column (T == 1) is added up row by
+    row here explicitly.
     """
-    while x.shape[0] > 1:
-        n = x.shape[0]
-        h = n // 2
-        y = x[:h] + x[h:2 * h]
-        if n % 2:
-            y[0] += x[2 * h]
-        x = y
-    return x[0]
+    if x.ndim != 2 or x.shape[1] < 2:
+        acc = x[0].copy()
+        for i in range(1, x.shape[0]):
+            acc += x[i]
+        return acc
+    return np.add.reduce(np.ascontiguousarray(x), axis=0)
 
 
 def _camera_points_pm(R: np.ndarray, t: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -331,6 +331,31 @@ class _Batch:
         cost[~np.isfinite(cost)] = np.inf
         return {"R": R, "t": t, "a": a, "b": b, "w": inv, "eu": eu, "ev": ev, "cost": cost}
 
+    def evaluate_shared(self, R: np.ndarray, t: np.ndarray, X: np.ndarray) -> dict[str, np.ndarray]:
+        """:meth:`evaluate` when every trial has the same pose (and so the same depth).
+
+        The camera-frame points are computed for two trials and copied to the rest: the same
+        operations on the same numbers, so the same bits as :meth:`evaluate` for every trial.
+        """
+        T = R.shape[0]
+        P = _camera_points_pm(R[:2], t[:2], X)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            inv = 1.0 / P[2]
+            a2 = P[0] * inv
+            b2 = P[1] * inv
+            inv *= self.depth[:2]
+            shape = (a2.shape[0], T)
+            a = np.ascontiguousarray(np.broadcast_to(a2[:, :1], shape))
+            b = np.ascontiguousarray(np.broadcast_to(b2[:, :1], shape))
+            w = np.ascontiguousarray(np.broadcast_to(inv[:, :1], shape))
+            eu = a - self.mu_t
+            ev = b - self.mv_t
+            e2 = eu * eu
+            e2 += ev * ev
+            cost = _sum_points(e2)
+        cost[~np.isfinite(cost)] = np.inf
+        return {"R": R, "t": t, "a": a, "b": b, "w": w, "eu": eu, "ev": ev, "cost": cost}
+
     def accept(self, cand: dict[str, np.ndarray], better: np.ndarray) -> None:
         """Take ``cand``'s values for the trials ``better``."""
         if better.all():
@@ -338,10 +363,13 @@ class _Batch:
                 setattr(self, k, v)
         elif better.any():
             for k, v in cand.items():
+                dst = getattr(self, k)
                 if k in self.point_fields:
-                    getattr(self, k)[:, better] = v[:, better]
+                    np.copyto(dst, v, where=better)  # (N, T): the mask broadcasts over points
+                elif dst.ndim == 1:
+                    np.copyto(dst, v, where=better)
                 else:
-                    getattr(self, k)[better] = v[better]
+                    dst[better] = v[better]
 
     def take(self, idx: np.ndarray) -> _Batch:
         kw = {k: getattr(self, k)[idx] for k in self.trial_fields}
@@ -382,7 +410,7 @@ def _normal_equations(
     scratch array (kept in cache) and summed over the points at once.
     """
     T = a.shape[1]
-    S = np.empty((23, T))
+    S = np.empty((17, T))
     tmp = np.empty_like(a)
 
     def put(k: int, x: np.ndarray) -> None:
@@ -432,32 +460,51 @@ def _normal_equations(
     np.multiply(bw, bw, out=abab)
     tmp += abab
     put(16, tmp)
-    # J^T e (abab is free now: scratch)
-    t2 = abab
-    np.multiply(ab, eu, out=tmp)
-    np.multiply(c2, ev, out=t2)
-    tmp += t2
-    put(17, tmp)
-    np.multiply(c1, eu, out=tmp)
-    np.multiply(ab, ev, out=t2)
-    tmp += t2
-    put(18, tmp)
-    np.multiply(a, ev, out=tmp)
-    np.multiply(b, eu, out=t2)
-    tmp -= t2
-    put(19, tmp)
-    np.multiply(w, eu, out=tmp)
-    put(20, tmp)
-    np.multiply(w, ev, out=tmp)
-    put(21, tmp)
-    np.multiply(aw, eu, out=tmp)
-    np.multiply(bw, ev, out=t2)
-    tmp += t2
-    put(22, tmp)
     Hp = np.zeros((T, 21))
     for i, j, k, sign in _H_ENTRIES:
         Hp[:, _PACK[i][j]] = S[k] if sign > 0 else -S[k]
-    return Hp, _gradient_from_sums(S[17:])
+    return Hp, _gradient(a, b, w, eu, ev, ab=ab, c1=c1, c2=c2, aw=aw, bw=bw)
+
+
+def _gradient(a, b, w, eu, ev, *, ab=None, c1=None, c2=None, aw=None, bw=None) -> np.ndarray:
+    """``J^T e`` (T, 6) from (N, T) per-point arrays (see :func:`_normal_equations`).
+
+    The products ``ab``, ``c1 = 1 + a^2``, ``c2 = 1 + b^2``, ``aw``, ``bw`` may be passed in
+    (computed by the same operations, so the result is the same bits either way: a trial's
+    gradient must not depend on whether its batch also needed ``J^T J``).
+    """
+    if ab is None:
+        ab = a * b
+        c1 = a * a
+        c1 += 1.0
+        c2 = b * b
+        c2 += 1.0
+        aw = a * w
+        bw = b * w
+    S = np.empty((6, a.shape[1]))
+    tmp = np.empty_like(a)
+    t2 = np.empty_like(a)
+    np.multiply(ab, eu, out=tmp)
+    np.multiply(c2, ev, out=t2)
+    tmp += t2
+    S[0] = _sum_points(tmp)
+    np.multiply(c1, eu, out=tmp)
+    np.multiply(ab, ev, out=t2)
+    tmp += t2
+    S[1] = _sum_points(tmp)
+    np.multiply(a, ev, out=tmp)
+    np.multiply(b, eu, out=t2)
+    tmp -= t2
+    S[2] = _sum_points(tmp)
+    np.multiply(w, eu, out=tmp)
+    S[3] = _sum_points(tmp)
+    np.multiply(w, ev, out=tmp)
+    S[4] = _sum_points(tmp)
+    np.multiply(aw, eu, out=tmp)
+    np.multiply(bw, ev, out=t2)
+    tmp += t2
+    S[5] = _sum_points(tmp)
+    return _gradient_from_sums(S)
 
 
 def _gradient_from_sums(S: np.ndarray) -> np.ndarray:
@@ -704,7 +751,7 @@ def solve_pnp_batch(
         H=np.zeros((T, 21)), converged=np.zeros(T, dtype=bool),
         its=np.zeros(T, dtype=int),
     )
-    for k, v in st.evaluate(R, t, X).items():
+    for k, v in (st.evaluate_shared(R, t, X) if shared_start else st.evaluate(R, t, X)).items():
         setattr(st, k, v)
 
     if shared_start and np.isfinite(st.cost[0]):
@@ -851,19 +898,38 @@ def _triangulate_pm(P: list[np.ndarray], obs: list[tuple[np.ndarray, np.ndarray]
     c00, c01, c02, c03 = B[0, 0], B[0, 1], B[0, 2], B[0, 3]
     c11, c12, c13 = B[1, 1], B[1, 2], B[1, 3]
     c22, c23, c33 = B[2, 2], B[2, 3], B[3, 3]
-    lam = 0.0
-    x0 = x1 = x2 = None
-    done = None
-    with np.errstate(invalid="ignore", over="ignore"):
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        # K = C^-1 once (symmetric: six entries), then the homogeneous point (y, 1) is the fixed
+        # point of y = y0 + lam K y (i.e. (C - lam I) y = -c) with lam the Rayleigh quotient,
+        # which is stationary there: the iteration contracts by ~lam |K|, tiny when the rays
+        # nearly meet, and each step is one symmetric 3x3 product instead of a 3x3 solve
+        k00 = c11 * c22 - c12 * c12
+        k01 = c02 * c12 - c01 * c22
+        k02 = c01 * c12 - c02 * c11
+        k11 = c00 * c22 - c02 * c02
+        k12 = c01 * c02 - c00 * c12
+        k22 = c00 * c11 - c01 * c01
+        inv = 1.0 / (c00 * k00 + c01 * k01 + c02 * k02)
+        for k in (k00, k01, k02, k11, k12, k22):
+            k *= inv
+        # y0 = -K c: the inhomogeneous least-squares point (lam = 0)
+        b0 = -(k00 * c03 + k01 * c13 + k02 * c23)
+        b1 = -(k01 * c03 + k11 * c13 + k12 * c23)
+        b2 = -(k02 * c03 + k12 * c13 + k22 * c23)
+        x0, x1, x2 = b0, b1, b2
+        lam = (c03 * b0 + c13 * b1 + c23 * b2 + c33) / (b0 * b0 + b1 * b1 + b2 * b2 + 1.0)
+        done = None
         for _ in range(_TRI_MAX_ITER):
-            y0, y1, y2 = _solve_sym3(
-                c00 - lam, c01, c02, c11 - lam, c12, c22 - lam, -c03, -c13, -c23
-            )
-            nx = y0 * y0 + y1 * y1 + y2 * y2
-            lam_new = (lam * nx + c03 * y0 + c13 * y1 + c23 * y2 + c33) / (nx + 1.0)
-            if x0 is None:
-                x0, x1, x2, lam = y0, y1, y2, lam_new
-                continue
+            l0, l1, l2 = lam * x0, lam * x1, lam * x2
+            y0 = k00 * l0 + k01 * l1 + k02 * l2
+            y0 += b0
+            y1 = k01 * l0 + k11 * l1 + k12 * l2
+            y1 += b1
+            y2 = k02 * l0 + k12 * l1 + k22 * l2
+            y2 += b2
+            # Rayleigh quotient of (y, 1): C y = -c + lam x, so y^T C y = lam x.y - c.y
+            num = l0 * y0 + l1 * y1 + l2 * y2 + c03 * y0 + c13 * y1 + c23 * y2 + c33
+            lam_new = num / (y0 * y0 + y1 * y1 + y2 * y2 + 1.0)
             change = np.abs(y0 - x0) + np.abs(y1 - x1) + np.abs(y2 - x2)
             # a point that has settled stays as it is (its value then depends on its own
             # iterates only, never on how long the rest of the batch takes); NaN counts as settled
