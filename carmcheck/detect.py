@@ -613,17 +613,23 @@ def detect_bbs(
         # (a centre found at the wrong scale may be off by an overview pixel or two)
         best = _overview_contrast(norm, blobs)
         base = blobs.copy()
+        nbl = len(base)
         for f in (0.7, 0.5, 0.35):
+            # the 9 shifts of one scale in one call (same patch size, so the same sums)
+            trials = []
             for oy in (-1, 0, 1):
                 for ox in (-1, 0, 1):
                     trial = base.copy()
                     trial[:, 2] = np.maximum(base[:, 2] * f, sig_lo)
                     trial[:, 0] += oy * np.maximum(1.0, f * base[:, 2])
                     trial[:, 1] += ox * np.maximum(1.0, f * base[:, 2])
-                    con_f = _overview_contrast(norm, trial)
-                    better = con_f > best
-                    best = np.where(better, con_f, best)
-                    blobs[better] = trial[better]
+                    trials.append(trial)
+            con_all = _overview_contrast(norm, np.concatenate(trials))
+            for t, trial in enumerate(trials):
+                con_f = con_all[t * nbl:(t + 1) * nbl]
+                better = con_f > best
+                best = np.where(better, con_f, best)
+                blobs[better] = trial[better]
         con = best
         ref_con = float(np.sort(con)[::-1][min(4, len(con) - 1)])
         # ... and at least half the per-pixel contrast-to-noise a BB needs (the overview's noise
@@ -797,8 +803,10 @@ def _ring_step(norm: np.ndarray, blobs: np.ndarray) -> np.ndarray:
     rho = np.hypot(gx, gy)[None, :] / r[:, None]
     ring = ((rho >= 1.5) & (rho <= 2.2)).astype(float)
     B = np.stack([np.ones_like(gx), gx, gy], axis=1)
-    A = np.einsum("nk,kl,km->nlm", ring, B, B) + np.eye(3)[None] * 1e-9
-    b = np.einsum("nk,nk,kl->nl", ring, p, B)
+    # normal equations as matrix products (a three-operand einsum runs a naive loop)
+    BB = (B[:, :, None] * B[:, None, :]).reshape(-1, 9)
+    A = (ring @ BB).reshape(n, 3, 3) + np.eye(3)[None] * 1e-9
+    b = (ring * p) @ B
     coef = np.linalg.solve(A, b[..., None])[..., 0]
     e = (p - coef @ B.T) * ring
     return np.sqrt(np.sum(e**2, axis=1) / np.maximum(ring.sum(axis=1), 1))
@@ -1090,6 +1098,27 @@ def _radial_misfit(res: np.ndarray, rho: np.ndarray, R: np.ndarray) -> np.ndarra
     return np.sqrt(np.sum(e**2, axis=1) / np.maximum(m.sum(axis=1), 1))
 
 
+def _core_fraction_at(patches: list, rhos: list, R: np.ndarray, vext: float) -> np.ndarray:
+    """Fraction of each blob's core (rho <= max(R / 2, 1)) at the value ``vext``, (N,) ndarray.
+
+    Patches of one size are stacked (the same comparisons as blob by blob: radii in double,
+    values in the patches' precision).
+    """
+    n = len(patches)
+    out = np.zeros(n)
+    by_shape: dict[tuple, list[int]] = {}
+    for i, p in enumerate(patches):
+        by_shape.setdefault((p.shape, p.dtype), []).append(i)
+    for (_, pdt), idx in by_shape.items():
+        P = np.stack([patches[i] for i in idx])
+        Rh = np.stack([rhos[i] for i in idx])
+        core = Rh <= np.maximum(0.5 * R[idx], 1.0)[:, None]
+        cnt = core.sum(axis=1)
+        hit = (core & (P >= pdt.type(vext))).sum(axis=1)
+        out[idx] = np.where(cnt > 0, hit / np.maximum(cnt, 1), 0.0)
+    return out
+
+
 def _classify(
     ref, img, sig_img, field, shape, pol, pol_source, drange, s, noise_ov, *,
     snr_min, roundness_min, shape_excess_max, edge_margin_px,
@@ -1108,10 +1137,7 @@ def _classify(
     moved = np.hypot(*(c - ref["start"]).T)
     # saturation: the BB's core sits at the image's extreme value (clipped)
     vext = float(sig_img.max())
-    sat_frac = np.array([
-        float(np.mean(core >= vext)) if (core := p[r <= max(0.5 * Ri, 1.0)]).size else 0.0
-        for p, r, Ri in zip(ref["patch"], ref["rho"], R)
-    ])
+    sat_frac = _core_fraction_at(ref["patch"], ref["rho"], R, vext)
 
     n = len(c)
     reason: list[str | None] = [None] * n
@@ -1202,6 +1228,9 @@ def _classify(
 _FIT_BG_TERMS = 10
 #: when a dict, each fit group appends its final Jacobian, mask and model (benchmarks: CRLB)
 _FIT_TRACE: dict | None = None
+#: when a list, the fit uses the whole Jacobian for its normal equations and appends the block
+#: and the dense ones (tests: the block form is the same system)
+_FIT_DENSE_NORMAL: list | None = None
 #: shadows closer than this (fitted radii) are touching: their blurred rims overlap
 TOUCH_GAP_PX = 1.0
 #: Levenberg-Marquardt trials per iteration (damping raised after a rejected step)
@@ -1300,7 +1329,9 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     # background basis: cubic a(p), plane b(p); coordinates scaled for conditioning
     u, v = gx / half, gy / half
     A = np.stack([np.ones_like(u), u, v, u * u, u * v, v * v, u**3, u * u * v, u * v * v, v**3], axis=1)
-    A = A[:, :_FIT_BG_TERMS]
+    A = np.ascontiguousarray(A[:, :_FIT_BG_TERMS])
+    tri_i, tri_j = np.triu_indices(A.shape[1])
+    AA = np.ascontiguousarray(A[:, tri_i] * A[:, tri_j])  # products of basis pairs, (M, na (na + 1) / 2)
     na, nb = A.shape[1], 1
 
     # the blurred radial profile on a fine grid (FFT convolution, the Gaussian's transform is
@@ -1324,7 +1355,7 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         pos = rho / step_u
         i0 = np.minimum(pos.astype(np.int64), L // 2 - 2)
         fr = pos - i0
-        flat = i0 + (np.arange(n) * L)[:, None]
+        flat = i0 + (np.arange(len(ox)) * L)[:, None]
 
         def at(tab):  # linear interpolation; flat take() is several times faster than 2-D indexing
             t = tab.ravel()
@@ -1366,12 +1397,27 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     def primary(lin):
         return lin[:, :na] @ A.T - lin[:, na:]
 
+    def normal_lin(Q, Wt, rhs):
+        # J^T W J and J^T W rhs of the linear columns [A (1 - Q), Q] without forming them: A is
+        # shared by all BBs, so each block is one (N, M) x (M, na) product
+        P1 = 1.0 - Q
+        w1 = Wt * P1
+        H = np.empty((n, na + nb, na + nb))
+        hh = (w1 * P1) @ AA  # (N, na (na + 1) / 2): the upper triangle
+        H[:, tri_i, tri_j] = hh
+        H[:, tri_j, tri_i] = hh
+        hq = (w1 * Q) @ A
+        H[:, :na, na] = hq
+        H[:, na, :na] = hq
+        H[:, na, na] = np.sum(Wt * Q * Q, axis=1)
+        g = np.empty((n, na + nb))
+        g[:, :na] = (w1 * rhs) @ A
+        g[:, na] = np.sum(Wt * Q * rhs, axis=1)
+        return H, g, w1
+
     def solve_linear(Q, Wt):
-        Jl = lin_cols(Q)
-        JW = Jl * Wt[..., None]
-        JWt = JW.transpose(0, 2, 1)
-        H = JWt @ Jl + np.eye(na + nb)[None] * 1e-9
-        g = (JWt @ d[..., None])[..., 0]
+        H, g, _ = normal_lin(Q, Wt, d)
+        H += np.eye(na + nb)[None] * 1e-9
         return np.linalg.solve(H, g[..., None])[..., 0]
 
     Q, = profile(ox, oy, R, sg, k, derivs=False)
@@ -1406,28 +1452,50 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
             m = m & ~bad
             Wt = weights(mod)
             cur = cost(res, Wt)
-        J = np.concatenate([
-            np.stack([-bq * Qx, -bq * Qy, -bq * QR, -bq * Qs, -bq * Qk], axis=2),
-            lin_cols(Q),
-        ], axis=2)
-        JW = J * Wt[..., None]
-        JWt = JW.transpose(0, 2, 1)
-        H = JWt @ J
-        g = (JWt @ res[..., None])[..., 0]
+        if _FIT_DENSE_NORMAL is not None:  # reference: the whole Jacobian (tests compare the two)
+            J = np.concatenate([np.stack([-bq * Qx, -bq * Qy, -bq * QR, -bq * Qs, -bq * Qk], axis=2),
+                                lin_cols(Q)], axis=2)
+            JWt = (J * Wt[..., None]).transpose(0, 2, 1)
+            H_ref, g_ref = JWt @ J, (JWt @ res[..., None])[..., 0]
+        # normal equations by blocks (the (N, M, 16) Jacobian is never formed)
+        Jn = np.stack([Qx, Qy, QR, Qs, Qk], axis=1)  # (N, 5, M)
+        Jn *= -bq[:, None, :]
+        JnW = Jn * Wt[:, None, :]
+        Hl, gl, w1 = normal_lin(Q, Wt, res)
+        H = np.empty((n, npar, npar))
+        H[:, :5, :5] = JnW @ Jn.transpose(0, 2, 1)
+        hnl = (Jn * w1[:, None, :]) @ A  # (N, 5, na)
+        H[:, :5, 5:5 + na] = hnl
+        H[:, 5:5 + na, :5] = hnl.transpose(0, 2, 1)
+        hnq = JnW @ Q[..., None]  # (N, 5, 1)
+        H[:, :5, 5 + na:] = hnq
+        H[:, 5 + na:, :5] = hnq.transpose(0, 2, 1)
+        H[:, 5:, 5:] = Hl
+        g = np.empty((n, npar))
+        g[:, :5] = (JnW @ res[..., None])[..., 0]
+        g[:, 5:] = gl
+        if _FIT_DENSE_NORMAL is not None:
+            _FIT_DENSE_NORMAL.append((H, g, H_ref, g_ref))
+            H, g = H_ref, g_ref
         dg = np.einsum("nii->ni", H)
         done = np.zeros(n, bool)
         moved_xy = np.zeros(n)
         for _ in range(_LM_TRIALS):
             # each trial steps from this iteration's point, for the BBs whose step was not taken yet
-            Hd = H + (lam[:, None] * np.maximum(dg, 1e-12))[:, :, None] * np.eye(npar)[None] + np.eye(npar)[None] * 1e-12
-            step = np.linalg.solve(Hd, g[..., None])[..., 0]
+            # (every row is independent: only the BBs still trying are evaluated)
+            sub = np.nonzero(~done)[0]
+            Hd = H[sub] + (lam[sub, None] * np.maximum(dg[sub], 1e-12))[:, :, None] * np.eye(npar)[None] \
+                + np.eye(npar)[None] * 1e-12
+            step = np.zeros((n, npar))
+            step[sub] = np.linalg.solve(Hd, g[sub][..., None])[..., 0]
             nox, noy = ox + step[:, 0], oy + step[:, 1]
             nR = np.clip(R + step[:, 2], 0.5 * r0, 1.5 * r0)
             nsg = np.clip(sg + step[:, 3], 0.3, 4.0)
             nk = np.clip(k + step[:, 4], 0.05, 8.0)
             nlin = lin + step[:, 5:]
-            Qn, = profile(nox, noy, nR, nsg, nk, derivs=False)
-            new = cost(d - model(nlin, Qn), Wt)
+            Qn, = profile(nox[sub], noy[sub], nR[sub], nsg[sub], nk[sub], derivs=False)
+            new = np.full(n, np.inf)
+            new[sub] = cost(d[sub] - model(nlin[sub], Qn), Wt[sub])
             better = (new <= cur) & ~done
             moved_xy = np.where(better, np.hypot(step[:, 0], step[:, 1]), moved_xy)
             ox = np.where(better, nox, ox); oy = np.where(better, noy, oy)

@@ -281,3 +281,49 @@ def test_masked_median_equals_nanmedian():
             warnings.simplefilter("ignore", RuntimeWarning)
             ref = np.nanmedian(np.where(m, v, np.nan), axis=1)
         np.testing.assert_array_equal(_masked_median(v, m), ref)
+
+
+def test_fit_block_normal_equations_equal_the_dense_jacobian():
+    # the fit builds J^T W J and J^T W r block by block; the reference forms the whole (N, M, 16)
+    # Jacobian. Same system to rounding, and the same fitted centres
+    import carmcheck.detect as D
+
+    rng = np.random.default_rng(12)
+    centres = grid(n=3, step=100, start=70, rng=rng)
+    radii = np.where(np.arange(len(centres)) % 2 == 0, 7.0, 15.0)
+    img = synth((300, 300), centres, radii, shading=0.6, mu_per_px=0.25, blur=0.85, offset=300.0,
+                I0=3000.0, rng=rng)
+    start = centres + rng.uniform(-0.3, 0.3, centres.shape)
+    kw = dict(zero_level=0.0, inside=None, others_xy=start, others_r=radii)
+    fast = D._fit_profile(-img.astype(np.float64), start, radii * 1.05, **kw)
+    D._FIT_DENSE_NORMAL = []
+    try:
+        ref = D._fit_profile(-img.astype(np.float64), start, radii * 1.05, **kw)
+        systems = D._FIT_DENSE_NORMAL
+    finally:
+        D._FIT_DENSE_NORMAL = None
+    assert systems
+    for H, g, H_ref, g_ref in systems:
+        np.testing.assert_allclose(H, H_ref, rtol=1e-9, atol=1e-9 * np.abs(H_ref).max())
+        np.testing.assert_allclose(g, g_ref, rtol=1e-9, atol=1e-9 * np.abs(g_ref).max())
+    np.testing.assert_allclose(fast["centre"], ref["centre"], atol=1e-8)
+
+
+def test_core_fraction_equals_the_per_blob_form():
+    # saturation fraction of the core, stacked by patch size, against the per-blob expression
+    from carmcheck.detect import _core_fraction_at
+
+    g = np.random.default_rng(4)
+    for _ in range(20):
+        R = g.uniform(0.5, 20, 25)
+        patches, rhos = [], []
+        for i in range(25):
+            size = int(g.choice([9, 25, 49]))
+            p = g.integers(0, 5, size).astype(np.float32) + np.float32(0.1)
+            r = g.uniform(0, 30, size).astype(np.float32)
+            r[:2] = np.float32(max(0.5 * R[i], 1.0))  # on the boundary
+            patches.append(p)
+            rhos.append(r)
+        ref = np.array([float(np.mean(c >= 4.1)) if (c := p[r <= max(0.5 * Ri, 1.0)]).size else 0.0
+                        for p, r, Ri in zip(patches, rhos, R)])
+        np.testing.assert_array_equal(_core_fraction_at(patches, rhos, R, 4.1), ref)
