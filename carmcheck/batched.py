@@ -767,6 +767,13 @@ def solve_pnp_batch(
             acc = G[:N, k, None] * st.eu
             acc += G[N:, k, None] * st.ev
             step[:, k] = -_sum_points(acc)
+        # the linear model moves image points by -a dtau_z where the projection gives
+        # a / (1 + dtau_z) - a: scaling the translation step by 1 / (1 - dtau_z) makes a point
+        # at the mean depth land where the linear model put it. A focal-length change is mostly
+        # a change of depth, so this halves the error left by the shared step
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q = 1.0 / (1.0 - step[:, 5])
+        step[:, 3:] *= q[:, None]
         damp = st.damp.copy()
         _try_step(st, step, X, step_tol)
         st.damp = damp  # the shared step is undamped: it says nothing about the damping
@@ -1439,7 +1446,10 @@ def _score(X_true, ev, fs, cxs, cys, Rs, ts, reg=None):
             dv = py * inv
             dv += cys[v]
             dv -= obs[v][1]
-            reproj.append(_sum_points(np.hypot(du, dv)) / M)
+            du *= du
+            dv *= dv
+            du += dv
+            reproj.append(_sum_points(np.sqrt(du, out=du)) / M)  # np.hypot is ~7x slower
     scored = finite & in_front
     if not scored.all():
         x = [np.where(scored, c, X_true[:, i, None]) for i, c in enumerate(x)]
@@ -1488,7 +1498,10 @@ def _score_fit_registration(X_true, ev, fs, cxs, cys, Rs, ts, X_reg, reg_obs):
             dv = py[:M] * inv
             dv += cys[v]
             dv -= obs[v][1][:M]
-            reproj.append(_sum_points(np.hypot(du, dv)) / M)
+            du *= du
+            dv *= dv
+            du += dv
+            reproj.append(_sum_points(np.sqrt(du, out=du)) / M)  # np.hypot is ~7x slower
     scored = finite & in_front
     X_both = np.vstack([X_true, X_reg])
     if not scored.all():
