@@ -31,13 +31,16 @@ trial's perturbed intrinsics. When every trial starts from the same baseline pos
 Gauss-Newton step shares its Jacobian (one 6 x 2N matrix for all trials).
 
 Layout and reproducibility: inside the engine per-point arrays are point-major, (N, T), so a
-trial's parameters broadcast along the long contiguous axis. Sums over points use a fixed
-pairwise order (:func:`_sum_points`), products are written out rather than left to BLAS, settled
+trial's parameters broadcast along the long contiguous axis. Sums over points are added row by
+row in point order (:func:`_sum_points`), products are written out rather than left to BLAS, settled
 trials and points are frozen and no batch is ever a single trial: a trial's result is then the
 same bits whatever batch, chunk or process it runs in, which is what makes ``--jobs N`` return
 exactly what ``--jobs 1`` returns.
 
 Everything is float64. :func:`run_level_batched` processes trials in chunks to bound memory.
+Speed: the work is thousands of elementwise passes over (points x trials) arrays, so what counts
+is fewer passes and no page faults per temporary (:func:`_tune_allocator`); the 6x6 solves are a
+hand-written batched LDL^T, the shared first step is perspective-corrected (fewer iterations).
 """
 
 from __future__ import annotations
@@ -75,9 +78,9 @@ DEFAULT_STEP_TOL = 1e-9
 _MU0, _MU_MIN, _MU_MAX, _MU_GN = 1e-6, 1e-15, 1e8, 1e-2
 #: rounding allowance when comparing a trial's cost before and after a step (normalised units)
 _COST_RTOL, _COST_ATOL = 1e-10, 1e-28
-#: triangulation: Rayleigh-quotient updates until a point moves less than this (mm). The updates
-#: converge quadratically (each error ~0.02/mm times the previous one squared), so the point kept
-#: is ~1e-14 mm from the exact DLT answer once the step before it was this small
+#: triangulation: fixed-point updates until a point moves less than this (mm). They contract by
+#: ~lambda |C^-1| per step (tiny when the rays nearly meet: 3-4 steps), and at 1e-8 mm the point
+#: kept is ~1e-12 mm from the SVD answer of geometry.triangulate (1e-6 mm left ~2e-10 mm)
 _TRI_MAX_ITER, _TRI_TOL_MM = 12, 1e-8
 #: trials x points per chunk, so the working arrays stay in cache
 _CHUNK_POINTS = 64_000
@@ -317,9 +320,10 @@ class _Batch:
         """Normalised coordinates, residuals and cost of poses ``(R, t)`` for these trials."""
         P = _camera_points_pm(R, t, X)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            inv = 1.0 / P[2]
-            a = P[0] * inv
-            b = P[1] * inv
+            # in place in P: a, b and w are its three planes (fewer fresh temporaries)
+            inv = np.divide(1.0, P[2], out=P[2])
+            a = np.multiply(P[0], inv, out=P[0])
+            b = np.multiply(P[1], inv, out=P[1])
             inv *= self.depth
             eu = a - self.mu_t
             ev = b - self.mv_t
@@ -848,11 +852,14 @@ def triangulate_batch(P: list[np.ndarray], points_px: list[np.ndarray]) -> np.nd
 
     The same estimator as :func:`carmcheck.geometry.triangulate`: rows ``x P3 - P1`` and
     ``y P3 - P2`` of every view scaled to unit norm, homogeneous solution = the eigenvector of the
-    smallest eigenvalue of ``A^T A`` (the smallest right singular vector of ``A``). It is found by
-    solving ``(C - lambda I) x = -c`` for the inhomogeneous point with ``lambda`` updated to the
-    Rayleigh quotient (``A^T A = [[C, c], [c^T, beta]]``) until the points stop moving (four or
-    five solves; the first, ``lambda = 0``, is plain inhomogeneous least squares, which differs
-    from the DLT's answer by up to ~0.5 mm when the rays do not meet).
+    smallest eigenvalue of ``A^T A`` (the smallest right singular vector of ``A``). With
+    ``A^T A = [[C, c], [c^T, beta]]`` the eigenvector is ``(x, 1)`` with ``(C - lambda I) x = -c``;
+    starting from plain inhomogeneous least squares (``lambda = 0``, which differs from the DLT's
+    answer by up to ~0.5 mm when the rays do not meet), ``x <- x0 + lambda C^-1 x`` with
+    ``lambda`` the Rayleigh quotient is iterated until the points stop moving (3-4 steps of one
+    symmetric 3x3 product each, ``C^-1`` formed once). It converges when ``lambda`` is small
+    against ``C``'s eigenvalues -- rays that nearly meet, as in every scored trial; for wildly
+    inconsistent rays compare with :func:`carmcheck.geometry.triangulate`.
 
     Parameters
     ----------
@@ -883,25 +890,35 @@ def _obs_pm(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _triangulate_pm(P: list[np.ndarray], obs: list[tuple[np.ndarray, np.ndarray]]):
     """:func:`triangulate_batch` on point-major arrays: the three coordinates, (M, T) each."""
     B: dict[tuple[int, int], np.ndarray] = {}
+    tmp = None
     for Pv, (ox, oy) in zip(P, obs):
         T = Pv.shape[0]
         Pc = np.ascontiguousarray(Pv.reshape(T, 12).T)  # (12, T): row-major entries of P
         for x, base in ((ox, 0), (oy, 1)):
-            r = [x * Pc[8 + j] - Pc[4 * base + j] for j in range(4)]
+            # in place where possible: fewer fresh temporaries, the same arithmetic
+            r = []
+            for j in range(4):
+                rj = x * Pc[8 + j]
+                rj -= Pc[4 * base + j]
+                r.append(rj)
+            if tmp is None:
+                tmp = np.empty_like(r[0])
             n2 = r[0] * r[0]
             for j in range(1, 4):
-                n2 += r[j] * r[j]
+                np.multiply(r[j], r[j], out=tmp)
+                n2 += tmp
             with np.errstate(divide="ignore", invalid="ignore"):
-                inv = 1.0 / np.sqrt(n2)
+                np.sqrt(n2, out=n2)
+                np.divide(1.0, n2, out=n2)
             for rj in r:
-                rj *= inv
+                rj *= n2
             for i in range(4):
                 for j in range(i, 4):
-                    term = r[i] * r[j]
                     if (i, j) in B:
-                        B[i, j] += term
+                        np.multiply(r[i], r[j], out=tmp)
+                        B[i, j] += tmp
                     else:
-                        B[i, j] = term
+                        B[i, j] = r[i] * r[j]
     c00, c01, c02, c03 = B[0, 0], B[0, 1], B[0, 2], B[0, 3]
     c11, c12, c13 = B[1, 1], B[1, 2], B[1, 3]
     c22, c23, c33 = B[2, 2], B[2, 3], B[3, 3]
