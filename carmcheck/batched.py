@@ -968,6 +968,21 @@ def _triangulate_pm(P: list[np.ndarray], obs: list[tuple[np.ndarray, np.ndarray]
                 done |= ~(change > _TRI_TOL_MM)
             if done.all():
                 break
+        if not done.all():
+            # not settled (rays far from meeting: the iteration contracts too slowly or not at
+            # all): the smallest eigenvector of those points' 4x4 A^T A, one LAPACK call each
+            m, k = np.nonzero(~done)
+            A = np.empty((m.size, 4, 4))
+            for i in range(4):
+                for j in range(i, 4):
+                    A[:, i, j] = A[:, j, i] = np.broadcast_to(B[i, j], done.shape)[m, k]
+            x0, x1, x2 = (np.array(np.broadcast_to(c, done.shape)) for c in (x0, x1, x2))
+            fin = np.isfinite(A).all(axis=(1, 2))
+            v = np.full((m.size, 4), np.nan)
+            if fin.any():
+                v[fin] = np.linalg.eigh(A[fin])[1][:, :, 0]
+            for c, xi in zip((x0, x1, x2), range(3)):
+                c[m, k] = v[:, xi] / v[:, 3]
     return x0, x1, x2
 
 

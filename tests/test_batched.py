@@ -236,6 +236,24 @@ def test_triangulate_batch_is_the_reference_dlt(rng):
         np.testing.assert_allclose(got[i], want, rtol=0, atol=1e-9)
 
 
+def test_triangulate_batch_is_the_dlt_also_for_rays_far_from_meeting(rng):
+    """Baseline poses with badly wrong K: rays miss by centimetres; still the SVD's answer."""
+    T, M = 20, 32
+    X = rng.uniform(-45, 45, size=(M, 3))
+    poses = [(np.eye(3), np.array([0, 0, 600.0])), (g.rotation_y(-np.pi / 2), np.array([0, 0, 600.0]))]
+    Ps, obs = [], []
+    for R, t in poses:
+        obs.append(g.project(g.intrinsics(4800, 511.5, 511.5), R, t, X) + rng.normal(0, 0.3, (T, M, 2)))
+        Ks = [g.intrinsics(4800 + rng.uniform(-700, 700), 511.5 + rng.uniform(-200, 200),
+                           511.5 + rng.uniform(-200, 200)) for _ in range(T)]
+        Ps.append(np.stack([g.projection_matrix(k, R, t) for k in Ks]))
+    got = B.triangulate_batch(Ps, obs)
+    for i in range(T):
+        P = [Ps[0][i], Ps[1][i]]
+        want = g.triangulate([np.eye(3)] * 2, [p[:, :3] for p in P], [p[:, 3] for p in P], [obs[0][i], obs[1][i]])
+        np.testing.assert_allclose(got[i], want, rtol=0, atol=1e-7)
+
+
 def test_kabsch_batch_matches_geometry_and_guards_reflections(rng):
     T, M = 10, 15
     target = rng.uniform(-50, 50, size=(M, 3))
