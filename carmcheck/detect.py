@@ -33,6 +33,7 @@ The result is deterministic: no randomness, stable sorts, bbs ordered by (y, x).
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Literal
 
@@ -613,9 +614,8 @@ def detect_bbs(
         # (a centre found at the wrong scale may be off by an overview pixel or two)
         best = _overview_contrast(norm, blobs)
         base = blobs.copy()
-        nbl = len(base)
         for f in (0.7, 0.5, 0.35):
-            # the 9 shifts of one scale in one call (same patch size, so the same sums)
+            # the 9 shifts of one scale in one call (the same sizes: masks shared)
             trials = []
             for oy in (-1, 0, 1):
                 for ox in (-1, 0, 1):
@@ -624,9 +624,9 @@ def detect_bbs(
                     trial[:, 0] += oy * np.maximum(1.0, f * base[:, 2])
                     trial[:, 1] += ox * np.maximum(1.0, f * base[:, 2])
                     trials.append(trial)
-            con_all = _overview_contrast(norm, np.concatenate(trials))
+            con_all = _overview_contrast(norm, trials[0], centres=np.stack([t[:, :2] for t in trials]))
             for t, trial in enumerate(trials):
-                con_f = con_all[t * nbl:(t + 1) * nbl]
+                con_f = con_all[t]
                 better = con_f > best
                 best = np.where(better, con_f, best)
                 blobs[better] = trial[better]
@@ -762,24 +762,32 @@ def _single_thread_blas():
     return threadpool_limits(limits=1, user_api="blas")
 
 
-def _overview_contrast(norm: np.ndarray, blobs: np.ndarray, *, ring_only: bool = False) -> np.ndarray:
+def _overview_contrast(
+    norm: np.ndarray, blobs: np.ndarray, *, ring_only: bool = False, centres: np.ndarray | None = None,
+) -> np.ndarray:
     """Mean of ``norm`` inside each blob minus the mean on a ring around it (or the ring's mean
-    alone with ``ring_only``), (N,) ndarray."""
+    alone with ``ring_only``), (N,) ndarray.
+
+    With ``centres`` (S, N, 2) (row, col), the blobs' sizes are evaluated at S sets of centres
+    at once (the masks are shared), (S, N) ndarray.
+    """
     oh, ow = norm.shape
     r = blobs[:, 2] * math.sqrt(2.0)
     half = int(math.ceil(2.2 * r.max())) + 1
     off = np.arange(-half, half + 1)
-    iy = np.rint(blobs[:, 0]).astype(np.int64)
-    ix = np.rint(blobs[:, 1]).astype(np.int64)
-    rows = np.clip(iy[:, None] + off[None, :], 0, oh - 1)
-    cols = np.clip(ix[:, None] + off[None, :], 0, ow - 1)
-    p = norm[rows[:, :, None], cols[:, None, :]]
+    cen = blobs[None, :, :2] if centres is None else centres
+    iy = np.rint(cen[..., 0]).astype(np.int64)
+    ix = np.rint(cen[..., 1]).astype(np.int64)
+    rows = np.clip(iy[..., None] + off, 0, oh - 1)
+    cols = np.clip(ix[..., None] + off, 0, ow - 1)
+    p = norm[rows[..., :, None], cols[..., None, :]]  # (S, N, P, P)
     rho = np.hypot(off[None, :, None], off[None, None, :]) / r[:, None, None]
     inner = rho <= 0.7
     ring = (rho >= 1.5) & (rho <= 2.2)
-    mi = np.sum(p * inner, axis=(1, 2)) / np.maximum(inner.sum(axis=(1, 2)), 1)
-    mo = np.sum(p * ring, axis=(1, 2)) / np.maximum(ring.sum(axis=(1, 2)), 1)
-    return mo if ring_only else mi - mo
+    mi = np.sum(p * inner, axis=(-2, -1)) / np.maximum(inner.sum(axis=(1, 2)), 1)
+    mo = np.sum(p * ring, axis=(-2, -1)) / np.maximum(ring.sum(axis=(1, 2)), 1)
+    out = mo if ring_only else mi - mo
+    return out[0] if centres is None else out
 
 
 def _ring_step(norm: np.ndarray, blobs: np.ndarray) -> np.ndarray:
@@ -872,6 +880,34 @@ def _refine(
     return out
 
 
+@functools.lru_cache(maxsize=32)
+def _patch_basis(half: int, background_order: int):
+    """Pixel offsets and basis matrices of a (2 half + 1)^2 refinement patch, float32 (cached:
+    the same few patch sizes recur in every image; callers must not modify them).
+
+    Returns gx, gy (P*P,), the centroid basis [1, x, y], the second-moment basis, the background
+    polynomial basis (coordinates scaled by ``half`` for conditioning; a plane leaves the
+    curvature of anatomy-like backgrounds, whose odd part biases large BBs) and the products of
+    its pairs of columns (P*P, nb (nb + 1) / 2).
+    """
+    F = np.float32
+    off_i = np.arange(-half, half + 1)
+    gy, gx = np.meshgrid(off_i.astype(F), off_i.astype(F), indexing="ij")
+    gx, gy = gx.ravel(), gy.ravel()
+    basis = np.stack([np.ones_like(gx), gx, gy], axis=1)
+    quad = np.stack([np.ones_like(gx), gx, gy, gx * gx, gx * gy, gy * gy], axis=1)
+    u, v = gx / half, gy / half
+    terms = [np.ones_like(u)]
+    for deg in range(1, background_order + 1):
+        terms += [u ** (deg - k) * v**k for k in range(deg + 1)]
+    bmodel = np.stack(terms, axis=1)
+    pair_i, pair_j = np.triu_indices(bmodel.shape[1])
+    cross = bmodel[:, pair_i] * bmodel[:, pair_j]
+    for a in (gx, gy, basis, quad, bmodel, cross):
+        a.flags.writeable = False
+    return gx, gy, basis, quad, bmodel, cross
+
+
 def _refine_group(
     sig: np.ndarray, c0: np.ndarray, r0: np.ndarray, *, half: int, max_iter: int,
     zero_level: float | None = None, background_order: int = 3,
@@ -899,10 +935,7 @@ def _refine_group(
     off_i = np.arange(-half, half + 1)
     P = off_i.size
     F = np.float32  # pixel arrays in single precision (memory bandwidth); sums and solves in double
-    gy, gx = np.meshgrid(off_i.astype(F), off_i.astype(F), indexing="ij")
-    gx, gy = gx.ravel(), gy.ravel()  # pixel offsets from the patch centre, (P*P,)
-    basis = np.stack([np.ones_like(gx), gx, gy], axis=1)  # (P*P, 3)
-    quad = np.stack([np.ones_like(gx), gx, gy, gx * gx, gx * gy, gy * gy], axis=1)
+    gx, gy, basis, quad, bmodel, cross = _patch_basis(half, background_order)
     c = c0.astype(np.float64).copy()
     R = np.minimum(r0.astype(np.float64), r_cap)
     start = c.copy()
@@ -926,16 +959,8 @@ def _refine_group(
         dy = gy[None, :] - oy
         return dx, dy, np.hypot(dx, dy)
 
-    # background model over the annulus: a quadratic surface (a plane leaves the curvature of
-    # anatomy-like backgrounds, whose odd part biases large BBs)
-    u, v = gx / half, gy / half  # scaled for conditioning
-    terms = [np.ones_like(u)]
-    for deg in range(1, background_order + 1):
-        terms += [u ** (deg - k) * v**k for k in range(deg + 1)]
-    bmodel = np.stack(terms, axis=1)
     nb = bmodel.shape[1]
     pair_i, pair_j = np.triu_indices(nb)
-    cross = (bmodel[:, pair_i] * bmodel[:, pair_j])  # (P*P, nb(nb+1)/2)
 
     def plane(patch, m):
         mf = m.astype(F)
@@ -1319,13 +1344,18 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     if inside is not None:
         m &= inside[rows, cols]
     # neighbouring candidates' shadows (and their blur) are no part of this BB's background
-    for j in range(len(others_xy)):
-        dj = np.hypot(others_xy[j, 0] - c0[:, 0], others_xy[j, 1] - c0[:, 1])
-        near = (dj > 0.5 * r0) & (dj < half + others_r[j] + 4.0)
-        for i in np.nonzero(near)[0]:
-            px = ix[i] + gx - others_xy[j, 0]
-            py = iy[i] + gy - others_xy[j, 1]
-            m[i] &= np.hypot(px, py) > 1.05 * others_r[j] + 3.0
+    oxy = np.asarray(others_xy, dtype=float).reshape(-1, 2)
+    orr = np.asarray(others_r, dtype=float)
+    dj = np.hypot(oxy[:, 0, None] - c0[None, :, 0], oxy[:, 1, None] - c0[None, :, 1])  # (K, N)
+    near = (dj > 0.5 * r0[None, :]) & (dj < half + orr[:, None] + 4.0)
+    pj, pi = np.nonzero(near)  # (neighbour, BB) pairs
+    if len(pi):
+        px = (ix[pi, None] + gx[None, :]) - oxy[pj, 0, None]
+        py = (iy[pi, None] + gy[None, :]) - oxy[pj, 1, None]
+        covered = np.hypot(px, py) <= (1.05 * orr[pj] + 3.0)[:, None]
+        hit = np.zeros_like(m)
+        np.logical_or.at(hit, pi, covered)
+        m &= ~hit
     # background basis: cubic a(p), plane b(p); coordinates scaled for conditioning
     u, v = gx / half, gy / half
     A = np.stack([np.ones_like(u), u, v, u * u, u * v, v * v, u**3, u * u * v, u * v * v, v**3], axis=1)
