@@ -82,6 +82,8 @@ _COST_RTOL, _COST_ATOL = 1e-10, 1e-28
 #: ~lambda |C^-1| per step (tiny when the rays nearly meet: 3-4 steps), and at 1e-8 mm the point
 #: kept is ~1e-12 mm from the SVD answer of geometry.triangulate (1e-6 mm left ~2e-10 mm)
 _TRI_MAX_ITER, _TRI_TOL_MM = 12, 1e-8
+#: steps every point takes before the test (all settle at the third in the paper's study)
+_TRI_MIN_ITER = 3
 #: trials x points per chunk, so the working arrays stay in cache
 _CHUNK_POINTS = 64_000
 #: a 2D point set counts as possibly collinear below this singular-value ratio; the reference's
@@ -943,7 +945,7 @@ def _triangulate_pm(P: list[np.ndarray], obs: list[tuple[np.ndarray, np.ndarray]
         x0, x1, x2 = b0, b1, b2
         lam = (c03 * b0 + c13 * b1 + c23 * b2 + c33) / (b0 * b0 + b1 * b1 + b2 * b2 + 1.0)
         done = None
-        for _ in range(_TRI_MAX_ITER):
+        for it in range(_TRI_MAX_ITER):
             l0, l1, l2 = lam * x0, lam * x1, lam * x2
             y0 = k00 * l0 + k01 * l1 + k02 * l2
             y0 += b0
@@ -954,6 +956,9 @@ def _triangulate_pm(P: list[np.ndarray], obs: list[tuple[np.ndarray, np.ndarray]
             # Rayleigh quotient of (y, 1): C y = -c + lam x, so y^T C y = lam x.y - c.y
             num = l0 * y0 + l1 * y1 + l2 * y2 + c03 * y0 + c13 * y1 + c23 * y2 + c33
             lam_new = num / (y0 * y0 + y1 * y1 + y2 * y2 + 1.0)
+            if it + 1 < _TRI_MIN_ITER:  # every point takes these: no test, nothing to freeze
+                x0, x1, x2, lam = y0, y1, y2, lam_new
+                continue
             change = np.abs(y0 - x0) + np.abs(y1 - x1) + np.abs(y2 - x2)
             # a point that has settled stays as it is (its value then depends on its own
             # iterates only, never on how long the rest of the batch takes); NaN counts as settled
@@ -1421,12 +1426,18 @@ def _kabsch_pm(x: list[np.ndarray], X_true: np.ndarray) -> tuple[np.ndarray, np.
 
 def _rigid_pm(R: np.ndarray, t: np.ndarray, x: list[np.ndarray]) -> list[np.ndarray]:
     """``R x + t`` for point-major coordinates (3 of (M, T)), per-trial R (T, 3, 3), t (T, 3)."""
+    T = R.shape[0]
+    Rc = np.ascontiguousarray(R.reshape(T, 9).T)  # contiguous rows broadcast faster
+    tc = np.ascontiguousarray(t.T)
     out = []
+    tmp = np.empty(np.broadcast_shapes(x[0].shape, (T,)))
     for i in range(3):
-        y = x[0] * R[:, i, 0]
-        y += x[1] * R[:, i, 1]
-        y += x[2] * R[:, i, 2]
-        y += t[:, i]
+        y = x[0] * Rc[3 * i]
+        np.multiply(x[1], Rc[3 * i + 1], out=tmp)
+        y += tmp
+        np.multiply(x[2], Rc[3 * i + 2], out=tmp)
+        y += tmp
+        y += tc[i]
         out.append(y)
     return out
 
