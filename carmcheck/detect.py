@@ -1110,9 +1110,12 @@ def _radial_misfit(res: np.ndarray, rho: np.ndarray, R: np.ndarray) -> np.ndarra
     cnt = np.bincount(flat[m], minlength=n * nb).reshape(n, nb)
     tot = np.bincount(flat[m], weights=res[m], minlength=n * nb).reshape(n, nb)
     prof = tot / np.maximum(cnt, 1)
-    for j in range(1, nb):  # empty bins take the previous bin's value
-        empty = cnt[:, j] == 0
-        prof[empty, j] = prof[empty, j - 1]
+    # empty bins take the previous bin's value (forward fill: the last non-empty bin at or
+    # before each one, bin 0 keeping its own)
+    src = np.where(cnt > 0, np.arange(nb)[None, :], 0)
+    src[:, 0] = 0
+    src = np.maximum.accumulate(src, axis=1)
+    prof = np.take_along_axis(prof, src, axis=1)
     t = np.clip(rho / binw - 0.5, 0, nb - 1.000001)
     i0 = np.floor(t).astype(np.int64)
     fr = t - i0
@@ -1375,7 +1378,7 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     def profile(ox, oy, R, sg, k, derivs=True):
         dx = gx[None] - ox[:, None]
         dy = gy[None] - oy[:, None]
-        rho = np.hypot(dx, dy)
+        rho = np.sqrt(dx * dx + dy * dy)  # (np.hypot is ~2x slower; no overflow or underflow here)
         qn = np.abs(uu)[None, :] / R[:, None]
         ch = np.sqrt(np.clip(1.0 - qn * qn, 0.0, None))
         e = np.exp(-k[:, None] * ch)

@@ -327,3 +327,38 @@ def test_core_fraction_equals_the_per_blob_form():
         ref = np.array([float(np.mean(c >= 4.1)) if (c := p[r <= max(0.5 * Ri, 1.0)]).size else 0.0
                         for p, r, Ri in zip(patches, rhos, R)])
         np.testing.assert_array_equal(_core_fraction_at(patches, rhos, R, 4.1), ref)
+
+
+def test_radial_misfit_forward_fill_equals_the_bin_loop():
+    # empty radial bins take the previous bin's value: vectorised fill against the bin-by-bin loop
+    import math
+
+    from carmcheck.detect import _radial_misfit
+
+    def reference(res, rho, R):
+        n, binw = len(res), 0.5
+        m = rho <= 1.2 * R[:, None]
+        nb = int(math.ceil(float((1.2 * R).max()) / binw)) + 2
+        b = np.minimum((rho / binw).astype(np.int64), nb - 1)
+        flat = np.arange(n)[:, None] * nb + b
+        cnt = np.bincount(flat[m], minlength=n * nb).reshape(n, nb)
+        tot = np.bincount(flat[m], weights=res[m], minlength=n * nb).reshape(n, nb)
+        prof = tot / np.maximum(cnt, 1)
+        for j in range(1, nb):
+            empty = cnt[:, j] == 0
+            prof[empty, j] = prof[empty, j - 1]
+        t = np.clip(rho / binw - 0.5, 0, nb - 1.000001)
+        i0 = np.floor(t).astype(np.int64)
+        fr = t - i0
+        rows = np.arange(n)[:, None]
+        model = prof[rows, i0] * (1 - fr) + prof[rows, np.minimum(i0 + 1, nb - 1)] * fr
+        model = np.where(rho < binw, prof[:, :1], model)
+        e = np.where(m, res - model, 0.0)
+        return np.sqrt(np.sum(e**2, axis=1) / np.maximum(m.sum(axis=1), 1))
+
+    g = np.random.default_rng(5)
+    for _ in range(30):
+        res = g.normal(size=(7, 200)).astype(np.float32)
+        rho = (g.uniform(0, 20, (7, 200)) ** g.uniform(0.5, 2)).astype(np.float32)  # sparse bins
+        R = g.uniform(1, 15, 7)
+        np.testing.assert_array_equal(_radial_misfit(res, rho, R), reference(res, rho, R))
