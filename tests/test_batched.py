@@ -236,6 +236,20 @@ def test_triangulate_batch_is_the_reference_dlt(rng):
         np.testing.assert_allclose(got[i], want, rtol=0, atol=1e-9)
 
 
+def test_point_sums_are_row_by_row_whatever_the_batch(rng):
+    """_sum_points adds the points in order, each trial alone: the same bits in any batch."""
+    for N in (5, 33, 128):
+        full = rng.normal(size=(N, 3000)) * 10.0 ** rng.integers(-8, 8, size=(N, 1))
+        seq = full[0].copy()
+        for i in range(1, N):
+            seq += full[i]
+        assert np.array_equal(B._sum_points(full), seq)
+        for T in (1, 2, 3, 17, 1000):
+            for start in (0, 5):
+                sub = np.ascontiguousarray(full[:, start:start + T])
+                assert np.array_equal(B._sum_points(sub), seq[start:start + T])
+
+
 def test_triangulate_batch_is_the_dlt_also_for_rays_far_from_meeting(rng):
     """Baseline poses with badly wrong K: rays miss by centimetres; still the SVD's answer."""
     T, M = 20, 32
