@@ -880,10 +880,20 @@ def _refine(
     return out
 
 
-@functools.lru_cache(maxsize=32)
 def _patch_basis(half: int, background_order: int):
-    """Pixel offsets and basis matrices of a (2 half + 1)^2 refinement patch, float32 (cached:
-    the same few patch sizes recur in every image; callers must not modify them).
+    """Pixel offsets and basis matrices of a (2 half + 1)^2 refinement patch, float32, read-only.
+
+    Cached for the patch sizes of ordinary BBs (the same few recur in every image); the very
+    large patches of an extreme diameter range (up to hundreds of MB) are built each time.
+    """
+    if half <= 72:  # <= 5 MB each
+        return _patch_basis_cached(half, background_order)
+    return _patch_basis_cached.__wrapped__(half, background_order)
+
+
+@functools.lru_cache(maxsize=16)
+def _patch_basis_cached(half: int, background_order: int):
+    """:func:`_patch_basis`, built.
 
     Returns gx, gy (P*P,), the centroid basis [1, x, y], the second-moment basis, the background
     polynomial basis (coordinates scaled by ``half`` for conditioning; a plane leaves the
