@@ -790,11 +790,11 @@ def _overview_contrast(
     return out[0] if centres is None else out
 
 
-def _ring_step(norm: np.ndarray, blobs: np.ndarray) -> np.ndarray:
-    """RMS of the ring around each blob about a fitted plane, (N,) ndarray (``norm`` units).
+def _overview_patches(norm: np.ndarray, blobs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Square patches of the overview around each blob, out to 2.2 blob radii.
 
-    Large for a step edge (tissue or body edges answer the blob filter all along them), small
-    for a BB, even one sitting on a gradient.
+    Returns ``r`` (N,) blob radii, ``off`` (P,) pixel offsets and ``p`` (N, P, P) patches (edge
+    pixels repeated outside the image).
     """
     oh, ow = norm.shape
     r = blobs[:, 2] * math.sqrt(2.0)
@@ -804,8 +804,18 @@ def _ring_step(norm: np.ndarray, blobs: np.ndarray) -> np.ndarray:
     ix = np.rint(blobs[:, 1]).astype(np.int64)
     rows = np.clip(iy[:, None] + off[None, :], 0, oh - 1)
     cols = np.clip(ix[:, None] + off[None, :], 0, ow - 1)
+    return r, off, norm[rows[:, :, None], cols[:, None, :]]
+
+
+def _ring_step(norm: np.ndarray, blobs: np.ndarray) -> np.ndarray:
+    """RMS of the ring around each blob about a fitted plane, (N,) ndarray (``norm`` units).
+
+    Large for a step edge (tissue or body edges answer the blob filter all along them), small
+    for a BB, even one sitting on a gradient.
+    """
+    r, off, p = _overview_patches(norm, blobs)
     n = len(blobs)
-    p = norm[rows[:, :, None], cols[:, None, :]].reshape(n, -1)
+    p = p.reshape(n, -1)
     gy, gx = np.meshgrid(off.astype(float), off.astype(float), indexing="ij")
     gx, gy = gx.ravel(), gy.ravel()
     rho = np.hypot(gx, gy)[None, :] / r[:, None]
@@ -822,15 +832,7 @@ def _ring_step(norm: np.ndarray, blobs: np.ndarray) -> np.ndarray:
 
 def _overview_radius(norm: np.ndarray, blobs: np.ndarray) -> np.ndarray:
     """Half-maximum radius of each blob on the overview, assuming a sphere's chord profile (N,)."""
-    oh, ow = norm.shape
-    r = blobs[:, 2] * math.sqrt(2.0)
-    half = int(math.ceil(2.2 * r.max())) + 1
-    off = np.arange(-half, half + 1)
-    iy = np.rint(blobs[:, 0]).astype(np.int64)
-    ix = np.rint(blobs[:, 1]).astype(np.int64)
-    rows = np.clip(iy[:, None] + off[None, :], 0, oh - 1)
-    cols = np.clip(ix[:, None] + off[None, :], 0, ow - 1)
-    p = norm[rows[:, :, None], cols[:, None, :]]
+    r, off, p = _overview_patches(norm, blobs)
     rho = np.hypot(off[None, :, None], off[None, None, :]) / r[:, None, None]
     ring = (rho >= 1.5) & (rho <= 2.2)
     bg = np.sum(p * ring, axis=(1, 2)) / np.maximum(ring.sum(axis=(1, 2)), 1)
