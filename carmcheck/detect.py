@@ -182,6 +182,11 @@ class Detection(BaseModel):
         description="fit residual with the noise removed, relative to contrast (0 = perfectly round profile)"
     )
     field_distance_px: float = Field(description="distance of the centre inside the field edge")
+    centre_method: Literal["fit", "centroid"] = Field(
+        "centroid",
+        description="'fit': the forward-model fit gave the centre; 'centroid': the fit failed "
+        "(moved > 1.5 px, non-finite or non-positive) and the centre is the refined centroid",
+    )
 
 
 class Rejection(BaseModel):
@@ -711,7 +716,8 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
     bbs = []
     for i, b in enumerate(result.bbs):
         if fit["ok"][i]:
-            b = b.model_copy(update={"x": float(fit["centre"][i, 0]), "y": float(fit["centre"][i, 1])})
+            b = b.model_copy(update={"x": float(fit["centre"][i, 0]), "y": float(fit["centre"][i, 1]),
+                                     "centre_method": "fit"})
         bbs.append(b)
     rejected = [r for r in result.rejected if r.reason != "touching another blob"]
     if touching:
@@ -743,6 +749,7 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
                     fit_residual=float(ref["fit_rms"][fin][k] / max(abs(peak), 1e-12)),
                     shape_excess=0.0,
                     field_distance_px=float(result.field.inside_distance_px(fc[i:i + 1], result.shape)[0]),
+                    centre_method="fit",
                 ))
             else:
                 rejected.append(r)

@@ -362,3 +362,25 @@ def test_radial_misfit_forward_fill_equals_the_bin_loop():
         rho = (g.uniform(0, 20, (7, 200)) ** g.uniform(0.5, 2)).astype(np.float32)  # sparse bins
         R = g.uniform(1, 15, 7)
         np.testing.assert_array_equal(_radial_misfit(res, rho, R), reference(res, rho, R))
+
+
+
+def test_every_centre_says_how_it_was_found(rng, monkeypatch):
+    """Centres come from the forward-model fit; a BB whose fit fails keeps its centroid, flagged."""
+    from carmcheck import detect as d
+
+    centres = grid(n=3, rng=rng)
+    img = synth((400, 400), centres, np.full(len(centres), 9.0), rng=rng)
+    det = detect_bbs(img, diameter_px_range=(10, 30))
+    assert det.bbs and {b.centre_method for b in det.bbs} == {"fit"}
+
+    real_fit = d._fit_profile
+
+    def failing_fit(*args, **kw):
+        out = real_fit(*args, **kw)
+        out["ok"] = np.zeros_like(out["ok"])
+        return out
+
+    monkeypatch.setattr(d, "_fit_profile", failing_fit)
+    fallback = detect_bbs(img, diameter_px_range=(10, 30))
+    assert fallback.bbs and {b.centre_method for b in fallback.bbs} == {"centroid"}

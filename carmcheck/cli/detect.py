@@ -158,7 +158,8 @@ def detect_command(
         bbs=[
             DetectedBB(x=b.x, y=b.y, diameter_px=b.diameter_px, contrast=b.contrast, snr=b.snr,
                        id=ids[k] if ids else None, roundness=b.roundness, fit_residual=b.fit_residual,
-                       residual_px=residuals[k] if k < len(residuals) else None)
+                       residual_px=residuals[k] if k < len(residuals) else None,
+                       centre_method=b.centre_method)
             for k, b in enumerate(det.bbs)
         ],
         rejected=[RejectedBlob(x=r.x, y=r.y, reason=r.reason) for r in det.rejected],

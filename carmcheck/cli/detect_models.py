@@ -20,6 +20,7 @@ class DetectedBB(BaseModel):
     roundness: float
     fit_residual: float
     residual_px: float | None = None
+    centre_method: str = "fit"
 
 
 class RejectedBlob(BaseModel):
