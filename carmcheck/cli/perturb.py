@@ -24,20 +24,9 @@ def parallel_map(jobs: int):
     """``map_fn(func, items)`` running in ``jobs`` processes (None for one process)."""
     if jobs <= 1:
         return None
-    try:
-        from carmcheck import parallel  # the project's parallel map (issue 7)
+    from carmcheck import parallel  # spawned, single-threaded workers (issue 7)
 
-        if hasattr(parallel, "parallel_map"):
-            return lambda fn, items: list(parallel.parallel_map(fn, items, jobs=jobs))
-    except ImportError:
-        pass
-    from concurrent.futures import ProcessPoolExecutor
-
-    def run(fn, items):
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            return list(pool.map(fn, items))
-
-    return run
+    return lambda fn, items: parallel.parallel_map(fn, items, jobs=jobs)
 
 
 def study_pairs(reg: Any, serial: str, baselines: dict[str, Any]):
