@@ -52,7 +52,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from carmcheck.geometry import kabsch, project, triangulate
+from carmcheck.geometry import kabsch, procrustes_align, project, rmse_mm, triangulate
 from carmcheck.pnp import DEFAULT_MAX_ERR_PX, DEFAULT_MAX_RMS_PX, solve_pnp
 
 __all__ = [
@@ -393,9 +393,7 @@ def score_trial(
     p_lat = project(K_lat, R_lat, t_lat, X_hat)
     if not (np.all(np.isfinite(p_ap)) and np.all(np.isfinite(p_lat))):
         return np.nan, np.nan, np.nan, "triangulated points lie behind a source"
-    R, t = kabsch(X_hat, pair.eval_X_mm)
-    d = X_hat @ R.T + t - pair.eval_X_mm
-    rmse = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+    rmse = rmse_mm(procrustes_align(X_hat, pair.eval_X_mm), pair.eval_X_mm)
     e_ap = float(np.mean(np.linalg.norm(p_ap - eval_ap_px, axis=1)))
     e_lat = float(np.mean(np.linalg.norm(p_lat - eval_lat_px, axis=1)))
     return rmse, e_ap, e_lat, None
@@ -419,8 +417,7 @@ def _score_trial_fit_registration(
         return np.nan, np.nan, np.nan, "triangulated points lie behind a source"
     # the phantom registration comes from the fit BBs only; the targets just follow it
     R, t = kabsch(X_all[M:], pair.reg_X_mm)
-    d = X_all[:M] @ R.T + t - pair.eval_X_mm
-    rmse = float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+    rmse = rmse_mm(X_all[:M] @ R.T + t, pair.eval_X_mm)
     e_ap = float(np.mean(np.linalg.norm(p_ap[:M] - eval_ap_px, axis=1)))
     e_lat = float(np.mean(np.linalg.norm(p_lat[:M] - eval_lat_px, axis=1)))
     return rmse, e_ap, e_lat, None
