@@ -27,6 +27,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from carmcheck.geometry import camera_centre_mm
 from carmcheck.phantom import Phantom
 
 __all__ = [
@@ -220,7 +221,7 @@ class _Rays:
         self.cx = float(K[0, 2])
         self.cy = float(K[1, 2])
         self.R = np.asarray(R, float)
-        self.C = -self.R.T @ np.asarray(t, float).reshape(3)
+        self.C = camera_centre_mm(self.R, t)
         self.k1 = float(k1)
 
     def directions(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
