@@ -832,23 +832,6 @@ def solve_pnp_batch(
 # triangulation
 
 
-def _solve_sym3(c00, c01, c02, c11, c12, c22, r0, r1, r2):
-    """Solve the symmetric 3x3 systems ``C x = r`` elementwise (arrays of any equal shape)."""
-    A00 = c11 * c22 - c12 * c12
-    A01 = c02 * c12 - c01 * c22
-    A02 = c01 * c12 - c02 * c11
-    A11 = c00 * c22 - c02 * c02
-    A12 = c01 * c02 - c00 * c12
-    A22 = c00 * c11 - c01 * c01
-    det = c00 * A00 + c01 * A01 + c02 * A02
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / det
-        x0 = (A00 * r0 + A01 * r1 + A02 * r2) * inv
-        x1 = (A01 * r0 + A11 * r1 + A12 * r2) * inv
-        x2 = (A02 * r0 + A12 * r1 + A22 * r2) * inv
-    return x0, x1, x2
-
-
 def triangulate_batch(P: list[np.ndarray], points_px: list[np.ndarray]) -> np.ndarray:
     """Linear (DLT) triangulation of M points in V >= 2 views for T trials.
 
