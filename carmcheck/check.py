@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import datetime as dt
 import math
-from collections.abc import Sequence
 from typing import Literal
 
 import numpy as np
@@ -55,7 +54,6 @@ __all__ = [
     "run_check",
     "verdict_for",
     "undistort_points",
-    "pair_views",
 ]
 
 View = Literal["AP", "LAT"]
@@ -455,14 +453,3 @@ def _finite(x: float | None) -> float | None:
         return None
     x = float(x)
     return x if math.isfinite(x) else None
-
-
-def pair_views(observations: Sequence[ViewObservation]) -> dict[str, ViewObservation]:
-    """``{"AP": ..., "LAT": ...}`` from two observations, refusing two of one view."""
-    views = [o.view for o in observations]
-    if sorted(views) != ["AP", "LAT"]:
-        raise AnalysisError(
-            f"a check needs one AP and one LAT image, got {' and '.join(views)}",
-            hint="pass the AP image and the LAT image of one pair",
-        )
-    return {o.view: o for o in observations}
