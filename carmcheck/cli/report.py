@@ -110,12 +110,6 @@ def serial_figures(report: Any, image_paths: dict[str, Path | None]) -> dict[str
     return figs
 
 
-def write_serial_html(report: Any, image_paths: dict[str, Path | None], out: Path) -> None:
-    from carmcheck.reports.html import serial_html
-
-    _write(out, serial_html(report, serial_figures(report, image_paths)))
-
-
 def _write(out: Path, text: str) -> None:
     from carmcheck.errors import InputError
 
