@@ -143,9 +143,7 @@ class FieldMask(BaseModel):
         """Boolean (H, W) mask of pixel centres at least ``margin_px`` inside the field."""
         if self.kind == "circle":
             return self.model_copy(update={"radius_px": max(float(self.radius_px) - margin_px, 0.0)}).mask(shape)
-        from scipy import ndimage as ndi
-
-        return ndi.binary_erosion(self.mask(shape), iterations=max(1, int(round(margin_px))))
+        return _erode(self.mask(shape), max(1, int(round(margin_px))))
 
     def mask(self, shape: tuple[int, int]) -> np.ndarray:
         """Boolean (H, W) mask of pixel centres inside the field."""
@@ -153,7 +151,8 @@ class FieldMask(BaseModel):
         if self.kind == "circle":
             yy, xx = np.ogrid[:h, :w]
             cx, cy = self.centre_xy  # type: ignore[misc]
-            return (xx - cx) ** 2 + (yy - cy) ** 2 <= float(self.radius_px) ** 2
+            # (x - cx)^2 <= r^2 - (y - cy)^2: one (H, W) comparison, no (H, W) sum
+            return (xx - cx) ** 2 <= float(self.radius_px) ** 2 - (yy - cy) ** 2
         if self.kind == "polygon":
             import cv2
 
@@ -277,17 +276,48 @@ def _block_mean(img: np.ndarray, s: int) -> np.ndarray:
 
 
 def _gauss(img: np.ndarray, sigma: float) -> np.ndarray:
-    """Gaussian blur, edges replicated (OpenCV: several times faster than scipy.ndimage), float64."""
+    """Gaussian blur, edges replicated, float64 out.
+
+    OpenCV (several times faster than scipy.ndimage) in single precision: its float32 path is
+    ~5x faster than float64, and the blurred overviews only feed thresholds and rankings.
+    """
     import cv2
 
     k = 2 * int(math.ceil(4.0 * sigma)) + 1
-    return cv2.GaussianBlur(np.asarray(img, dtype=np.float64), (k, k), sigma, sigma,
-                            borderType=cv2.BORDER_REPLICATE)
+    out = cv2.GaussianBlur(np.asarray(img, dtype=np.float32), (k, k), sigma, sigma,
+                           borderType=cv2.BORDER_REPLICATE)
+    return out.astype(np.float64)
 
 
 def _ds_to_full(idx: np.ndarray, s: int) -> np.ndarray:
     """Pixel index on an s-times block-mean overview -> full-resolution coordinate."""
     return idx * s + (s - 1) / 2.0
+
+
+def _erode(mask: np.ndarray, iterations: int = 1) -> np.ndarray:
+    """``scipy.ndimage.binary_erosion(mask, iterations=iterations)`` (cross element, outside the
+    image False), by OpenCV: the same pixels, ~10x faster."""
+    import cv2
+
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    return cv2.erode(mask.astype(np.uint8), cross, iterations=iterations,
+                     borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+
+
+def _dilate(mask: np.ndarray, iterations: int = 1) -> np.ndarray:
+    """``scipy.ndimage.binary_dilation(mask, iterations=iterations)``, by OpenCV (see :func:`_erode`)."""
+    import cv2
+
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    return cv2.dilate(mask.astype(np.uint8), cross, iterations=iterations,
+                      borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+
+
+def _max_filter(img: np.ndarray, size: int) -> np.ndarray:
+    """``scipy.ndimage.maximum_filter(img, size=size, mode="nearest")``, by OpenCV (same values)."""
+    import cv2
+
+    return cv2.dilate(np.asarray(img), np.ones((size, size), np.uint8), borderType=cv2.BORDER_REPLICATE)
 
 
 def _robust_noise(img: np.ndarray, mask: np.ndarray | None = None) -> float:
@@ -321,11 +351,20 @@ def find_field(pixels: np.ndarray) -> FieldMask:
     -------
     FieldMask
     """
+    s = _field_downsample(pixels.shape)
+    return _field_from_overview(_block_mean(pixels, s).astype(np.float64), s, pixels.shape)
+
+
+def _field_downsample(shape: tuple[int, int]) -> int:
+    """Block size of :func:`find_field`'s ~256-pixel overview."""
+    return max(1, int(round(max(shape) / 256)))
+
+
+def _field_from_overview(ov: np.ndarray, s: int, shape: tuple[int, int]) -> FieldMask:
+    """:func:`find_field` on its s x s block-mean overview ``ov`` (float64) of an image of ``shape``."""
     from scipy import ndimage as ndi
 
-    h, w = pixels.shape
-    s = max(1, int(round(max(h, w) / 256)))
-    ov = _block_mean(pixels, s).astype(np.float64)
+    h, w = shape
     sm = _gauss(ov, 1.0)
     lo, hi = np.percentile(sm, [1.0, 99.0])
     rng = hi - lo
@@ -344,7 +383,7 @@ def find_field(pixels: np.ndarray) -> FieldMask:
         border_labels = border_labels[border_labels > 0]
         if border_labels.size == 0:
             continue
-        areas = ndi.sum_labels(np.ones_like(lab), lab, border_labels)
+        areas = np.bincount(lab.ravel(), minlength=n + 1)[border_labels]
         keep = border_labels[areas >= min_area]
         if keep.size == 0:
             continue
@@ -357,7 +396,7 @@ def find_field(pixels: np.ndarray) -> FieldMask:
         # (a steep edge), unlike a dark corner of shading or anatomy
         noise_out = float(np.median(resid[region]))
         noise_in = float(np.median(resid[rest]))
-        rim = region & ~ndi.binary_erosion(region)
+        rim = region & ~_erode(region)
         rim[0, :] = rim[-1, :] = rim[:, 0] = rim[:, -1] = False
         steep = float(np.median(grad[rim])) >= 0.05 * rng if rim.any() else False
         if noise_out <= 0.5 * noise_in + 1e-3 * rng and steep:
@@ -369,7 +408,7 @@ def find_field(pixels: np.ndarray) -> FieldMask:
     out_level = float(np.median(ov[outside]))
     in_level = float(np.median(ov[~outside]))
     halfway = 0.5 * (out_level + in_level)
-    near = ndi.binary_dilation(outside, iterations=3)
+    near = _dilate(outside, 3)
     on_out_side = (ov >= halfway) if out_level > in_level else (ov <= halfway)
     outside = outside | (near & on_out_side)
     outside &= on_out_side | ~near  # the band pixels on the field side of halfway are inside
@@ -377,7 +416,7 @@ def find_field(pixels: np.ndarray) -> FieldMask:
     lab, n = ndi.label(inside)
     if n == 0:
         return FieldMask.full((h, w))
-    areas = ndi.sum_labels(np.ones_like(lab), lab, np.arange(1, n + 1))
+    areas = np.bincount(lab.ravel(), minlength=n + 1)[1:]
     inside = ndi.binary_fill_holes(lab == (1 + int(np.argmax(areas))))
     if inside.mean() < 0.2:  # scattered pieces, not a field: do not trust the outside region
         return FieldMask.full((h, w))
@@ -387,10 +426,8 @@ def find_field(pixels: np.ndarray) -> FieldMask:
 def _describe_field(inside: np.ndarray, s: int, shape: tuple[int, int]) -> FieldMask:
     import cv2
 
-    from scipy import ndimage as ndi
-
     hh, ww = inside.shape
-    edge = inside & ~ndi.binary_erosion(inside)
+    edge = inside & ~_erode(inside)
     yy, xx = np.nonzero(edge)
     on_border = (yy == 0) | (xx == 0) | (yy == hh - 1) | (xx == ww - 1)
     # the boundary between an inside pixel and an outside pixel lies half a pixel outward
@@ -450,20 +487,18 @@ def _check_image(pixels: np.ndarray) -> None:
 
 def _polarity_score(sig: np.ndarray, inside: np.ndarray, sigma: float, noise: float) -> tuple[float, float]:
     """Strength of the strongest dark and bright blob-sized features, noise units."""
-    from scipy import ndimage as ndi
-
     dog = _gauss(sig, sigma) - _gauss(sig, 1.6 * sigma)
     dog = dog / max(noise, 1e-12)
     # the field edge makes a ring of false bright (or dark) responses: keep well inside it
     n_in = inside.sum()
     for it in range(int(math.ceil(3.5 * sigma)) + 1, 0, -1):
-        core = ndi.binary_erosion(inside, iterations=it)
+        core = _erode(inside, it)
         if core.sum() >= 0.4 * n_in:  # a small field keeps more of itself
             inside = core
             break
     out = []
     for r in (-dog, dog):  # dark BBs are minima of the pixels
-        mx = ndi.maximum_filter(r, size=max(3, int(2 * sigma) | 1), mode="nearest")
+        mx = _max_filter(r, max(3, int(2 * sigma) | 1))
         peaks = r[(r == mx) & inside & (r > 0)]
         top = np.sort(peaks)[::-1][:3]
         out.append(float(top.sum()))
@@ -549,12 +584,13 @@ def detect_bbs(
         )
     img = pixels.astype(np.float32, copy=False)
 
-    if field is None:
-        field = find_field(img)
-
     # overview for candidates: a BB stays >= ~2.5 overview pixels across
     s = int(max(1, min(8, math.floor(dmin / 2.5))))
     ov = _block_mean(img, s).astype(np.float64)
+    if field is None:
+        s_field = _field_downsample((h, w))
+        ov_field = ov if s_field == s else _block_mean(img, s_field).astype(np.float64)
+        field = _field_from_overview(ov_field, s_field, (h, w))
     oh, ow = ov.shape
     ov_inside = field.overview_mask((h, w), s)
     if ov_inside.sum() < 16:
@@ -583,7 +619,7 @@ def detect_bbs(
     norm = sign * (ov - med_in) / noise_ov
     # continue the field outward from its nearest pixels, so the field edge (and the partly
     # exposed band along it) does not look like a ring of blobs
-    core = ndi.binary_erosion(ov_inside, iterations=int(math.ceil(6.0 / s)) + 1)
+    core = _erode(ov_inside, int(math.ceil(6.0 / s)) + 1)
     if core.any() and not core.all():
         cm = core.astype(np.float64)
         wide = 2.0 * sig_hi
@@ -776,7 +812,8 @@ def _overview_contrast(
     alone with ``ring_only``), (N,) ndarray.
 
     With ``centres`` (S, N, 2) (row, col), the blobs' sizes are evaluated at S sets of centres
-    at once (the masks are shared), (S, N) ndarray.
+    at once (the masks are shared), (S, N) ndarray. Single precision: the means only rank and
+    threshold candidates, and the gather of (S, N, P, P) pixels is most of the cost.
     """
     oh, ow = norm.shape
     r = blobs[:, 2] * math.sqrt(2.0)
@@ -785,14 +822,20 @@ def _overview_contrast(
     cen = blobs[None, :, :2] if centres is None else centres
     iy = np.rint(cen[..., 0]).astype(np.int64)
     ix = np.rint(cen[..., 1]).astype(np.int64)
+    S, N = iy.shape
+    P = off.size
     rows = np.clip(iy[..., None] + off, 0, oh - 1)
     cols = np.clip(ix[..., None] + off, 0, ow - 1)
-    p = norm[rows[..., :, None], cols[..., None, :]]  # (S, N, P, P)
-    rho = np.hypot(off[None, :, None], off[None, None, :]) / r[:, None, None]
+    flat = (rows[..., :, None] * ow + cols[..., None, :]).reshape(S, N, P * P)
+    p = np.ascontiguousarray(norm, dtype=np.float32).ravel().take(flat)  # (S, N, P*P)
+    rho = (np.hypot(off[None, :, None], off[None, None, :]) / r[:, None, None]).reshape(N, P * P)
     inner = rho <= 0.7
     ring = (rho >= 1.5) & (rho <= 2.2)
-    mi = np.sum(p * inner, axis=(-2, -1)) / np.maximum(inner.sum(axis=(1, 2)), 1)
-    mo = np.sum(p * ring, axis=(-2, -1)) / np.maximum(ring.sum(axis=(1, 2)), 1)
+    # both means as one product per blob: (N, S, P*P) @ (N, P*P, 2)
+    weights = np.stack([inner / np.maximum(inner.sum(axis=1), 1)[:, None],
+                        ring / np.maximum(ring.sum(axis=1), 1)[:, None]], axis=2).astype(np.float32)
+    means = np.matmul(p.transpose(1, 0, 2), weights).astype(np.float64)  # (N, S, 2)
+    mi, mo = means[..., 0].T, means[..., 1].T
     out = mo if ring_only else mi - mo
     return out[0] if centres is None else out
 
