@@ -636,7 +636,9 @@ def detect_bbs(
     thr = max(_log_noise(sig_lo) * 5.0, 0.02 * range_n)
     blobs = blob_log(
         norm.astype(np.float32), min_sigma=sig_lo, max_sigma=sig_hi, num_sigma=num_sigma,
-        threshold=thr, overlap=0.9, exclude_border=False,  # near duplicates only: BBs can be close
+        # overlap=1.0: no pruning. The top scale answers background structure around a small BB
+        # and its blob would swallow the BB's own; duplicates of one BB merge after refinement
+        threshold=thr, overlap=1.0, exclude_border=False,
     )
     zero_level = None
     if background == "multiplicative":
@@ -648,8 +650,9 @@ def detect_bbs(
     elif background != "additive":
         raise InputError(f"background {background!r} is not one of multiplicative, additive")
     if len(blobs):
-        # metal BBs are the strongest compact features of a phantom image: candidates with a
-        # small fraction of the contrast of the 5th strongest are anatomy or noise, not BBs
+        # metal BBs are among the strongest compact features of a phantom image: candidates with
+        # a tenth of the contrast of the 5th strongest are anatomy or noise, not BBs (a tenth, not
+        # more: screws and clips are denser than the BBs and may hold the top five places)
         # blob_log can pick too large a scale for a small BB on a dark patch of anatomy: take the
         # scale (down to the smallest searched) at which the blob has most contrast
         # (a centre found at the wrong scale may be off by an overview pixel or two)
@@ -675,7 +678,7 @@ def detect_bbs(
         ref_con = float(np.sort(con)[::-1][min(4, len(con) - 1)])
         # ... and at least half the per-pixel contrast-to-noise a BB needs (the overview's noise
         # is between sqrt(s) and s times lower than a pixel's, depending on its correlation)
-        keep = con >= max(0.2 * ref_con, 0.5 * snr_min * math.sqrt(s), 3.0)
+        keep = con >= max(0.1 * ref_con, 0.5 * snr_min * math.sqrt(s), 3.0)
         # step edges (body, tissue) are not blobs: their ring does not fit a plane. Strong
         # candidates stay (a touching BB pair fails the ring test too, and must be reported)
         edge_like = _ring_step(norm, blobs) > 0.25 * np.maximum(con, 1e-12) + 2.0
@@ -688,6 +691,7 @@ def detect_bbs(
             frac = con * noise_ov / np.maximum(np.abs(zero_level - level), 1e-12)
             keep &= frac >= min_fraction
         blobs, con = blobs[keep], con[keep]
+        blobs, con = _merge_duplicates(blobs, con)
         if len(blobs) > MAX_CANDIDATES:  # bound the work on pathological images
             top = np.sort(np.argsort(-con, kind="stable")[:MAX_CANDIDATES])
             blobs = blobs[top]
@@ -699,10 +703,12 @@ def detect_bbs(
         )
     order = np.lexsort((blobs[:, 1], blobs[:, 0]))
     blobs = blobs[order]
-    cy0 = _ds_to_full(blobs[:, 0], s)
-    cx0 = _ds_to_full(blobs[:, 1], s)
-    # the blob scale is coarse (steps of 1.5): start from the half-maximum radius on the overview
-    r0 = np.clip(_overview_radius(norm, blobs) * s, 0.75 * dmin / 2.0, 1.25 * dmax / 2.0)
+    # the blob scale is coarse (steps of 1.5) and its centre an overview pixel: start from the
+    # half-maximum radius and a sub-pixel centre on the overview
+    start_rc, r_ov = _overview_start(norm, blobs, 0.5 * dmin / s)
+    cy0 = _ds_to_full(start_rc[:, 0], s)
+    cx0 = _ds_to_full(start_rc[:, 1], s)
+    r0 = np.clip(r_ov * s, 0.75 * dmin / 2.0, 1.25 * dmax / 2.0)
 
     # blobs centred outside the field, or closer to its edge than their radius plus the margin,
     # are not analysed and not reported: the (vignetted, blurred) field edge itself answers the
@@ -840,6 +846,30 @@ def _overview_contrast(
     return out[0] if centres is None else out
 
 
+def _merge_duplicates(blobs: np.ndarray, con: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Drop candidates that the scale trials put on the same blob as a stronger one.
+
+    ``blobs`` (N, 3) rows (row, col, sigma), ``con`` (N,) contrast. Centres closer than 0.6 of
+    the larger radius (sigma sqrt 2) are one blob: two BBs that close would overlap. Stable:
+    ties keep the earlier candidate.
+    """
+    if len(blobs) < 2:
+        return blobs, con
+    order = np.argsort(-con, kind="stable")
+    b = blobs[order]
+    r = b[:, 2] * math.sqrt(2.0)
+    d = np.hypot(b[:, None, 0] - b[None, :, 0], b[:, None, 1] - b[None, :, 1])
+    close = d < 0.6 * np.maximum(r[:, None], r[None, :])
+    keep = np.ones(len(b), bool)
+    for i in range(len(b)):
+        if keep[i]:
+            later = close[i].copy()
+            later[: i + 1] = False
+            keep &= ~later
+    kept = np.sort(order[keep])
+    return blobs[kept], con[kept]
+
+
 def _overview_patches(norm: np.ndarray, blobs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Square patches of the overview around each blob, out to 2.2 blob radii.
 
@@ -880,18 +910,45 @@ def _ring_step(norm: np.ndarray, blobs: np.ndarray) -> np.ndarray:
     return np.sqrt(np.sum(e**2, axis=1) / np.maximum(ring.sum(axis=1), 1))
 
 
-def _overview_radius(norm: np.ndarray, blobs: np.ndarray) -> np.ndarray:
-    """Half-maximum radius of each blob on the overview, assuming a sphere's chord profile (N,)."""
-    r, off, p = _overview_patches(norm, blobs)
-    rho = np.hypot(off[None, :, None], off[None, None, :]) / r[:, None, None]
-    ring = (rho >= 1.5) & (rho <= 2.2)
+def _overview_start(norm: np.ndarray, blobs: np.ndarray, r_floor: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel start centre and half-maximum radius of each blob on the overview.
+
+    The blob's centre is an overview pixel (up to ~0.7 overview pixel, i.e. 2-3 image pixels,
+    off) and its scale may be the smallest searched, whose window holds a single pixel: both
+    are measured here at a scale of at least ``r_floor`` (the smallest BB radius expected,
+    overview pixels). The centre moves by the background-subtracted centroid inside that radius
+    (at most one overview pixel); the radius is the half-maximum area's, assuming a sphere's
+    chord profile (the blob's own radius where that cannot be measured).
+
+    Returns
+    -------
+    centres : (N, 2) ndarray
+        (row, col) on the overview.
+    radius : (N,) ndarray
+        Overview pixels.
+    """
+    r_blob = blobs[:, 2] * math.sqrt(2.0)
+    r = np.maximum(r_blob, r_floor)
+    _, off, p = _overview_patches(norm, np.column_stack([blobs[:, :2], r / math.sqrt(2.0)]))
+    dist = np.hypot(off[None, :, None], off[None, None, :])
+    rho = dist / r[:, None, None]
+    # the window and the ring reach one pixel further than the radius: the blob is off the
+    # pixel it was found at by up to ~0.7 pixel
+    rr = (dist - 1.0) / r[:, None, None]
+    ring = (rr >= 1.5) & (rr <= 2.2)
     bg = np.sum(p * ring, axis=(1, 2)) / np.maximum(ring.sum(axis=(1, 2)), 1)
-    core = rho <= 0.35
+    w = np.clip(p - bg[:, None, None], 0.0, None) * (rr <= 1.2)
+    tot = w.sum(axis=(1, 2))
+    safe = np.where(tot > 0, tot, 1.0)
+    dy = np.where(tot > 0, np.einsum("npq,p->n", w, off.astype(float)) / safe, 0.0)
+    dx = np.where(tot > 0, np.einsum("npq,q->n", w, off.astype(float)) / safe, 0.0)
+    centres = blobs[:, :2] + np.clip(np.column_stack([dy, dx]), -1.0, 1.0)
+    core = dist <= np.maximum(0.35 * r, 1.0)[:, None, None]
     pk = np.sum(p * core, axis=(1, 2)) / np.maximum(core.sum(axis=(1, 2)), 1)
     above = (p - bg[:, None, None] >= 0.5 * (pk - bg)[:, None, None]) & (rho <= 1.5)
     r50 = np.sqrt(np.count_nonzero(above, axis=(1, 2)) / math.pi)
     out = r50 / _HALF_MAX_S
-    return np.where((pk > bg) & (out > 0), out, r)
+    return centres, np.where((pk > bg) & (out > 0), out, r_blob)
 
 
 def _log_noise(sigma: float) -> float:

@@ -1,0 +1,81 @@
+"""Candidate stage of carmcheck.detect: duplicates merged, small BBs not swallowed, sub-pixel starts.
+
+From ground truth: synthetic overviews with known blob centres, and a rendered scene in which a
+2 mm BB sits in the large-scale response of dense anatomy (the case blob_log's own pruning lost).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from carmcheck import detect as D
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_detect import grid, nearest, synth  # noqa: E402
+
+
+def _disc_overview(shape, centres_rc, radius, amp=30.0, rng=None):
+    yy, xx = np.mgrid[: shape[0], : shape[1]]
+    img = np.zeros(shape)
+    for cy, cx in centres_rc:
+        rho2 = ((yy - cy) ** 2 + (xx - cx) ** 2) / radius**2
+        img += amp * np.sqrt(np.clip(1.0 - rho2, 0.0, None))  # a sphere's chord profile
+    if rng is not None:
+        img += rng.normal(size=shape)
+    return img
+
+
+def test_duplicates_of_one_blob_merge_and_the_stronger_stays():
+    blobs = np.array([[50.0, 50.0, 1.4], [50.6, 49.5, 3.0], [80.0, 20.0, 1.4], [50.0, 53.0, 1.4]])
+    con = np.array([10.0, 12.0, 5.0, 9.0])
+    b, c = D._merge_duplicates(blobs, con)
+    # the first two are one blob (0.8 px apart, radius 4.2): the stronger (second) stays; the
+    # fourth is 3 px away from the first, beyond 0.6 of both radii it is compared with... except
+    # the second's (0.6 * 4.24 = 2.5 px): 2.97 px from it, so it stays too
+    assert b.tolist() == [[50.6, 49.5, 3.0], [80.0, 20.0, 1.4], [50.0, 53.0, 1.4]]
+    assert c.tolist() == [12.0, 5.0, 9.0]
+
+
+def test_merge_keeps_order_and_is_stable_under_ties():
+    blobs = np.array([[10.0, 10.0, 2.0], [10.2, 10.0, 2.0], [40.0, 40.0, 2.0]])
+    b, c = D._merge_duplicates(blobs, np.array([7.0, 7.0, 1.0]))
+    assert b.tolist() == [[10.0, 10.0, 2.0], [40.0, 40.0, 2.0]]
+    assert D._merge_duplicates(blobs[:1], np.array([1.0]))[0].shape == (1, 3)
+
+
+def test_overview_start_recovers_sub_pixel_centres_from_the_smallest_scale():
+    rng = np.random.default_rng(4)
+    truth = rng.uniform(20, 108, (12, 2))
+    truth = truth[np.all(np.hypot(*(truth[:, None] - truth[None]).transpose(2, 0, 1)) + 99 * np.eye(12) > 12, 0)]
+    ov = _disc_overview((128, 128), truth, 1.9, rng=rng)
+    # blob_log's answer: the nearest pixel, at the smallest scale searched (a one-pixel window)
+    blobs = np.column_stack([np.rint(truth), np.full(len(truth), 0.8)])
+    centres, radius = D._overview_start(ov, blobs, 1.3)
+    before = np.hypot(*(blobs[:, :2] - truth).T)
+    after = np.hypot(*(centres - truth).T)
+    assert np.sqrt(np.mean(after**2)) < 0.5 * np.sqrt(np.mean(before**2))
+    assert np.all(after < 0.45)
+    # the half-maximum radius of a chord profile of radius 1.9 (not the 1.13 of the blob's scale)
+    assert np.all(np.abs(radius - 1.9) < 0.6)
+
+
+def test_small_bb_beside_a_large_dark_region_is_found():
+    # a 2 mm-like BB (radius 7 px) 26 px from the edge of a large, dense, soft blob (anatomy): the
+    # large blob answers blob_log's top scale over the BB; the BB must still be found and located
+    rng = np.random.default_rng(21)
+    centres = grid(n=3, step=110, start=70, jitter=5, rng=rng)
+    radii = np.full(len(centres), 7.0)
+    img = synth((320, 320), centres, radii, rng=rng, mu_per_px=0.25)
+    yy, xx = np.mgrid[:320, :320]
+    cx, cy = centres[4] + np.array([0.0, 40.0])
+    soft = np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * 16.0**2))
+    img = (img * (1.0 - 0.45 * soft)).astype(np.float32)
+    det = D.detect_bbs(img, diameter_px_range=(10, 40))
+    d, j = nearest(det, centres)
+    assert 4 in set(j[d < 0.5].tolist())
+    assert np.all(d < 1.0)
+    assert math.isfinite(det.noise)
