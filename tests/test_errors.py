@@ -94,6 +94,8 @@ def world(tmp_path_factory):
         lat_no_spacing=str(bi.retag(bi.FLEET_LAT, real / "lat_no_spacing.dcm",
                                     delete=("ImagerPixelSpacing",))),
         missing_db=str(root / "nowhere" / "registry.sqlite"),
+        missing_png=str(root / "nowhere" / "overlay.png"),
+        jpg_out=str(root / "overlay.jpg"),
     )
     for p in [root, *root.rglob("*")]:
         p.chmod(0o755 if p.is_dir() else 0o644)

@@ -84,6 +84,9 @@ def detect_command(
         if view not in ("AP", "LAT"):
             raise _bad("--view", f"{view!r} is not allowed; valid: AP, LAT")
     drange = parse_diameter_range(bb_diameter_px) if bb_diameter_px is not None else None
+    if overlay is not None and overlay.suffix.lower() != ".png":
+        # the overlay is always PNG: a .jpg or .dcm name would hold bytes of another format
+        raise _bad("--overlay", f"{overlay} does not end in .png; valid: a file name ending in .png")
 
     from carmcheck.detect import detect_bbs
     from carmcheck.imaging import DEFAULT_SID_MM, approximate_K, load_image
