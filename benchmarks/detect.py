@@ -114,7 +114,8 @@ def main() -> None:
     print(f"# {n} images per condition, diameter range {drange[0]:.1f}-{drange[1]:.1f} px, "
           f"single-threaded BLAS; CPU ms per image; load average {os.getloadavg()[0]:.1f}")
     if args.crlb:
-        crlb(drange)
+        for tilt in (0.0, 15.0):
+            crlb(drange, tilt_deg=tilt)
     header = ("condition", "method", "RMS px", "p95 px", "recall", "false det", "false match",
               "matched", "refused", "detect ms", "match ms")
     print(" | ".join(header))
@@ -179,7 +180,7 @@ def main() -> None:
     print(f"# load average at the end {os.getloadavg()[0]:.1f}")
 
 
-def crlb(drange: tuple[float, float], images: int = 4) -> None:
+def crlb(drange: tuple[float, float], images: int = 4, tilt_deg: float = 0.0) -> None:
     """Cramer-Rao bound of the BB centres at the default and a quarter dose.
 
     Fisher information of the detector's own forward model (centre, R, blur, attenuation, cubic
@@ -198,7 +199,10 @@ def crlb(drange: tuple[float, float], images: int = 4) -> None:
     for k in range(images):
         rng = np.random.default_rng(900 + k)
         view = "AP" if k % 2 == 0 else "LAT"
-        pl = Placement(shift_mm=tuple(rng.uniform(-10, 10, 3)), tilt_deg=(0, 0, rng.uniform(0, 360)))
+        tilt = (tilt_deg * rng.choice([-1, 1]), tilt_deg * rng.choice([-1, 1]), rng.uniform(0, 360))
+        if view == "LAT":  # as in scene(): tilt about the axes across the LAT beam
+            tilt = (tilt[2], tilt[0], tilt[1])
+        pl = Placement(shift_mm=tuple(rng.uniform(-10, 10, 3)), tilt_deg=tilt)
         R, t = view_pose(view, placement=pl)
         K = intrinsics(NOMINAL_F_PX[view], 511.5, 511.5)
         clean, noisy = (render(default_phantom(), K, R, t, settings=RenderSettings(noise=nz),
@@ -229,7 +233,7 @@ def crlb(drange: tuple[float, float], images: int = 4) -> None:
         a = math.sqrt(scale * float(np.mean(full)))
         b = math.sqrt(scale * float(np.mean(centre_only)))
         c = math.sqrt(scale * float(np.mean(shared)))
-        print(f"# CRLB ({name}, {len(full)} BBs in {images} renders): radial RMS {a:.4f} px with the "
+        print(f"# CRLB ({name}, tilt {tilt_deg:g} deg, {len(full)} BBs in {images} renders): radial RMS {a:.4f} px with the "
               f"model's nuisance parameters, {c:.4f} px with blur and attenuation known, "
               f"{b:.4f} px with all of them known")
 
