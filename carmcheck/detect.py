@@ -866,7 +866,12 @@ def _refine(
     sig: np.ndarray, c0: np.ndarray, r0: np.ndarray, *, max_iter: int, zero_level: float | None = None,
     inside: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
-    """Refine candidates in groups of similar size (patches sized to each group)."""
+    """Refine candidates in groups of similar size (patches sized to each group).
+
+    ``patch`` and ``rho`` of the result are, per candidate, the (K,) pixels of its patch nearest
+    the patch centre (a disc holding the final background annulus) and their distances from the
+    refined centre.
+    """
     n = len(c0)
     # room for the background annulus when R grows to RADIUS_GROWTH r0
     half_of = np.ceil((1.4 + ANNULUS_WIDTH) * RADIUS_GROWTH * np.asarray(r0) + 3.0).astype(int)
@@ -890,7 +895,7 @@ def _refine(
 
 
 def _patch_basis(half: int, background_order: int):
-    """Pixel offsets and basis matrices of a (2 half + 1)^2 refinement patch, float32, read-only.
+    """Pixel offsets and basis matrices of a (2 half + 1)^2 refinement patch, read-only.
 
     Cached for the patch sizes of ordinary BBs (the same few recur in every image); the very
     large patches of an extreme diameter range (up to hundreds of MB) are built each time.
@@ -904,15 +909,24 @@ def _patch_basis(half: int, background_order: int):
 def _patch_basis_cached(half: int, background_order: int):
     """:func:`_patch_basis`, built.
 
-    Returns gx, gy (P*P,), the centroid basis [1, x, y], the second-moment basis, the background
-    polynomial basis (coordinates scaled by ``half`` for conditioning; a plane leaves the
-    curvature of anatomy-like backgrounds, whose odd part biases large BBs) and the products of
-    its pairs of columns (P*P, nb (nb + 1) / 2).
+    The P*P pixels of the square are ordered by distance from its centre (ties in raster
+    order), so that a disc about the centre is a prefix of them and an annulus a contiguous run.
+    Returns ``dist`` (P*P,) float64, their distances (ascending); ``ox, oy`` (P*P,) int64, their
+    offsets; ``gx, gy`` (P*P,) float32, the same; the centroid basis [1, x, y] (P*P, 3), the
+    second-moment basis (P*P, 6), the background polynomial basis (coordinates scaled by
+    ``half`` for conditioning; a plane leaves the curvature of anatomy-like backgrounds, whose
+    odd part biases large BBs) (P*P, nb) and the products of its pairs of columns
+    (P*P, nb (nb + 1) / 2), all float32.
     """
     F = np.float32
     off_i = np.arange(-half, half + 1)
-    gy, gx = np.meshgrid(off_i.astype(F), off_i.astype(F), indexing="ij")
-    gx, gy = gx.ravel(), gy.ravel()
+    oy, ox = np.meshgrid(off_i, off_i, indexing="ij")
+    ox, oy = ox.ravel(), oy.ravel()
+    d2 = ox * ox + oy * oy
+    order = np.argsort(d2, kind="stable")
+    ox, oy, d2 = ox[order], oy[order], d2[order]
+    dist = np.sqrt(d2.astype(np.float64))
+    gx, gy = ox.astype(F), oy.astype(F)
     basis = np.stack([np.ones_like(gx), gx, gy], axis=1)
     quad = np.stack([np.ones_like(gx), gx, gy, gx * gx, gx * gy, gy * gy], axis=1)
     u, v = gx / half, gy / half
@@ -922,9 +936,9 @@ def _patch_basis_cached(half: int, background_order: int):
     bmodel = np.stack(terms, axis=1)
     pair_i, pair_j = np.triu_indices(bmodel.shape[1])
     cross = bmodel[:, pair_i] * bmodel[:, pair_j]
-    for a in (gx, gy, basis, quad, bmodel, cross):
+    for a in (dist, ox, oy, gx, gy, basis, quad, bmodel, cross):
         a.flags.writeable = False
-    return gx, gy, basis, quad, bmodel, cross
+    return dist, ox, oy, gx, gy, basis, quad, bmodel, cross
 
 
 def _refine_group(
@@ -933,6 +947,11 @@ def _refine_group(
     inside: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Iterated background-plane + weighted-centroid refinement, vectorised over candidates.
+
+    Every step only reads the pixels it can use: a candidate centred ``off`` from its patch
+    centre sees nothing farther than ``r + off`` from it when it looks out to ``r``, so each
+    step takes the prefix of the patch's distance-ordered pixels (:func:`_patch_basis`) that
+    covers the group's widest reach, and the background fit the run that covers its annuli.
 
     Parameters
     ----------
@@ -951,91 +970,180 @@ def _refine_group(
     h, w = sig.shape
     n = len(c0)
     r_cap = (half - 2.0) / (1.4 + ANNULUS_WIDTH)
-    off_i = np.arange(-half, half + 1)
-    P = off_i.size
     F = np.float32  # pixel arrays in single precision (memory bandwidth); sums and solves in double
-    gx, gy, basis, quad, bmodel, cross = _patch_basis(half, background_order)
+    dist, oxi, oyi, gx, gy, basis, quad, bmodel, cross = _patch_basis(half, background_order)
+    ntot = dist.size
+    flat_sig = np.ravel(sig)
+    flat_in = None if inside is None else np.ravel(inside)
     c = c0.astype(np.float64).copy()
     R = np.minimum(r0.astype(np.float64), r_cap)
     start = c.copy()
-    in_field = True
 
-    def extract(centres: np.ndarray):
-        ix = np.clip(np.rint(centres[:, 0]).astype(np.int64), 0, w - 1)
-        iy = np.clip(np.rint(centres[:, 1]).astype(np.int64), 0, h - 1)
-        rows = np.clip(iy[:, None] + off_i[None, :], 0, h - 1)  # edge padding
-        cols = np.clip(ix[:, None] + off_i[None, :], 0, w - 1)
-        patch = sig[rows[:, :, None], cols[:, None, :]].reshape(n, P * P).astype(F)
-        nonlocal in_field
-        if inside is not None:
-            in_field = inside[rows[:, :, None], cols[:, None, :]].reshape(n, P * P)
-        return patch, ix, iy
+    def reach(r: np.ndarray, off: np.ndarray) -> int:
+        # prefix holding every pixel within r of each centre (rounding margin: rho is float32)
+        return min(int(np.searchsorted(dist, float(np.max(r + off)) + 0.01, side="right")), ntot)
 
-    def geometry(ix, iy, cen):
-        ox = (cen[:, 0] - ix).astype(F)[:, None]
-        oy = (cen[:, 1] - iy).astype(F)[:, None]
-        dx = gx[None, :] - ox
-        dy = gy[None, :] - oy
-        return dx, dy, np.hypot(dx, dy)
+    def gather(ix, iy, k0, k1):
+        rows = np.clip(iy[:, None] + oyi[None, k0:k1], 0, h - 1)  # edge padding
+        cols = np.clip(ix[:, None] + oxi[None, k0:k1], 0, w - 1)
+        flat = rows * w + cols
+        p = flat_sig.take(flat).astype(F, copy=False)
+        return p, (None if flat_in is None else flat_in.take(flat))
+
+    # the patch pixels read so far: (N, kp), nearest the patch centre first
+    ix = np.clip(np.rint(c[:, 0]).astype(np.int64), 0, w - 1)
+    iy = np.clip(np.rint(c[:, 1]).astype(np.int64), 0, h - 1)
+    kp = 0
+    patch = np.empty((n, 0), F)
+    in_f = None if flat_in is None else np.empty((n, 0), bool)
+
+    def ensure(k):
+        nonlocal patch, in_f, kp
+        if k > kp:
+            p, m = gather(ix, iy, kp, k)
+            patch = np.concatenate([patch, p], axis=1)
+            if m is not None:
+                in_f = np.concatenate([in_f, m], axis=1)
+            kp = k
+
+    def recentre(new_ix, new_iy):
+        # re-read the patches whose rounded centre moved (the others are the same pixels)
+        nonlocal ix, iy
+        moved = (new_ix != ix) | (new_iy != iy)
+        ix, iy = new_ix, new_iy
+        if np.any(moved) and kp:
+            p, m = gather(ix[moved], iy[moved], 0, kp)
+            patch[moved] = p
+            if m is not None:
+                in_f[moved] = m
+
+    def offsets():
+        return np.hypot(c[:, 0] - ix, c[:, 1] - iy)
+
+    def geometry(k):
+        ox = (c[:, 0] - ix).astype(F)[:, None]
+        oy = (c[:, 1] - iy).astype(F)[:, None]
+        dx = gx[None, :k] - ox
+        dy = gy[None, :k] - oy
+        return np.sqrt(dx * dx + dy * dy)
 
     nb = bmodel.shape[1]
     pair_i, pair_j = np.triu_indices(nb)
+    eye = np.eye(nb)[None]
 
-    def plane(patch, m):
-        mf = m.astype(F)
-        q = (mf @ cross).astype(np.float64)
+    def solve(q, bvec):
         A = np.empty((n, nb, nb))
         A[:, pair_i, pair_j] = q
         A[:, pair_j, pair_i] = q
         # scale-free regularisation keeps a thin annulus well posed
-        A += np.eye(nb)[None] * (1e-9 * np.maximum(q[:, :1], 1.0))[:, :, None]
-        bvec = ((mf * patch) @ bmodel).astype(np.float64)
-        coef = np.linalg.solve(A, bvec[..., None])[..., 0]
-        return (coef.astype(F) @ bmodel.T)  # (N, P*P)
+        A += eye * (1e-9 * np.maximum(q[:, :1], 1.0))[:, :, None]
+        return np.linalg.solve(A, bvec[..., None])[..., 0].astype(F)
 
-    def background(patch, rho, Rad):
-        r_in = 1.35 * Rad[:, None]
-        r_out = r_in + np.maximum(3.0, ANNULUS_WIDTH * Rad)[:, None]
-        ann = (rho >= r_in) & (rho <= r_out) & in_field
-        res = patch - plane(patch, ann)
+    def background(rho, Rad, off):
+        """Background fitted on the annuli; residuals on the first k pixels (rho: (N, k)).
+
+        Returns the absolute and (multiplicative) relative residuals (N, k), the annulus run
+        k0:k1 with its final mask (N, k1 - k0), and (coef, floor) to extend the residuals.
+        """
+        k = rho.shape[1]
+        r_in = 1.35 * Rad
+        r_out = r_in + np.maximum(3.0, ANNULUS_WIDTH * Rad)
+        k0 = int(np.searchsorted(dist, float(np.min(r_in - off)) - 0.01, side="left"))
+        k1 = max(reach(r_out, off), k0)
+        rr, pp, bm, cr = rho[:, k0:k1], patch[:, k0:k1], bmodel[k0:k1], cross[k0:k1]
+        ann = (rr >= r_in[:, None]) & (rr <= r_out[:, None])
+        if in_f is not None:
+            ann &= in_f[:, k0:k1]
+        mf = ann.astype(F)
+        q = (mf @ cr).astype(np.float64)
+        bvec = ((mf * pp) @ bm).astype(np.float64)
+        coef = solve(q, bvec)
+        res = pp - coef @ bm.T
         # outlier rejection (a neighbouring BB, a screw or an edge in the annulus): dense objects
         # only add signal, so the cut is one-sided above and loose below; twice, as a strong
         # object drags the first fit toward itself
         m = ann
         # floor: a noise-free (or quantisation-only) image must not clip its own rounding
-        scale = np.sum(np.where(ann, np.abs(patch), 0.0), axis=1) / np.maximum(ann.sum(axis=1), 1)
+        scale = np.sum(np.where(ann, np.abs(pp), 0.0), axis=1) / np.maximum(ann.sum(axis=1), 1)
         for _ in range(2):
             cnt = np.maximum(m.sum(axis=1), 1)
             sd = np.sqrt(np.sum(np.where(m, res, 0.0) ** 2, axis=1) / cnt)
             sd = np.maximum(sd, 2e-3 * scale)
-            m = ann & (res <= 2.5 * sd[:, None] + 1e-12) & (res >= -4.0 * sd[:, None] - 1e-12)
-            res = patch - plane(patch, m)
-        bg = patch - res
-        res = patch - bg
-        if zero_level is not None:
-            # multiplicative background: the BB removes a fraction of the local fluence, so its
-            # signal is divided by the local background above the zero-signal level
-            den = zero_level - bg
-            floor = 1e-3 * np.maximum(np.abs(den).max(axis=1, keepdims=True), 1e-12)
-            return res, res / np.maximum(den, floor), m
-        return res, res, m
+            m_new = ann & (res <= 2.5 * sd[:, None] + 1e-12) & (res >= -4.0 * sd[:, None] - 1e-12)
+            # a pass drops (or restores) a few pixels: update the normal equations by those
+            ci, cj = np.nonzero(m_new != m)
+            if ci.size:
+                sgn = np.where(m_new[ci, cj], 1.0, -1.0)[:, None]
+                first = np.flatnonzero(np.r_[True, ci[1:] != ci[:-1]])
+                rows = ci[first]
+                q[rows] += np.add.reduceat(sgn * cr[cj], first, axis=0)
+                bvec[rows] += np.add.reduceat(sgn * (pp[ci, cj, None] * bm[cj]), first, axis=0)
+                coef = solve(q, bvec)
+                res = pp - coef @ bm.T
+            m = m_new
+        bg = coef @ bmodel[:k].T
+        res_abs = patch[:, :k] - bg
+        if zero_level is None:
+            return res_abs, res_abs, (k0, k1, m), (coef, None)
+        # multiplicative background: the BB removes a fraction of the local fluence, so its
+        # signal is divided by the local background above the zero-signal level
+        den = zero_level - bg
+        floor = floor_bound(coef)
+        exact_floor(den, coef, floor)
+        return res_abs, res_abs / np.maximum(den, floor), (k0, k1, m), (coef, floor)
 
-    patch, ix, iy = extract(c)
+    # the floor of the multiplicative denominator is 1e-3 of its largest magnitude over the whole
+    # square patch (the background's extrapolation to the corners included). It only acts where
+    # the denominator falls below it, so it is evaluated on the whole square only for those rows
+    # whose pixels in use come below an upper bound of it (|u|, |v| <= 1 on the square)
+    def floor_bound(coef):
+        cf = coef.astype(np.float64)
+        top = np.abs(zero_level - cf[:, 0]) + np.sum(np.abs(cf[:, 1:]), axis=1)
+        return (1e-3 * np.maximum(top * (1.0 + 1e-5), 1e-12))[:, None]
+
+    def exact_floor(den, coef, floor):
+        low = np.nonzero(np.min(den, axis=1) < floor[:, 0])[0]
+        if low.size:
+            full = zero_level - coef[low] @ bmodel.T
+            floor[low] = 1e-3 * np.maximum(np.abs(full).max(axis=1, keepdims=True), 1e-12)
+
+    def extend(res, fit, k):
+        # residuals of the current background out to k pixels (a centre that moved far)
+        coef, floor = fit
+        k_have = res.shape[1]
+        if k <= k_have:
+            return res
+        ensure(k)
+        bg = coef @ bmodel[k_have:k].T
+        ext = patch[:, k_have:k] - bg
+        if floor is not None:
+            den = zero_level - bg
+            exact_floor(den, coef, floor)
+            ext = ext / np.maximum(den, floor)
+        return np.concatenate([res, ext], axis=1)
+
     ok = np.ones(n, bool)
     converged = np.zeros(n, bool)
     res = None
     active = np.ones(n, bool)  # candidates still being iterated (runaways are frozen)
     recentred = 0
+    w_reach = WINDOW_START + 0.2  # the window is 0 beyond this many R
     for it in range(max_iter):
-        dx, dy, rho = geometry(ix, iy, c)
+        off = offsets()
         if it < 2 or res is None:  # the plane hardly changes once the centre is within ~1 px
-            _, res, _ = background(patch, rho, R)
+            k = reach(np.maximum(1.35 * R + np.maximum(3.0, ANNULUS_WIDTH * R), w_reach * R), off)
+            ensure(k)
+            rho = geometry(k)
+            _, res, _, fit = background(rho, R, off)
             peak = _central_mean(res, rho, R)
             above = (res >= 0.5 * peak[:, None]) & (rho <= 1.3 * R[:, None])
             r50 = np.sqrt(np.count_nonzero(above, axis=1) / math.pi)
             R = np.where((peak > 0) & active, np.clip(r50 / _HALF_MAX_S, 1.0, r_cap), R)
-        rw = res * _window(rho, R)
-        sums = (rw @ basis).astype(np.float64)  # (N, 3): sum w, sum w gx, sum w gy
+        kw = reach(w_reach * R, off)
+        res = extend(res, fit, kw)
+        rho = geometry(kw)
+        rw = res[:, :kw] * _window(rho, R)
+        sums = (rw @ basis[:kw]).astype(np.float64)  # (N, 3): sum w, sum w gx, sum w gy
         ok = sums[:, 0] > 0
         safe = np.where(ok, sums[:, 0], 1.0)
         new = np.column_stack([ix + sums[:, 1] / safe, iy + sums[:, 2] / safe])
@@ -1045,9 +1153,10 @@ def _refine_group(
         c = new
         # a candidate that wandered off its start is not a BB: stop iterating it
         active &= np.hypot(*(c - start).T) <= np.maximum(R, 3.0)
-        off_centre = np.hypot(c[:, 0] - ix, c[:, 1] - iy)
+        off_centre = offsets()
         if recentred < 2 and np.any(active & (off_centre > 2.5)):  # re-centre the patches
-            patch, ix, iy = extract(c)
+            recentre(np.clip(np.rint(c[:, 0]).astype(np.int64), 0, w - 1),
+                     np.clip(np.rint(c[:, 1]).astype(np.int64), 0, h - 1))
             res = None
             recentred += 1
         converged = (shift < 0.02) & ok  # the forward-model fit takes it from here
@@ -1055,10 +1164,14 @@ def _refine_group(
             break
 
     # final figures at the final centre
-    patch, ix, iy = extract(c)
-    dx, dy, rho = geometry(ix, iy, c)
-    res_abs, res, bg_mask = background(patch, rho, R)
-    sd = _masked_mad(res_abs, bg_mask)
+    recentre(np.clip(np.rint(c[:, 0]).astype(np.int64), 0, w - 1),
+             np.clip(np.rint(c[:, 1]).astype(np.int64), 0, h - 1))
+    off = offsets()
+    k = reach(1.35 * R + np.maximum(3.0, ANNULUS_WIDTH * R), off)
+    ensure(k)
+    rho = geometry(k)
+    res_abs, res, (k0, k1, bg_mask), _ = background(rho, R, off)
+    sd = _masked_mad(res_abs[:, k0:k1], bg_mask)
     peak_abs = _central_mean(res_abs, rho, R)
     peak = _central_mean(res, rho, R)
     noise_rel = sd * np.where(peak_abs != 0, peak / np.where(peak_abs != 0, peak_abs, 1.0), 0.0)
@@ -1066,7 +1179,7 @@ def _refine_group(
     # roundness from second moments of the positive signal inside 0.9 R (excludes a touching
     # neighbour, keeps a screw crossing the blob)
     wp = np.where(rho <= 0.9 * R[:, None], np.clip(res, 0, None), 0.0)
-    mom = (wp @ quad).astype(np.float64)  # sums of w, w x, w y, w xx, w xy, w yy (patch-centred)
+    mom = (wp @ quad[:k]).astype(np.float64)  # sums of w, w x, w y, w xx, w xy, w yy (patch-centred)
     m0 = np.maximum(mom[:, 0], 1e-12)
     mx, my = mom[:, 1] / m0, mom[:, 2] / m0
     sxx = mom[:, 3] / m0 - mx**2
@@ -1077,12 +1190,13 @@ def _refine_group(
     disc = np.sqrt(np.maximum(tr**2 / 4 - det, 0.0))
     lmax, lmin = tr / 2 + disc, np.maximum(tr / 2 - disc, 0.0)
     roundness = np.sqrt(lmin / np.maximum(lmax, 1e-12))
-    fit_rms = _radial_misfit(res, rho, R)
+    km = reach(1.2 * R, off)
+    fit_rms = _radial_misfit(res[:, :km], rho[:, :km], R)
     return {
         "centre": c, "start": start, "radius": R, "peak": peak, "peak_abs": peak_abs,
         "noise_abs": sd, "noise": noise_rel, "ok": ok,
         "converged": converged, "roundness": roundness, "fit_rms": fit_rms,
-        "patch": patch, "rho": rho,
+        "patch": patch[:, :k], "rho": rho,
     }
 
 
