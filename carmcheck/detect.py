@@ -1020,12 +1020,20 @@ def _refine_group(
     def offsets():
         return np.hypot(c[:, 0] - ix, c[:, 1] - iy)
 
-    def geometry(k):
+    def geometry(k0, k1):
+        # distances of pixels k0:k1 from the current centres, (N, k1 - k0)
         ox = (c[:, 0] - ix).astype(F)[:, None]
         oy = (c[:, 1] - iy).astype(F)[:, None]
-        dx = gx[None, :k] - ox
-        dy = gy[None, :k] - oy
+        dx = gx[None, k0:k1] - ox
+        dy = gy[None, k0:k1] - oy
         return np.sqrt(dx * dx + dy * dy)
+
+    def annulus(Rad, off):
+        # the run of pixels that can fall in the background annuli
+        r_in = 1.35 * Rad
+        r_out = r_in + np.maximum(3.0, ANNULUS_WIDTH * Rad)
+        k0 = int(np.searchsorted(dist, float(np.min(r_in - off)) - 0.01, side="left"))
+        return k0, max(reach(r_out, off), k0)
 
     nb = bmodel.shape[1]
     pair_i, pair_j = np.triu_indices(nb)
@@ -1039,18 +1047,16 @@ def _refine_group(
         A += eye * (1e-9 * np.maximum(q[:, :1], 1.0))[:, :, None]
         return np.linalg.solve(A, bvec[..., None])[..., 0].astype(F)
 
-    def background(rho, Rad, off):
-        """Background fitted on the annuli; residuals on the first k pixels (rho: (N, k)).
+    def background(rr, k0, k1, k, Rad):
+        """Background fitted on the annuli (pixels k0:k1, distances rr), evaluated on pixels :k.
 
-        Returns the absolute and (multiplicative) relative residuals (N, k), the annulus run
-        k0:k1 with its final mask (N, k1 - k0), and (coef, floor) to extend the residuals.
+        Returns the absolute and (multiplicative) relative residuals (N, k), the absolute
+        residuals on the annulus run and its final mask (N, k1 - k0), and (coef, floor) to
+        extend the residuals.
         """
-        k = rho.shape[1]
         r_in = 1.35 * Rad
         r_out = r_in + np.maximum(3.0, ANNULUS_WIDTH * Rad)
-        k0 = int(np.searchsorted(dist, float(np.min(r_in - off)) - 0.01, side="left"))
-        k1 = max(reach(r_out, off), k0)
-        rr, pp, bm, cr = rho[:, k0:k1], patch[:, k0:k1], bmodel[k0:k1], cross[k0:k1]
+        pp, bm, cr = patch[:, k0:k1], bmodel[k0:k1], cross[k0:k1]
         ann = (rr >= r_in[:, None]) & (rr <= r_out[:, None])
         if in_f is not None:
             ann &= in_f[:, k0:k1]
@@ -1084,13 +1090,13 @@ def _refine_group(
         bg = coef @ bmodel[:k].T
         res_abs = patch[:, :k] - bg
         if zero_level is None:
-            return res_abs, res_abs, (k0, k1, m), (coef, None)
+            return res_abs, res_abs, (res, m), (coef, None)
         # multiplicative background: the BB removes a fraction of the local fluence, so its
         # signal is divided by the local background above the zero-signal level
         den = zero_level - bg
         floor = floor_bound(coef)
         exact_floor(den, coef, floor)
-        return res_abs, res_abs / np.maximum(den, floor), (k0, k1, m), (coef, floor)
+        return res_abs, res_abs / np.maximum(den, floor), (res, m), (coef, floor)
 
     # the floor of the multiplicative denominator is 1e-3 of its largest magnitude over the whole
     # square patch (the background's extrapolation to the corners included). It only acts where
@@ -1131,17 +1137,19 @@ def _refine_group(
     for it in range(max_iter):
         off = offsets()
         if it < 2 or res is None:  # the plane hardly changes once the centre is within ~1 px
-            k = reach(np.maximum(1.35 * R + np.maximum(3.0, ANNULUS_WIDTH * R), w_reach * R), off)
-            ensure(k)
-            rho = geometry(k)
-            _, res, _, fit = background(rho, R, off)
+            # residuals out to 1.3 R (half-maximum area, and the window after R grows)
+            k0, k1 = annulus(R, off)
+            k = reach(np.maximum(1.3 * R, 1.0), off)
+            ensure(max(k, k1))
+            rho = geometry(0, k)
+            _, res, _, fit = background(geometry(k0, k1), k0, k1, k, R)
             peak = _central_mean(res, rho, R)
             above = (res >= 0.5 * peak[:, None]) & (rho <= 1.3 * R[:, None])
             r50 = np.sqrt(np.count_nonzero(above, axis=1) / math.pi)
             R = np.where((peak > 0) & active, np.clip(r50 / _HALF_MAX_S, 1.0, r_cap), R)
         kw = reach(w_reach * R, off)
         res = extend(res, fit, kw)
-        rho = geometry(kw)
+        rho = geometry(0, kw)
         rw = res[:, :kw] * _window(rho, R)
         sums = (rw @ basis[:kw]).astype(np.float64)  # (N, 3): sum w, sum w gx, sum w gy
         ok = sums[:, 0] > 0
@@ -1167,11 +1175,13 @@ def _refine_group(
     recentre(np.clip(np.rint(c[:, 0]).astype(np.int64), 0, w - 1),
              np.clip(np.rint(c[:, 1]).astype(np.int64), 0, h - 1))
     off = offsets()
-    k = reach(1.35 * R + np.maximum(3.0, ANNULUS_WIDTH * R), off)
-    ensure(k)
-    rho = geometry(k)
-    res_abs, res, (k0, k1, bg_mask), _ = background(rho, R, off)
-    sd = _masked_mad(res_abs[:, k0:k1], bg_mask)
+    # residuals out to 1.2 R (radial misfit; window, moments and core inside it)
+    k0, k1 = annulus(R, off)
+    k = reach(np.maximum(1.2 * R, 1.0), off)
+    ensure(max(k, k1))
+    rho = geometry(0, k)
+    res_abs, res, (ring_abs, bg_mask), _ = background(geometry(k0, k1), k0, k1, k, R)
+    sd = _masked_mad(ring_abs, bg_mask)
     peak_abs = _central_mean(res_abs, rho, R)
     peak = _central_mean(res, rho, R)
     noise_rel = sd * np.where(peak_abs != 0, peak / np.where(peak_abs != 0, peak_abs, 1.0), 0.0)
@@ -1190,8 +1200,7 @@ def _refine_group(
     disc = np.sqrt(np.maximum(tr**2 / 4 - det, 0.0))
     lmax, lmin = tr / 2 + disc, np.maximum(tr / 2 - disc, 0.0)
     roundness = np.sqrt(lmin / np.maximum(lmax, 1e-12))
-    km = reach(1.2 * R, off)
-    fit_rms = _radial_misfit(res[:, :km], rho[:, :km], R)
+    fit_rms = _radial_misfit(res, rho, R)
     return {
         "centre": c, "start": start, "radius": R, "peak": peak, "peak_abs": peak_abs,
         "noise_abs": sd, "noise": noise_rel, "ok": ok,
@@ -1322,29 +1331,26 @@ def _classify(
             reason[i] = "low contrast"
         elif not (0.75 * dmin <= diam[i] <= 1.25 * dmax):
             reason[i] = "wrong size"
+    # centre distances between all candidates (NaN for a lost centre: never close)
+    dmat = np.hypot(c[:, None, 0] - c[None, :, 0], c[:, None, 1] - c[None, :, 1])
     # duplicates: two candidates that converged onto one blob
     alive = [i for i in range(n) if reason[i] is None]
     alive.sort(key=lambda i: (-snr[i], i))
     kept: list[int] = []
     dup: set[int] = set()
     for i in alive:
-        if any(math.hypot(*(c[i] - c[j])) < 0.5 * max(R[i], R[j]) for j in kept):
+        if kept and np.any(dmat[i, kept] < 0.5 * np.maximum(R[i], R[kept])):
             dup.add(i)
         else:
             kept.append(i)
     # touching: any other blob of real contrast (accepted or not) closer than the radii allow
-    strong = [i for i in range(n) if i not in dup and finite[i] and snr[i] >= snr_min and ref["ok"][i]
-              and moved[i] <= max(R[i], 3.0)]
-    touching = set()
-    for a in kept:
-        for b in strong:
-            if b == a:
-                continue
-            # R runs ~5-10 % above the geometric radius (half-maximum estimate); a neighbour's
-            # shadow closer than this reaches into the centroid window
-            if math.hypot(*(c[a] - c[b])) < 1.05 * (R[a] + R[b]) + 1.0:
-                touching.add(a)
-                break
+    strong = finite & (snr >= snr_min) & ref["ok"] & (moved <= np.maximum(R, 3.0))
+    strong[list(dup)] = False
+    # R runs ~5-10 % above the geometric radius (half-maximum estimate); a neighbour's shadow
+    # closer than this reaches into the centroid window
+    near = dmat < 1.05 * (R[:, None] + R[None, :]) + 1.0
+    np.fill_diagonal(near, False)
+    touching = {a for a in kept if np.any(near[a] & strong)}
     for i in kept:
         if i in touching:
             reason[i] = "touching another blob"
