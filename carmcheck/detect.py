@@ -983,10 +983,15 @@ def _refine_group(
         # prefix holding every pixel within r of each centre (rounding margin: rho is float32)
         return min(int(np.searchsorted(dist, float(np.max(r + off)) + 0.01, side="right")), ntot)
 
+    foff = oyi * w + oxi  # flat offsets of the pixels in the image
+
     def gather(ix, iy, k0, k1):
-        rows = np.clip(iy[:, None] + oyi[None, k0:k1], 0, h - 1)  # edge padding
-        cols = np.clip(ix[:, None] + oxi[None, k0:k1], 0, w - 1)
-        flat = rows * w + cols
+        if np.all((ix >= half) & (ix < w - half) & (iy >= half) & (iy < h - half)):
+            flat = (iy * w + ix)[:, None] + foff[None, k0:k1]  # the whole square is in the image
+        else:
+            rows = np.clip(iy[:, None] + oyi[None, k0:k1], 0, h - 1)  # edge padding
+            cols = np.clip(ix[:, None] + oxi[None, k0:k1], 0, w - 1)
+            flat = rows * w + cols
         p = flat_sig.take(flat).astype(F, copy=False)
         return p, (None if flat_in is None else flat_in.take(flat))
 
@@ -1076,14 +1081,13 @@ def _refine_group(
             sd = np.sqrt(np.sum(np.where(m, res, 0.0) ** 2, axis=1) / cnt)
             sd = np.maximum(sd, 2e-3 * scale)
             m_new = ann & (res <= 2.5 * sd[:, None] + 1e-12) & (res >= -4.0 * sd[:, None] - 1e-12)
-            # a pass drops (or restores) a few pixels: update the normal equations by those
-            ci, cj = np.nonzero(m_new != m)
-            if ci.size:
-                sgn = np.where(m_new[ci, cj], 1.0, -1.0)[:, None]
-                first = np.flatnonzero(np.r_[True, ci[1:] != ci[:-1]])
-                rows = ci[first]
-                q[rows] += np.add.reduceat(sgn * cr[cj], first, axis=0)
-                bvec[rows] += np.add.reduceat(sgn * (pp[ci, cj, None] * bm[cj]), first, axis=0)
+            # a pass drops (or restores) a few pixels: update the normal equations by the
+            # columns where any mask changed
+            cols = np.flatnonzero(np.any(m_new != m, axis=0))
+            if cols.size:
+                dm = m_new[:, cols].astype(F) - m[:, cols].astype(F)
+                q += dm @ cr[cols]
+                bvec += (dm * pp[:, cols]) @ bm[cols]
                 coef = solve(q, bvec)
                 res = pp - coef @ bm.T
             m = m_new
@@ -1224,13 +1228,42 @@ def _central_mean(res: np.ndarray, rho: np.ndarray, R: np.ndarray) -> np.ndarray
 def _masked_median(v: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Median of ``v`` over ``mask`` per row, NaN for an empty row, (N,) ndarray.
 
-    One sort of the whole array (``np.nanmedian`` along an axis loops over rows in Python).
+    The order statistics of each row's masked values by selection (``np.partition``) on wide
+    rows, by one sort of the whole array on narrow ones (``np.nanmedian`` along an axis loops over
+    rows in Python). The same values either way: those of sorting each row with its unmasked
+    entries set to +inf (NaNs last).
     """
     cnt = mask.sum(axis=1)
-    srt = np.sort(np.where(mask, v, np.inf), axis=1)
-    rows = np.arange(len(v))
-    lo = srt[rows, np.maximum(cnt - 1, 0) // 2]
-    hi = srt[rows, np.minimum(cnt // 2, v.shape[1] - 1)]
+    n, m = v.shape
+    lo_k = np.maximum(cnt - 1, 0) // 2
+    hi_k = np.minimum(cnt // 2, m - 1)
+    if m < 256 or n == 0:
+        srt = np.sort(np.where(mask, v, np.inf), axis=1)
+        rows = np.arange(n)
+        lo, hi = srt[rows, lo_k], srt[rows, hi_k]
+    else:
+        dt = np.where(mask[:, :0], v[:, :0], np.inf).dtype  # that of the +inf-filled array
+        flat = np.ravel(v).take(np.flatnonzero(mask)).astype(dt, copy=False)  # masked values, by row
+        nan = np.isnan(flat)
+        nnan = np.bincount(np.repeat(np.arange(n), cnt)[nan], minlength=n) if nan.any() else np.zeros(n, int)
+        lo_l, hi_l = [], []
+        e = 0
+        for c_i, nn, kl, kh in zip(cnt.tolist(), nnan.tolist(), lo_k.tolist(), hi_k.tolist()):
+            seg = flat[e:e + c_i]
+            e += c_i
+            a = c_i - nn  # sorted, the row holds its a numbers, m - c_i infs, then its NaNs
+            if a > kh:
+                part = np.partition(seg, (kl, kh) if kh > kl else kl)
+                lo_l.append(part[kl])
+                hi_l.append(part[kh])
+            else:
+                vals_ = []
+                for k in (kl, kh):
+                    vals_.append(np.partition(seg, k)[k] if k < a else (np.inf if k < m - nn else np.nan))
+                lo_l.append(vals_[0])
+                hi_l.append(vals_[1])
+        lo = np.array(lo_l, dtype=dt)
+        hi = np.array(hi_l, dtype=dt)
     return np.where(cnt > 0, (lo + hi) / 2.0, np.nan)
 
 

@@ -384,3 +384,33 @@ def test_every_centre_says_how_it_was_found(rng, monkeypatch):
     monkeypatch.setattr(d, "_fit_profile", failing_fit)
     fallback = detect_bbs(img, diameter_px_range=(10, 30))
     assert fallback.bbs and {b.centre_method for b in fallback.bbs} == {"centroid"}
+
+
+def test_masked_median_selection_equals_the_sort_form():
+    # wide rows take the per-row selection path: the same values as sorting the +inf-filled rows
+    # (NaNs sort last), ties, infinities, NaNs and empty rows included
+    from carmcheck.detect import _masked_median
+
+    def reference(v, m):
+        cnt = m.sum(axis=1)
+        srt = np.sort(np.where(m, v, np.inf), axis=1)
+        rows = np.arange(len(v))
+        lo = srt[rows, np.maximum(cnt - 1, 0) // 2]
+        hi = srt[rows, np.minimum(cnt // 2, v.shape[1] - 1)]
+        return np.where(cnt > 0, (lo + hi) / 2.0, np.nan)
+
+    g = np.random.default_rng(6)
+    for t in range(60):
+        n, w = int(g.integers(1, 7)), int(g.choice([256, 300, 1000]))
+        v = g.normal(size=(n, w)).astype(np.float32 if t % 2 else np.float64)
+        if t % 3 == 0:
+            v = np.round(v, 1)
+        if t % 5 == 0:
+            v[g.random(v.shape) < 0.3] = np.nan
+        if t % 7 == 0:
+            v[g.random(v.shape) < 0.2] = np.inf
+        m = g.random((n, w)) < g.random()
+        m[0] = t % 4 != 0  # an empty row, or a full one
+        out = _masked_median(v, m)
+        assert out.dtype == reference(v, m).dtype
+        np.testing.assert_array_equal(out, reference(v, m))
