@@ -414,3 +414,156 @@ def test_masked_median_selection_equals_the_sort_form():
         out = _masked_median(v, m)
         assert out.dtype == reference(v, m).dtype
         np.testing.assert_array_equal(out, reference(v, m))
+
+
+def _reference_refine_group(sig, c0, r0, *, half, max_iter, zero_level=None, inside=None):
+    """The refinement on whole square patches (every pixel of every step), for comparison."""
+    import math
+
+    from carmcheck.detect import ANNULUS_WIDTH, _central_mean, _masked_mad, _radial_misfit, _window
+
+    h, w = sig.shape
+    n = len(c0)
+    r_cap = (half - 2.0) / (1.4 + ANNULUS_WIDTH)
+    off_i = np.arange(-half, half + 1)
+    P = off_i.size
+    F = np.float32
+    gy, gx = np.meshgrid(off_i.astype(F), off_i.astype(F), indexing="ij")
+    gx, gy = gx.ravel(), gy.ravel()
+    basis = np.stack([np.ones_like(gx), gx, gy], axis=1)
+    quad = np.stack([np.ones_like(gx), gx, gy, gx * gx, gx * gy, gy * gy], axis=1)
+    u, v = gx / half, gy / half
+    bmodel = np.stack([u**0, u, v, u * u, u * v, v * v, u**3, u * u * v, u * v * v, v**3], axis=1)
+    nb = bmodel.shape[1]
+    c = c0.astype(np.float64).copy()
+    R = np.minimum(r0.astype(np.float64), r_cap)
+    start = c.copy()
+
+    def extract(cen):
+        ix = np.clip(np.rint(cen[:, 0]).astype(np.int64), 0, w - 1)
+        iy = np.clip(np.rint(cen[:, 1]).astype(np.int64), 0, h - 1)
+        rows = np.clip(iy[:, None] + off_i[None, :], 0, h - 1)
+        cols = np.clip(ix[:, None] + off_i[None, :], 0, w - 1)
+        patch = sig[rows[:, :, None], cols[:, None, :]].reshape(n, P * P).astype(F)
+        inf = True if inside is None else inside[rows[:, :, None], cols[:, None, :]].reshape(n, P * P)
+        return patch, inf, ix, iy
+
+    def geometry(ix, iy, cen):
+        return np.hypot(gx[None, :] - (cen[:, 0] - ix).astype(F)[:, None],
+                        gy[None, :] - (cen[:, 1] - iy).astype(F)[:, None])
+
+    def plane(patch, m):
+        mf = m.astype(np.float64)
+        A = np.einsum("np,pi,pj->nij", mf, bmodel, bmodel)
+        A += np.eye(nb)[None] * (1e-9 * np.maximum(A[:, :1, :1], 1.0))
+        coef = np.linalg.solve(A, ((mf * patch) @ bmodel.astype(np.float64))[..., None])[..., 0]
+        return (coef @ bmodel.T.astype(np.float64)).astype(F)
+
+    def background(patch, inf, rho, Rad):
+        r_in = 1.35 * Rad[:, None]
+        ann = (rho >= r_in) & (rho <= r_in + np.maximum(3.0, ANNULUS_WIDTH * Rad)[:, None]) & inf
+        res = patch - plane(patch, ann)
+        m = ann
+        scale = np.sum(np.where(ann, np.abs(patch), 0.0), axis=1) / np.maximum(ann.sum(axis=1), 1)
+        for _ in range(2):
+            sd = np.sqrt(np.sum(np.where(m, res, 0.0) ** 2, axis=1) / np.maximum(m.sum(axis=1), 1))
+            sd = np.maximum(sd, 2e-3 * scale)
+            m = ann & (res <= 2.5 * sd[:, None] + 1e-12) & (res >= -4.0 * sd[:, None] - 1e-12)
+            res = patch - plane(patch, m)
+        bg = patch - res
+        if zero_level is None:
+            return res, res, m
+        den = zero_level - bg
+        floor = 1e-3 * np.maximum(np.abs(den).max(axis=1, keepdims=True), 1e-12)
+        return res, res / np.maximum(den, floor), m
+
+    patch, inf, ix, iy = extract(c)
+    res, active, recentred = None, np.ones(n, bool), 0
+    for it in range(max_iter):
+        rho = geometry(ix, iy, c)
+        if it < 2 or res is None:
+            _, res, _ = background(patch, inf, rho, R)
+            peak = _central_mean(res, rho, R)
+            r50 = np.sqrt(np.count_nonzero((res >= 0.5 * peak[:, None]) & (rho <= 1.3 * R[:, None]), axis=1) / math.pi)
+            R = np.where((peak > 0) & active, np.clip(r50 / (math.sqrt(3.0) / 2.0), 1.0, r_cap), R)
+        sums = (res * _window(rho, R)) @ basis
+        ok = sums[:, 0] > 0
+        safe = np.where(ok, sums[:, 0], 1.0)
+        new = np.column_stack([ix + sums[:, 1] / safe, iy + sums[:, 2] / safe])
+        upd = ok & active
+        new[~upd] = c[~upd]
+        shift = np.hypot(*(new - c).T)
+        c = new
+        active &= np.hypot(*(c - start).T) <= np.maximum(R, 3.0)
+        if recentred < 2 and np.any(active & (np.hypot(c[:, 0] - ix, c[:, 1] - iy) > 2.5)):
+            patch, inf, ix, iy = extract(c)
+            res = None
+            recentred += 1
+        if it >= 2 and np.all(((shift < 0.02) & ok) | ~upd):
+            break
+    patch, inf, ix, iy = extract(c)
+    rho = geometry(ix, iy, c)
+    res_abs, res, m = background(patch, inf, rho, R)
+    wp = np.where(rho <= 0.9 * R[:, None], np.clip(res, 0, None), 0.0)
+    mom = wp @ quad
+    m0 = np.maximum(mom[:, 0], 1e-12)
+    mx, my = mom[:, 1] / m0, mom[:, 2] / m0
+    sxx, syy, sxy = mom[:, 3] / m0 - mx**2, mom[:, 5] / m0 - my**2, mom[:, 4] / m0 - mx * my
+    disc = np.sqrt(np.maximum((sxx + syy) ** 2 / 4 - (sxx * syy - sxy**2), 0.0))
+    lmax, lmin = (sxx + syy) / 2 + disc, np.maximum((sxx + syy) / 2 - disc, 0.0)
+    return {"centre": c, "radius": R, "peak": _central_mean(res, rho, R), "peak_abs": _central_mean(res_abs, rho, R),
+            "noise_abs": _masked_mad(res_abs, m), "roundness": np.sqrt(lmin / np.maximum(lmax, 1e-12)),
+            "fit_rms": _radial_misfit(res, rho, R)}
+
+
+@pytest.mark.parametrize("multiplicative", [True, False])
+@pytest.mark.parametrize("field", [True, False])
+def test_refinement_on_pixel_subsets_equals_whole_patches(multiplicative, field):
+    # the refinement reads only the disc / annulus pixels each step can use: the same figures as
+    # on whole square patches (to rounding), with start centres far enough off for the patches
+    # to be re-centred, and a field mask or a BB at the image border (edge-padded patches). A
+    # BB whose annulus the field edge cuts to a sliver is left out: its cubic background is
+    # ill-posed and moves with the rounding of any implementation
+    from carmcheck.detect import _refine_group
+
+    rng = np.random.default_rng(21)
+    truth = np.array([[60.3, 70.6], [150.2, 160.7], [238.6, 92.4], [200.4, 250.1], [14.2, 150.5]])
+    radii = np.array([7.0, 8.5, 7.5, 8.0, 6.5])
+    start = truth + np.array([[2.8, -1.9], [-0.7, 0.4], [1.5, 2.6], [-2.7, -1.1], [0.3, -0.2]])
+    r0 = radii * np.array([1.1, 0.9, 1.15, 0.85, 1.0])
+    if field:
+        truth, radii, start, r0 = truth[:4], radii[:4], start[:4], r0[:4]
+    img = synth((300, 300), truth, radii, shading=0.5, rng=rng, field_radius=140.0 if field else None)
+    sig = -img.astype(np.float32)
+    inside = None
+    if field:
+        inside = FieldMask(kind="circle", centre_xy=(149.5, 149.5), radius_px=140.0).shrunk_mask((300, 300), 3.0)
+    kw = dict(half=24, max_iter=12, zero_level=0.0 if multiplicative else None, inside=inside)
+    fast = _refine_group(sig, start, r0, **kw)
+    ref = _reference_refine_group(sig, start, r0, **kw)
+    np.testing.assert_allclose(fast["centre"], ref["centre"], atol=1e-3)
+    np.testing.assert_allclose(fast["radius"], ref["radius"], rtol=1e-4)
+    for key in ("peak", "peak_abs", "noise_abs", "roundness", "fit_rms"):
+        np.testing.assert_allclose(fast[key], ref[key], rtol=1e-3, err_msg=key)
+
+
+def test_refinement_subsets_grow_and_floor_like_whole_patches():
+    # a start radius well below the BB's (the residuals are extended as the radius grows), and a
+    # background falling to ~0 beside the BB (the denominator's floor, over the whole square)
+    from carmcheck.detect import _refine_group
+
+    rng = np.random.default_rng(3)
+    img = synth((200, 200), np.array([[100.3, 99.6]]), np.array([9.0]), shading=0.5, rng=rng)
+    yy, xx = np.mgrid[:200, :200]
+    ramp = np.clip((xx - 80) / 60.0, 0, None) ** 2
+    dim = (synth((200, 200), np.array([[100.3, 99.6]]), np.array([6.0]), offset=0.0) * ramp + 0.5).astype(np.float32)
+    for image, r0, zero_level in ((img, 6.0, 0.0), (img, 6.0, None), (dim, 6.0, 0.0)):
+        kw = dict(half=24, max_iter=12, zero_level=zero_level, inside=None)
+        c0, r0 = np.array([[101.1, 98.9]]), np.array([r0])
+        fast = _refine_group(-image, c0, r0, **kw)
+        ref = _reference_refine_group(-image, c0, r0, **kw)
+        np.testing.assert_allclose(fast["centre"], ref["centre"], atol=1e-4)
+        for key in ("radius", "peak", "peak_abs", "noise_abs", "roundness", "fit_rms"):
+            if key == "noise_abs" and image is dim:
+                continue  # noise-free: the annulus MAD is that of rounding
+            np.testing.assert_allclose(fast[key], ref[key], rtol=1e-4, err_msg=key)
