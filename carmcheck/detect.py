@@ -10,12 +10,19 @@ Pure: arrays in, pydantic out. The pipeline (:func:`detect_bbs`):
 3. **Polarity** (``auto``): the sign of the strongest blob-sized extrema of a difference of
    Gaussians inside the field (metal BBs are the most compact strong features of the image).
 4. **Candidates**: scikit-image ``blob_log`` on a block-mean downsampled, noise-normalised copy,
-   over the sigma range implied by ``diameter_px_range``.
-5. **Refinement** at full resolution, vectorised over candidates: a background plane fitted to an
-   annulus (one pass of 3-sigma outlier rejection), then an intensity-weighted centroid of the
-   background-subtracted signal inside a soft circular window re-centred on each estimate, iterated
-   to a fixed point (for a symmetric profile the fixed point is the profile's centre). The BB radius
-   used for the window is re-estimated at each pass from the half-maximum area.
+   over the sigma range implied by ``diameter_px_range``, without its pruning (a large-scale
+   response around a small BB would swallow the BB's own blob). Each blob's scale and position
+   are re-picked by contrast over smaller scales and one-step shifts; blobs the trials put on
+   one spot are merged; weak ones (a tenth of the 5th strongest contrast, step edges, a small
+   fraction of the local fluence) are dropped. Each start gets a sub-pixel overview centroid and
+   a half-maximum radius measured at no less than the smallest BB scale.
+5. **Refinement** at full resolution, vectorised over candidates of similar size: a cubic
+   background fitted to an annulus (two passes of one-sided outlier rejection: 2.5 sigma above,
+   4 sigma below), then an intensity-weighted centroid of the background-subtracted signal
+   inside a soft circular window re-centred on each estimate, iterated to a fixed point (for a
+   symmetric profile the fixed point is the profile's centre). The BB radius used for the window
+   is re-estimated from the half-maximum area. Pixels are taken in order of distance from each
+   patch centre, so every step reads only the disc or annulus it uses.
 6. **Quality and rejection**: contrast, SNR, roundness (second moments), fit residual (against the
    blob's own radially symmetric profile), saturation; blobs outside the field or at its edge,
    of the wrong size, low contrast, saturated, elongated, touching another blob, or irregular
