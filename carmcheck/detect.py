@@ -1284,6 +1284,10 @@ TOUCH_GAP_PX = 1.0
 _LM_TRIALS = 3
 #: fit window radius, multiples of the BB radius (plus 2 px)
 FIT_WINDOW = 1.8
+#: fit iterations that start by reweighting with the model and dropping outliers
+_FIT_REWEIGHT = (1, 3)
+#: after the last reweighting, a BB whose centre step is below this (px) has converged
+_FIT_TOL_PX = 1e-4
 
 
 def _fit_profile(
@@ -1345,6 +1349,40 @@ def _fit_profile(
     return out
 
 
+def _fit_median(v: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Median of ``v`` (N, M) over ``mask`` per row, NaN for an empty row, (N,) ndarray.
+
+    The same numbers as :func:`_masked_median`, from a partial sort of each row's masked values
+    (a few times cheaper than sorting the whole array).
+    """
+    out = np.full(len(v), np.nan)
+    for i in range(len(v)):
+        x = v[i][mask[i]]
+        if len(x):
+            lo, hi = (len(x) - 1) // 2, len(x) // 2
+            x.partition([lo, hi] if hi > lo else lo)
+            out[i] = (x[lo] + x[hi]) / 2.0
+    return out
+
+
+def _fit_mad(res: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Robust std (1.4826 MAD) of ``res`` (N, M) over ``mask`` per row (0 for an empty row), (N,) ndarray.
+
+    The same numbers as :func:`_masked_mad`, by partial sorts of each row's masked values.
+    """
+    out = np.zeros(len(res))
+    for i in range(len(res)):
+        x = res[i][mask[i]]
+        if len(x):
+            lo, hi = (len(x) - 1) // 2, len(x) // 2
+            kth = [lo, hi] if hi > lo else lo
+            x.partition(kth)
+            a = np.abs(x - (x[lo] + x[hi]) / 2.0)
+            a.partition(kth)
+            out[i] = 1.4826 * ((a[lo] + a[hi]) / 2.0)
+    return out
+
+
 def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_r, iters):
     h, w = sig.shape
     n = len(c0)
@@ -1384,49 +1422,77 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     A = np.ascontiguousarray(A[:, :_FIT_BG_TERMS])
     tri_i, tri_j = np.triu_indices(A.shape[1])
     AA = np.ascontiguousarray(A[:, tri_i] * A[:, tri_j])  # products of basis pairs, (M, na (na + 1) / 2)
-    na, nb = A.shape[1], 1
+    na = A.shape[1]
+    npar = 6 + na
+    # parameter order: x, y, R, sigma, k, the na background terms, S; "V" rows: x, y, R, sigma, k, S
+    pv = np.array([0, 1, 2, 3, 4, 5 + na])
+    pa = np.arange(5, 5 + na)
 
     # the blurred radial profile on a fine grid (FFT convolution, the Gaussian's transform is
     # analytic), interpolated at each pixel's radius: exact up to the 1-D (radial) blur
     step_u = 0.2
     umax = float(half) + 2.0 + 4.0 * 4.0  # window radius + the widest blur; no wrap-around
     L = 1 << int(math.ceil(math.log2(2.0 * umax / step_u)))
-    uu = (np.arange(L) - L * (np.arange(L) >= L // 2)) * step_u  # FFT order: 0, h, ..., -h
+    au = np.abs((np.arange(L) - L * (np.arange(L) >= L // 2)) * step_u)  # FFT order: 0, h, ..., -h
     fq = np.fft.rfftfreq(L, d=step_u)
 
-    def profile(ox, oy, R, sg, k, derivs=True):
+    def shape(ox, oy, R, sg, k):
+        # Q at every pixel and what its derivatives reuse, (N, M) and (N, L) arrays
         dx = gx[None] - ox[:, None]
         dy = gy[None] - oy[:, None]
         rho = np.sqrt(dx * dx + dy * dy)  # (np.hypot is ~2x slower; no overflow or underflow here)
-        qn = np.abs(uu)[None, :] / R[:, None]
+        qn = au[None, :] / R[:, None]
         ch = np.sqrt(np.clip(1.0 - qn * qn, 0.0, None))
         e = np.exp(-k[:, None] * ch)
-        q0 = np.where(qn < 1.0, 1.0 - e, 0.0)
+        disk = qn < 1.0
         G = np.exp(-2.0 * math.pi**2 * (sg[:, None] * fq[None, :]) ** 2)
-        F0 = np.fft.rfft(q0, axis=1) * G
+        F0 = np.fft.rfft(np.where(disk, 1.0 - e, 0.0), axis=1) * G
+        T0 = np.fft.irfft(F0, n=L, axis=1).ravel()
         pos = rho / step_u
         i0 = np.minimum(pos.astype(np.int64), L // 2 - 2)
         fr = pos - i0
-        flat = i0 + (np.arange(len(ox)) * L)[:, None]
+        i0 += (np.arange(len(ox)) * L)[:, None]  # flat take() is several times faster than 2-D indexing
+        lo = T0.take(i0)
+        dl = T0.take(i0 + 1) - lo
+        i0 -= (np.arange(len(ox)) * L)[:, None]  # (rows move between arrays)
+        return {"dx": dx, "dy": dy, "rho": rho, "i0": i0, "fr": fr, "Q": lo + dl * fr,
+                "F0": F0, "G": G, "ke": np.where(disk, ch * e, 0.0)}
 
-        def at(tab):  # linear interpolation; flat take() is several times faster than 2-D indexing
-            t = tab.ravel()
-            lo = t.take(flat)
-            return lo + (t.take(flat + 1) - lo) * fr
+    def at(tab, flat, fr):  # linear interpolation of (N, L) tables at the pixels' radii
+        t = tab.ravel()
+        lo = t.take(flat)
+        return lo + (t.take(flat + 1) - lo) * fr
 
-        T0 = np.fft.irfft(F0, n=L, axis=1)
-        Q = at(T0)
-        if not derivs:
-            return (Q,)
+    def jacobian(st, bq, R, sg, out):
+        # the 5 shape columns -bq dQ/dp (p = x, y, R, sigma, k) into out (N, 5, M)
+        F0 = st["F0"]
         Tr = np.fft.irfft(F0 * (2j * math.pi * fq[None, :]), n=L, axis=1)
         Ts = np.fft.irfft(F0 * (-4.0 * math.pi**2 * sg[:, None] * fq[None, :] ** 2), n=L, axis=1)
-        Tk = np.fft.irfft(np.fft.rfft(np.where(qn < 1.0, ch * e, 0.0), axis=1) * G, n=L, axis=1)
-        Qr, Qs, Qk = at(Tr), at(Ts), at(Tk)
-        QR = -(rho * Qr + sg[:, None] * Qs) / R[:, None]
-        safe = np.maximum(rho, 1e-9)
-        Qx = -Qr * dx / safe
-        Qy = -Qr * dy / safe
-        return Q, Qx, Qy, QR, Qs, Qk
+        Tk = np.fft.irfft(np.fft.rfft(st["ke"], axis=1) * st["G"], n=L, axis=1)
+        flat = st["i0"] + (np.arange(len(R)) * L)[:, None]
+        fr = st["fr"]
+        Qr, Qs = at(Tr, flat, fr), at(Ts, flat, fr)
+        rho = st["rho"]
+        c = bq * Qr / np.maximum(rho, 1e-9)
+        np.multiply(c, st["dx"], out=out[:, 0])
+        np.multiply(c, st["dy"], out=out[:, 1])
+        out[:, 2] = bq * (rho * Qr + sg[:, None] * Qs) / R[:, None]  # -bq dQ/dR (Q depends on rho / R, sigma / R)
+        np.multiply(bq, Qs, out=out[:, 3])
+        np.multiply(bq, at(Tk, flat, fr), out=out[:, 4])
+        out[:, 3:5] *= -1.0
+        return out
+
+    def evaluate(d_, lin, Q, Wt_):
+        # background a, primary a - S, residual and cost at given parameters
+        a = lin[:, :na] @ A.T
+        bq = a - lin[:, na:]
+        res = d_ - (a - bq * Q)  # model a (1 - Q) + S Q
+        return bq, res, np.vecdot(Wt_ * res, res)
+
+    def weights(m_, level, floor_):
+        if zero_level is None:
+            return m_.astype(float)
+        return m_ / np.maximum(level, floor_)
 
     # initial linear parameters: weighted LS with the initial profile
     R = np.asarray(r0, dtype=float) * 0.95
@@ -1434,141 +1500,149 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     k = np.full(n, 2.0)
     ox, oy = ox0.copy(), oy0.copy()
     dpos = np.where(m, d, np.nan)
-    floor = 1e-3 * np.nanmax(np.abs(dpos), axis=1, initial=0.0)[:, None] + 1e-12 if zero_level is not None else None
-
-    def weights(level):
-        if zero_level is None:
-            return m.astype(float)
-        return m / np.maximum(level, floor)
-
-    Wt = weights(d)
-
-    def lin_cols(Q):
-        return np.concatenate([A[None] * (1.0 - Q)[..., None], Q[..., None]], axis=2)
-
-    def primary(lin):
-        return lin[:, :na] @ A.T - lin[:, na:]
-
-    def normal_lin(Q, Wt, rhs):
-        # J^T W J and J^T W rhs of the linear columns [A (1 - Q), Q] without forming them: A is
-        # shared by all BBs, so each block is one (N, M) x (M, na) product
-        P1 = 1.0 - Q
-        w1 = Wt * P1
-        H = np.empty((n, na + nb, na + nb))
-        hh = (w1 * P1) @ AA  # (N, na (na + 1) / 2): the upper triangle
-        H[:, tri_i, tri_j] = hh
-        H[:, tri_j, tri_i] = hh
-        hq = (w1 * Q) @ A
-        H[:, :na, na] = hq
-        H[:, na, :na] = hq
-        H[:, na, na] = np.sum(Wt * Q * Q, axis=1)
-        g = np.empty((n, na + nb))
-        g[:, :na] = (w1 * rhs) @ A
-        g[:, na] = np.sum(Wt * Q * rhs, axis=1)
-        return H, g, w1
-
-    def solve_linear(Q, Wt):
-        H, g, _ = normal_lin(Q, Wt, d)
-        H += np.eye(na + nb)[None] * 1e-9
-        return np.linalg.solve(H, g[..., None])[..., 0]
-
-    Q, = profile(ox, oy, R, sg, k, derivs=False)
-    lin = solve_linear(Q, Wt)
-
-    def model(lin, Q):
-        return (lin[:, :na] @ A.T) * (1.0 - Q) + lin[:, na:] * Q
-
-
-    def cost(res, Wt):
-        return np.sum(Wt * res * res, axis=1)
-
+    floor = 1e-3 * np.nanmax(np.abs(dpos), axis=1, initial=0.0)[:, None] + 1e-12 if zero_level is not None \
+        else np.zeros((n, 1))
+    Wt = weights(m, d, floor)
+    st = shape(ox, oy, R, sg, k)
+    Q = st["Q"]
+    P1 = 1.0 - Q
+    w1 = Wt * P1
+    Hl = np.empty((n, na + 1, na + 1))
+    hh = (w1 * P1) @ AA
+    Hl[:, tri_i, tri_j] = hh
+    Hl[:, tri_j, tri_i] = hh
+    Hl[:, :na, na] = Hl[:, na, :na] = (w1 * Q) @ A
+    Hl[:, na, na] = np.vecdot(Wt * Q, Q)
+    gl = np.concatenate([(w1 * d) @ A, np.vecdot(Wt * Q, d)[:, None]], axis=1)
+    lin = np.linalg.solve(Hl + np.eye(na + 1)[None] * 1e-9, gl[..., None])[..., 0]
+    bq, res, cur = evaluate(d, lin, Q, Wt)
     lam = np.full(n, 1e-3)
-    npar = 5 + na + nb
-    cur = cost(d - model(lin, Q), Wt)
+
+    # the BBs still iterating: their rows of every working array; the others are final in out_*
+    act = np.arange(n)
+    dA, mA, fA, r0A = d, m.copy(), floor, np.asarray(r0, dtype=float)
+    fin = {"ox": ox.copy(), "oy": oy.copy(), "R": R.copy(), "sg": sg.copy(), "k": k.copy(),
+           "lin": lin.copy(), "cur": cur.copy()}
+    last_rw = max(r for r in _FIT_REWEIGHT if r < iters) if any(r < iters for r in _FIT_REWEIGHT) else 0
+    eye = np.eye(npar)[None]
+    buf = None
     for it in range(iters):
-        Q, Qx, Qy, QR, Qs, Qk = profile(ox, oy, R, sg, k)
-        bq = primary(lin)  # (N, M)
-        res = d - model(lin, Q)
-        if it in (1, 3):
+        na_ = len(act)
+        if na_ == 0:
+            break
+        if it in _FIT_REWEIGHT:
             # reweight with the model (unbiased variance), and drop outliers (dense objects,
             # the edge of a neighbouring shadow) at 4.5 robust sigma; the floor (1 % of the
             # background) keeps a noise-free image from clipping the profile's own small misfit
-            mod = d - res
-            Wt = weights(mod)
+            mod = dA - res
+            Wt = weights(mA, mod, fA)
             z = res * np.sqrt(Wt)
-            sd = _masked_mad(z, m)
-            lvl = np.sqrt(np.abs(np.nan_to_num(_masked_median(mod, m))))
+            sd = _fit_mad(z, mA)
+            lvl = np.sqrt(np.abs(np.nan_to_num(_fit_median(mod, mA))))
             if zero_level is None:
                 lvl = lvl**2
             bad = np.abs(z) > 4.5 * np.maximum(sd, 0.01 * lvl)[:, None]
-            m = m & ~bad
-            Wt = weights(mod)
-            cur = cost(res, Wt)
+            mA &= ~bad
+            Wt[bad] = 0.0  # = weights(mA, mod, fA)
+            cur = np.vecdot(Wt * res, res)
+            m[act] = mA
+        Q = st["Q"]
+        # normal equations by blocks (the (N, M, 16) Jacobian is never formed): the rows V = shape
+        # columns and Q (the S column), and the background columns A (1 - Q)
+        if buf is None or buf.shape[0] != na_:
+            buf = np.empty((na_, 7, len(gx)))
+        jacobian(st, bq, R, sg, buf[:, :5])
+        buf[:, 5] = Q
+        buf[:, 6] = res
+        VW = buf[:, :6] * Wt[:, None, :]
+        HV = VW @ buf.transpose(0, 2, 1)  # (N, 6, 7): V W V^T and V W r
+        P1 = 1.0 - Q
+        VW *= P1[:, None, :]
+        hva = VW @ A  # (N, 6, na)
+        w1 = Wt * P1
+        hh = (w1 * P1) @ AA
+        H = np.empty((na_, npar, npar))
+        H[:, pv[:, None], pv[None, :]] = HV[:, :, :6]
+        H[:, pv[:, None], pa[None, :]] = hva
+        H[:, pa[:, None], pv[None, :]] = hva.transpose(0, 2, 1)
+        H[:, 5 + tri_i, 5 + tri_j] = hh
+        H[:, 5 + tri_j, 5 + tri_i] = hh
+        g = np.empty((na_, npar))
+        g[:, pv] = HV[:, :, 6]
+        g[:, pa] = (w1 * res) @ A
         if _FIT_DENSE_NORMAL is not None:  # reference: the whole Jacobian (tests compare the two)
-            J = np.concatenate([np.stack([-bq * Qx, -bq * Qy, -bq * QR, -bq * Qs, -bq * Qk], axis=2),
-                                lin_cols(Q)], axis=2)
+            J = np.concatenate([buf[:, :5].transpose(0, 2, 1), A[None] * P1[..., None], Q[..., None]], axis=2)
             JWt = (J * Wt[..., None]).transpose(0, 2, 1)
             H_ref, g_ref = JWt @ J, (JWt @ res[..., None])[..., 0]
-        # normal equations by blocks (the (N, M, 16) Jacobian is never formed)
-        Jn = np.stack([Qx, Qy, QR, Qs, Qk], axis=1)  # (N, 5, M)
-        Jn *= -bq[:, None, :]
-        JnW = Jn * Wt[:, None, :]
-        Hl, gl, w1 = normal_lin(Q, Wt, res)
-        H = np.empty((n, npar, npar))
-        H[:, :5, :5] = JnW @ Jn.transpose(0, 2, 1)
-        hnl = (Jn * w1[:, None, :]) @ A  # (N, 5, na)
-        H[:, :5, 5:5 + na] = hnl
-        H[:, 5:5 + na, :5] = hnl.transpose(0, 2, 1)
-        hnq = JnW @ Q[..., None]  # (N, 5, 1)
-        H[:, :5, 5 + na:] = hnq
-        H[:, 5 + na:, :5] = hnq.transpose(0, 2, 1)
-        H[:, 5:, 5:] = Hl
-        g = np.empty((n, npar))
-        g[:, :5] = (JnW @ res[..., None])[..., 0]
-        g[:, 5:] = gl
-        if _FIT_DENSE_NORMAL is not None:
             _FIT_DENSE_NORMAL.append((H, g, H_ref, g_ref))
             H, g = H_ref, g_ref
         dg = np.einsum("nii->ni", H)
-        done = np.zeros(n, bool)
-        moved_xy = np.zeros(n)
-        for _ in range(_LM_TRIALS):
-            # each trial steps from this iteration's point, for the BBs whose step was not taken yet
-            # (every row is independent: only the BBs still trying are evaluated)
-            sub = np.nonzero(~done)[0]
-            Hd = H[sub] + (lam[sub, None] * np.maximum(dg[sub], 1e-12))[:, :, None] * np.eye(npar)[None] \
-                + np.eye(npar)[None] * 1e-12
-            step = np.zeros((n, npar))
-            step[sub] = np.linalg.solve(Hd, g[sub][..., None])[..., 0]
-            nox, noy = ox + step[:, 0], oy + step[:, 1]
-            nR = np.clip(R + step[:, 2], 0.5 * r0, 1.5 * r0)
-            nsg = np.clip(sg + step[:, 3], 0.3, 4.0)
-            nk = np.clip(k + step[:, 4], 0.05, 8.0)
-            nlin = lin + step[:, 5:]
-            Qn, = profile(nox[sub], noy[sub], nR[sub], nsg[sub], nk[sub], derivs=False)
-            new = np.full(n, np.inf)
-            new[sub] = cost(d[sub] - model(nlin[sub], Qn), Wt[sub])
-            better = (new <= cur) & ~done
-            moved_xy = np.where(better, np.hypot(step[:, 0], step[:, 1]), moved_xy)
-            ox = np.where(better, nox, ox); oy = np.where(better, noy, oy)
-            R = np.where(better, nR, R); sg = np.where(better, nsg, sg); k = np.where(better, nk, k)
-            lin = np.where(better[:, None], nlin, lin)
-            cur = np.where(better, new, cur)
-            lam = np.where(done, lam, np.where(better, np.maximum(lam / 4.0, 1e-7), lam * 8.0))
-            done |= better
-            if np.all(done):
+        final = it >= last_rw  # the weights are final: a BB whose step is negligible has converged
+        conv = np.zeros(na_, bool)
+        sub = np.arange(na_)  # the BBs whose step was not taken yet
+        for trial in range(_LM_TRIALS):
+            Hd = H[sub] + (lam[sub, None] * np.maximum(dg[sub], 1e-12))[:, :, None] * eye + eye * 1e-12
+            step = np.linalg.solve(Hd, g[sub][..., None])[..., 0]
+            mv = np.hypot(step[:, 0], step[:, 1])
+            if final and trial == 0:
+                # no trial for a negligible step: it changes the cost at rounding level
+                small = mv < _FIT_TOL_PX
+                conv[sub[small]] = True
+                sub, step, mv = sub[~small], step[~small], mv[~small]
+                if len(sub) == 0:
+                    break
+            nox, noy = ox[sub] + step[:, 0], oy[sub] + step[:, 1]
+            nR = np.clip(R[sub] + step[:, 2], 0.5 * r0A[sub], 1.5 * r0A[sub])
+            nsg = np.clip(sg[sub] + step[:, 3], 0.3, 4.0)
+            nk = np.clip(k[sub] + step[:, 4], 0.05, 8.0)
+            nlin = lin[sub] + step[:, 5:]
+            nst = shape(nox, noy, nR, nsg, nk)
+            nbq, nres, new = evaluate(dA[sub], nlin, nst["Q"], Wt[sub])
+            better = new <= cur[sub]
+            b, ok_ = sub[better], better
+            if len(b):
+                if len(b) == na_:  # every BB took its first step: the trial's arrays are the state
+                    st, bq, res = nst, nbq, nres
+                else:
+                    for key, val in nst.items():
+                        st[key][b] = val[ok_]
+                    bq[b] = nbq[ok_]
+                    res[b] = nres[ok_]
+                ox[b], oy[b], R[b], sg[b], k[b] = nox[ok_], noy[ok_], nR[ok_], nsg[ok_], nk[ok_]
+                lin[b] = nlin[ok_]
+                cur[b] = new[ok_]
+                lam[b] = np.maximum(lam[b] / 4.0, 1e-7)
+                if final:
+                    conv[b[mv[ok_] < _FIT_TOL_PX]] = True
+            lam[sub[~better]] *= 8.0
+            sub = sub[~better]
+            if len(sub) == 0:
                 break
-        # converged: no centre moves by more than 1e-4 px (after the last outlier pass)
-        if it > 3 and np.all(moved_xy < 1e-4):
-            break
+        if final:
+            conv[sub] = True  # no step taken after the last trial: it did not move
+        if it == iters - 1:
+            conv[:] = True
+        if np.any(conv):
+            # converged BBs leave the working arrays
+            fi = act[conv]
+            for key, val in (("ox", ox), ("oy", oy), ("R", R), ("sg", sg), ("k", k), ("lin", lin), ("cur", cur)):
+                fin[key][fi] = val[conv]
+            keep = ~conv
+            act = act[keep]
+            ox, oy, R, sg, k, lin, cur, lam = ox[keep], oy[keep], R[keep], sg[keep], k[keep], lin[keep], \
+                cur[keep], lam[keep]
+            dA, mA, fA, r0A, Wt, bq, res = dA[keep], mA[keep], fA[keep], r0A[keep], Wt[keep], bq[keep], res[keep]
+            st = {key: val[keep] for key, val in st.items()}
+    ox, oy, R, sg, k, lin, cur = (fin[key] for key in ("ox", "oy", "R", "sg", "k", "lin", "cur"))
     if _FIT_TRACE is not None:
         # the Jacobian at a blur reduced by "deblur" (the part applied after the quantum noise)
         sg = np.sqrt(np.maximum(sg**2 - _FIT_TRACE.get("deblur", 0.0) ** 2, 0.04))
-        Q, Qx, Qy, QR, Qs, Qk = profile(ox, oy, R, sg, k)
-        bq = primary(lin)
-        J = np.concatenate([np.stack([-bq * Qx, -bq * Qy, -bq * QR, -bq * Qs, -bq * Qk], axis=2),
-                            lin_cols(Q)], axis=2)
-        _FIT_TRACE.setdefault("fits", []).append({"J": J, "m": m, "d": d, "model": model(lin, Q)})
+        st = shape(ox, oy, R, sg, k)
+        bq, res, _ = evaluate(d, lin, st["Q"], np.ones_like(d))
+        Jn = jacobian(st, bq, R, sg, np.empty((n, 5, len(gx))))
+        J = np.concatenate([Jn.transpose(0, 2, 1), A[None] * (1.0 - st["Q"])[..., None], st["Q"][..., None]],
+                           axis=2)
+        _FIT_TRACE.setdefault("fits", []).append({"J": J, "m": m, "d": d, "model": d - res})
     centre = np.column_stack([ix + ox, iy + oy])
     moved = np.hypot(centre[:, 0] - c0[:, 0], centre[:, 1] - c0[:, 1])
     chi = np.sqrt(cur / np.maximum(m.sum(axis=1), 1))
