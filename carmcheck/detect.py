@@ -1286,8 +1286,10 @@ _LM_TRIALS = 3
 FIT_WINDOW = 1.8
 #: fit iterations that start by reweighting with the model and dropping outliers
 _FIT_REWEIGHT = (1, 3)
-#: after the last reweighting, a BB whose centre step is below this (px) has converged
-_FIT_TOL_PX = 1e-4
+#: from the last reweighting on, a BB whose centre step is below this (px) and whose radius step
+#: is below _FIT_TOL_R_PX (the radius sets the touching gaps) has converged and leaves the fit
+_FIT_TOL_PX = 1e-3
+_FIT_TOL_R_PX = 1e-2
 
 
 def _fit_profile(
@@ -1309,10 +1311,11 @@ def _fit_profile(
     plane of contrast keeps the Cramer-Rao bound low (the plane's slope trades against the
     centre) while still following a fluence gradient across the BB, which biases a centroid.
     Parameters: centre, R, sigma, k, 10 background terms, S, by Levenberg-Marquardt from the
-    centroid's estimate. Pixels are weighted by their Poisson variance (proportional to ``d``,
-    from the model after the first pass); pixels outside the field, on a neighbouring
-    candidate's shadow, or outliers (a screw crossing the window; 4.5 robust sigma, twice) have
-    weight 0.
+    centroid's estimate (at most ``iters`` iterations; a BB leaves the fit once its steps are
+    below ``_FIT_TOL_PX`` / ``_FIT_TOL_R_PX`` after the last reweighting). Pixels are weighted
+    by their Poisson variance (proportional to ``d``, from the model after the first pass);
+    pixels outside the field, on a neighbouring candidate's shadow, or outliers (a screw
+    crossing the window; 4.5 robust sigma, twice) have weight 0.
 
     Parameters
     ----------
@@ -1340,8 +1343,16 @@ def _fit_profile(
     out = {"centre": np.array(c0, dtype=float, copy=True), "radius": np.array(r0, dtype=float, copy=True),
            "sigma": np.full(n, np.nan), "k": np.full(n, np.nan), "ok": np.zeros(n, bool),
            "chi": np.full(n, np.nan)}
-    for hs in np.unique(cls):
-        idx = np.nonzero(cls == hs)[0]
+    # one group per window size, a size within 20 % of a larger group's joining it (a group's
+    # fixed cost exceeds fitting a few BBs in a slightly larger window)
+    groups = []
+    for hs in np.unique(cls)[::-1]:
+        if groups and hs >= 0.8 * groups[-1][0]:
+            groups[-1][1].append(hs)
+        else:
+            groups.append((hs, [hs]))
+    for hs, members in groups:
+        idx = np.nonzero(np.isin(cls, members))[0]
         part = _fit_group(sig, c0[idx], r0[idx], idx, half=int(hs), zero_level=zero_level, inside=inside,
                           others_xy=others_xy, others_r=others_r, iters=iters)
         for key, v in part.items():
@@ -1583,7 +1594,7 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         for trial in range(_LM_TRIALS):
             Hd = H[sub] + (lam[sub, None] * np.maximum(dg[sub], 1e-12))[:, :, None] * eye + eye * 1e-12
             step = np.linalg.solve(Hd, g[sub][..., None])[..., 0]
-            mv = np.hypot(step[:, 0], step[:, 1])
+            mv = np.maximum(np.hypot(step[:, 0], step[:, 1]), np.abs(step[:, 2]) * (_FIT_TOL_PX / _FIT_TOL_R_PX))
             if final and trial == 0:
                 # no trial for a negligible step: it changes the cost at rounding level
                 small = mv < _FIT_TOL_PX
