@@ -1401,6 +1401,12 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     gy, gx = np.meshgrid(off.astype(float), off.astype(float), indexing="ij")
     disc = np.hypot(gx, gy) <= float(np.max(FIT_WINDOW * r0 + 2.0)) + 1.5  # the widest window, + a centre move
     gx, gy = gx[disc], gy[disc]  # (M,)
+    # pixels by distance from the centre: the shadow (Q > 0) is within the first Mi, beyond them
+    # (6 blur sigmas and a centre move out) the model is the background alone
+    order = np.argsort(gx * gx + gy * gy, kind="stable")
+    gx, gy = gx[order], gy[order]
+    Mi = int(np.count_nonzero(np.hypot(gx, gy) <= float(np.max(r0)) + 8.0))
+    gxi, gyi = gx[:Mi], gy[:Mi]
     ix = np.clip(np.rint(c0[:, 0]).astype(np.int64), 0, w - 1)
     iy = np.clip(np.rint(c0[:, 1]).astype(np.int64), 0, h - 1)
     rows = np.clip(iy[:, None] + gy.astype(np.int64)[None, :], 0, h - 1)
@@ -1449,8 +1455,8 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
 
     def shape(ox, oy, R, sg, k):
         # Q at every pixel and what its derivatives reuse, (N, M) and (N, L) arrays
-        dx = gx[None] - ox[:, None]
-        dy = gy[None] - oy[:, None]
+        dx = gxi[None] - ox[:, None]
+        dy = gyi[None] - oy[:, None]
         rho = np.sqrt(dx * dx + dy * dy)  # (np.hypot is ~2x slower; no overflow or underflow here)
         qn = au[None, :] / R[:, None]
         ch = np.sqrt(np.clip(1.0 - qn * qn, 0.0, None))
@@ -1495,9 +1501,11 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
 
     def evaluate(d_, lin, Q, Wt_):
         # background a, primary a - S, residual and cost at given parameters
+        # (N, M) background and residual; Q and the primary (N, Mi)
         a = lin[:, :na] @ A.T
-        bq = a - lin[:, na:]
-        res = d_ - (a - bq * Q)  # model a (1 - Q) + S Q
+        bq = a[:, :Mi] - lin[:, na:]
+        res = d_ - a
+        res[:, :Mi] += bq * Q  # model a (1 - Q) + S Q
         return bq, res, np.vecdot(Wt_ * res, res)
 
     def weights(m_, level, floor_):
@@ -1515,7 +1523,8 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         else np.zeros((n, 1))
     Wt = weights(m, d, floor)
     st = shape(ox, oy, R, sg, k)
-    Q = st["Q"]
+    Q = np.zeros_like(d)
+    Q[:, :Mi] = st["Q"]
     P1 = 1.0 - Q
     w1 = Wt * P1
     Hl = np.empty((n, na + 1, na + 1))
@@ -1526,8 +1535,9 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     Hl[:, na, na] = np.vecdot(Wt * Q, Q)
     gl = np.concatenate([(w1 * d) @ A, np.vecdot(Wt * Q, d)[:, None]], axis=1)
     lin = np.linalg.solve(Hl + np.eye(na + 1)[None] * 1e-9, gl[..., None])[..., 0]
-    bq, res, cur = evaluate(d, lin, Q, Wt)
+    bq, res, cur = evaluate(d, lin, st["Q"], Wt)
     lam = np.full(n, 1e-3)
+    hh_out = Wt[:, Mi:] @ AA[Mi:]  # the background block's part beyond the shadow (P1 = 1)
 
     # the BBs still iterating: their rows of every working array; the others are final in out_*
     act = np.arange(n)
@@ -1555,23 +1565,25 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
             bad = np.abs(z) > 4.5 * np.maximum(sd, 0.01 * lvl)[:, None]
             mA &= ~bad
             Wt[bad] = 0.0  # = weights(mA, mod, fA)
+            hh_out = Wt[:, Mi:] @ AA[Mi:]
             cur = np.vecdot(Wt * res, res)
             m[act] = mA
         Q = st["Q"]
         # normal equations by blocks (the (N, M, 16) Jacobian is never formed): the rows V = shape
         # columns and Q (the S column), and the background columns A (1 - Q)
         if buf is None or buf.shape[0] != na_:
-            buf = np.empty((na_, 7, len(gx)))
+            buf = np.empty((na_, 7, Mi))
         jacobian(st, bq, R, sg, buf[:, :5])
         buf[:, 5] = Q
-        buf[:, 6] = res
-        VW = buf[:, :6] * Wt[:, None, :]
+        buf[:, 6] = res[:, :Mi]
+        Wi = Wt[:, :Mi]
+        VW = buf[:, :6] * Wi[:, None, :]
         HV = VW @ buf.transpose(0, 2, 1)  # (N, 6, 7): V W V^T and V W r
         P1 = 1.0 - Q
         VW *= P1[:, None, :]
-        hva = VW @ A  # (N, 6, na)
-        w1 = Wt * P1
-        hh = (w1 * P1) @ AA
+        hva = VW @ A[:Mi]  # (N, 6, na)
+        w1 = Wi * P1
+        hh = (w1 * P1) @ AA[:Mi] + hh_out
         H = np.empty((na_, npar, npar))
         H[:, pv[:, None], pv[None, :]] = HV[:, :, :6]
         H[:, pv[:, None], pa[None, :]] = hva
@@ -1580,9 +1592,13 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         H[:, 5 + tri_j, 5 + tri_i] = hh
         g = np.empty((na_, npar))
         g[:, pv] = HV[:, :, 6]
-        g[:, pa] = (w1 * res) @ A
+        g[:, pa] = (w1 * buf[:, 6]) @ A[:Mi] + (Wt[:, Mi:] * res[:, Mi:]) @ A[Mi:]
         if _FIT_DENSE_NORMAL is not None:  # reference: the whole Jacobian (tests compare the two)
-            J = np.concatenate([buf[:, :5].transpose(0, 2, 1), A[None] * P1[..., None], Q[..., None]], axis=2)
+            J = np.zeros((na_, len(gx), npar))
+            J[:, :Mi, :5] = buf[:, :5].transpose(0, 2, 1)
+            J[:, :, 5:5 + na] = A[None]
+            J[:, :Mi, 5:5 + na] *= P1[..., None]
+            J[:, :Mi, 5 + na] = Q
             JWt = (J * Wt[..., None]).transpose(0, 2, 1)
             H_ref, g_ref = JWt @ J, (JWt @ res[..., None])[..., 0]
             _FIT_DENSE_NORMAL.append((H, g, H_ref, g_ref))
@@ -1643,6 +1659,7 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
             ox, oy, R, sg, k, lin, cur, lam = ox[keep], oy[keep], R[keep], sg[keep], k[keep], lin[keep], \
                 cur[keep], lam[keep]
             dA, mA, fA, r0A, Wt, bq, res = dA[keep], mA[keep], fA[keep], r0A[keep], Wt[keep], bq[keep], res[keep]
+            hh_out = hh_out[keep]
             st = {key: val[keep] for key, val in st.items()}
     ox, oy, R, sg, k, lin, cur = (fin[key] for key in ("ox", "oy", "R", "sg", "k", "lin", "cur"))
     if _FIT_TRACE is not None:
@@ -1650,8 +1667,11 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         sg = np.sqrt(np.maximum(sg**2 - _FIT_TRACE.get("deblur", 0.0) ** 2, 0.04))
         st = shape(ox, oy, R, sg, k)
         bq, res, _ = evaluate(d, lin, st["Q"], np.ones_like(d))
-        Jn = jacobian(st, bq, R, sg, np.empty((n, 5, len(gx))))
-        J = np.concatenate([Jn.transpose(0, 2, 1), A[None] * (1.0 - st["Q"])[..., None], st["Q"][..., None]],
+        Jn = np.zeros((n, 5, len(gx)))
+        jacobian(st, bq, R, sg, Jn[:, :, :Mi])
+        Q = np.zeros_like(d)
+        Q[:, :Mi] = st["Q"]
+        J = np.concatenate([Jn.transpose(0, 2, 1), A[None] * (1.0 - Q)[..., None], Q[..., None]],
                            axis=2)
         _FIT_TRACE.setdefault("fits", []).append({"J": J, "m": m, "d": d, "model": d - res})
     centre = np.column_stack([ix + ox, iy + oy])
