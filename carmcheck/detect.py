@@ -1438,7 +1438,14 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     A = np.stack([np.ones_like(u), u, v, u * u, u * v, v * v, u**3, u * u * v, u * v * v, v**3], axis=1)
     A = np.ascontiguousarray(A[:, :_FIT_BG_TERMS])
     tri_i, tri_j = np.triu_indices(A.shape[1])
-    AA = np.ascontiguousarray(A[:, tri_i] * A[:, tri_j])  # products of basis pairs, (M, na (na + 1) / 2)
+    # products of basis pairs are the monomials u^i v^j up to twice the degree: A^T W A from
+    # (N, M) x (M, 28) and a gather, (M, na (na + 1) / 2) never formed
+    ex = np.array([(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2), (3, 0), (2, 1), (1, 2), (0, 3)])[:A.shape[1]]
+    pe = ex[tri_i] + ex[tri_j]
+    mono, pmap = np.unique(pe[:, 0] * 16 + pe[:, 1], return_inverse=True)
+    up = np.cumprod(np.vstack([np.ones_like(u), np.repeat(u[None], 6, axis=0)]), axis=0)
+    vp = np.cumprod(np.vstack([np.ones_like(v), np.repeat(v[None], 6, axis=0)]), axis=0)
+    AA = np.ascontiguousarray((up[mono // 16] * vp[mono % 16]).T)  # (M, number of monomials)
     na = A.shape[1]
     npar = 6 + na
     # parameter order: x, y, R, sigma, k, the na background terms, S; "V" rows: x, y, R, sigma, k, S
@@ -1528,7 +1535,7 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     P1 = 1.0 - Q
     w1 = Wt * P1
     Hl = np.empty((n, na + 1, na + 1))
-    hh = (w1 * P1) @ AA
+    hh = ((w1 * P1) @ AA)[:, pmap]
     Hl[:, tri_i, tri_j] = hh
     Hl[:, tri_j, tri_i] = hh
     Hl[:, :na, na] = Hl[:, na, :na] = (w1 * Q) @ A
@@ -1583,7 +1590,7 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         VW *= P1[:, None, :]
         hva = VW @ A[:Mi]  # (N, 6, na)
         w1 = Wi * P1
-        hh = (w1 * P1) @ AA[:Mi] + hh_out
+        hh = ((w1 * P1) @ AA[:Mi] + hh_out)[:, pmap]
         H = np.empty((na_, npar, npar))
         H[:, pv[:, None], pv[None, :]] = HV[:, :, :6]
         H[:, pv[:, None], pa[None, :]] = hva
