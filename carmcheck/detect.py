@@ -1411,15 +1411,15 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     iy = np.clip(np.rint(c0[:, 1]).astype(np.int64), 0, h - 1)
     rows = np.clip(iy[:, None] + gy.astype(np.int64)[None, :], 0, h - 1)
     cols = np.clip(ix[:, None] + gx.astype(np.int64)[None, :], 0, w - 1)
-    s = sig[rows, cols].astype(np.float64)
+    fi = rows * w + cols
+    s = (sig.take(fi) if sig.flags.c_contiguous else sig[rows, cols]).astype(np.float64)
     d = (zero_level - s) if zero_level is not None else -s
     ox0 = c0[:, 0] - ix
     oy0 = c0[:, 1] - iy
-    rho0 = np.hypot(gx[None] - ox0[:, None], gy[None] - oy0[:, None])
-    m = rho0 <= (FIT_WINDOW * r0 + 2.0)[:, None]
-    m &= (rows >= 0) & (rows < h)
+    dx0, dy0 = gx[None] - ox0[:, None], gy[None] - oy0[:, None]
+    m = dx0 * dx0 + dy0 * dy0 <= ((FIT_WINDOW * r0 + 2.0) ** 2)[:, None]
     if inside is not None:
-        m &= inside[rows, cols]
+        m &= inside.take(fi) if inside.flags.c_contiguous else inside[rows, cols]
     # neighbouring candidates' shadows (and their blur) are no part of this BB's background
     oxy = np.asarray(others_xy, dtype=float).reshape(-1, 2)
     orr = np.asarray(others_r, dtype=float)
@@ -1434,17 +1434,17 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         np.logical_or.at(hit, pi, covered)
         m &= ~hit
     # background basis: cubic a(p), plane b(p); coordinates scaled for conditioning
+    # (1, u, v, u^2, u v, v^2, u^3, u^2 v, u v^2, v^3)[:_FIT_BG_TERMS], (M, na)
     u, v = gx / half, gy / half
-    A = np.stack([np.ones_like(u), u, v, u * u, u * v, v * v, u**3, u * u * v, u * v * v, v**3], axis=1)
-    A = np.ascontiguousarray(A[:, :_FIT_BG_TERMS])
+    up = np.cumprod(np.vstack([np.ones_like(u), np.repeat(u[None], 6, axis=0)]), axis=0)  # u^0 .. u^6
+    vp = np.cumprod(np.vstack([np.ones_like(v), np.repeat(v[None], 6, axis=0)]), axis=0)
+    ex = np.array([(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2), (3, 0), (2, 1), (1, 2), (0, 3)])[:_FIT_BG_TERMS]
+    A = np.ascontiguousarray((up[ex[:, 0]] * vp[ex[:, 1]]).T)
     tri_i, tri_j = np.triu_indices(A.shape[1])
     # products of basis pairs are the monomials u^i v^j up to twice the degree: A^T W A from
     # (N, M) x (M, 28) and a gather, (M, na (na + 1) / 2) never formed
-    ex = np.array([(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2), (3, 0), (2, 1), (1, 2), (0, 3)])[:A.shape[1]]
     pe = ex[tri_i] + ex[tri_j]
     mono, pmap = np.unique(pe[:, 0] * 16 + pe[:, 1], return_inverse=True)
-    up = np.cumprod(np.vstack([np.ones_like(u), np.repeat(u[None], 6, axis=0)]), axis=0)
-    vp = np.cumprod(np.vstack([np.ones_like(v), np.repeat(v[None], 6, axis=0)]), axis=0)
     AA = np.ascontiguousarray((up[mono // 16] * vp[mono % 16]).T)  # (M, number of monomials)
     na = A.shape[1]
     npar = 6 + na
