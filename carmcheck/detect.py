@@ -1461,7 +1461,7 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     fq = np.fft.rfftfreq(L, d=step_u)
 
     def shape(ox, oy, R, sg, k):
-        # Q at every pixel and what its derivatives reuse, (N, M) and (N, L) arrays
+        # Q over the shadow's pixels and what its derivatives reuse, (N, Mi) and (N, L) arrays
         dx = gxi[None] - ox[:, None]
         dy = gyi[None] - oy[:, None]
         rho = np.sqrt(dx * dx + dy * dy)  # (np.hypot is ~2x slower; no overflow or underflow here)
@@ -1482,28 +1482,30 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         return {"dx": dx, "dy": dy, "rho": rho, "i0": i0, "fr": fr, "Q": lo + dl * fr,
                 "F0": F0, "G": G, "ke": np.where(disk, ch * e, 0.0)}
 
-    def at(tab, flat, fr):  # linear interpolation of (N, L) tables at the pixels' radii
-        t = tab.ravel()
-        lo = t.take(flat)
-        return lo + (t.take(flat + 1) - lo) * fr
-
     def jacobian(st, bq, R, sg, out):
-        # the 5 shape columns -bq dQ/dp (p = x, y, R, sigma, k) into out (N, 5, M)
+        # the 5 shape columns -bq dQ/dp (p = x, y, R, sigma, k) into out (N, 5, Mi)
         F0 = st["F0"]
         Tr = np.fft.irfft(F0 * (2j * math.pi * fq[None, :]), n=L, axis=1)
         Ts = np.fft.irfft(F0 * (-4.0 * math.pi**2 * sg[:, None] * fq[None, :] ** 2), n=L, axis=1)
         Tk = np.fft.irfft(np.fft.rfft(st["ke"], axis=1) * st["G"], n=L, axis=1)
         flat = st["i0"] + (np.arange(len(R)) * L)[:, None]
+        flat1 = flat + 1
         fr = st["fr"]
-        Qr, Qs = at(Tr, flat, fr), at(Ts, flat, fr)
+
+        def at2(tab):  # linear interpolation of (N, L) tables at the pixels' radii
+            t = tab.ravel()
+            lo = t.take(flat)
+            return lo + (t.take(flat1) - lo) * fr
+
+        Qr, Qs = at2(Tr), at2(Ts)
         rho = st["rho"]
         c = bq * Qr / np.maximum(rho, 1e-9)
         np.multiply(c, st["dx"], out=out[:, 0])
         np.multiply(c, st["dy"], out=out[:, 1])
         out[:, 2] = bq * (rho * Qr + sg[:, None] * Qs) / R[:, None]  # -bq dQ/dR (Q depends on rho / R, sigma / R)
-        np.multiply(bq, Qs, out=out[:, 3])
-        np.multiply(bq, at(Tk, flat, fr), out=out[:, 4])
-        out[:, 3:5] *= -1.0
+        nbq = -bq
+        np.multiply(nbq, Qs, out=out[:, 3])
+        np.multiply(nbq, at2(Tk), out=out[:, 4])
         return out
 
     def evaluate(d_, lin, Q, Wt_):
