@@ -1620,40 +1620,6 @@ def _fit_profile(
     return out
 
 
-def _fit_median(v: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Median of ``v`` (N, M) over ``mask`` per row, NaN for an empty row, (N,) ndarray.
-
-    The same numbers as :func:`_masked_median`, from a partial sort of each row's masked values
-    (a few times cheaper than sorting the whole array).
-    """
-    out = np.full(len(v), np.nan)
-    for i in range(len(v)):
-        x = v[i][mask[i]]
-        if len(x):
-            lo, hi = (len(x) - 1) // 2, len(x) // 2
-            x.partition([lo, hi] if hi > lo else lo)
-            out[i] = (x[lo] + x[hi]) / 2.0
-    return out
-
-
-def _fit_mad(res: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Robust std (1.4826 MAD) of ``res`` (N, M) over ``mask`` per row (0 for an empty row), (N,) ndarray.
-
-    The same numbers as :func:`_masked_mad`, by partial sorts of each row's masked values.
-    """
-    out = np.zeros(len(res))
-    for i in range(len(res)):
-        x = res[i][mask[i]]
-        if len(x):
-            lo, hi = (len(x) - 1) // 2, len(x) // 2
-            kth = [lo, hi] if hi > lo else lo
-            x.partition(kth)
-            a = np.abs(x - (x[lo] + x[hi]) / 2.0)
-            a.partition(kth)
-            out[i] = 1.4826 * ((a[lo] + a[hi]) / 2.0)
-    return out
-
-
 def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_r, iters):
     h, w = sig.shape
     n = len(c0)
@@ -1827,8 +1793,8 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
             mod = dA - res
             Wt = weights(mA, mod, fA)
             z = res * np.sqrt(Wt)
-            sd = _fit_mad(z, mA)
-            lvl = np.sqrt(np.abs(np.nan_to_num(_fit_median(mod, mA))))
+            sd = _masked_mad(z, mA)
+            lvl = np.sqrt(np.abs(np.nan_to_num(_masked_median(mod, mA))))
             if zero_level is None:
                 lvl = lvl**2
             bad = np.abs(z) > 4.5 * np.maximum(sd, 0.01 * lvl)[:, None]

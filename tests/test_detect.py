@@ -568,18 +568,3 @@ def test_refinement_subsets_grow_and_floor_like_whole_patches():
                 continue  # noise-free: the annulus MAD is that of rounding
             np.testing.assert_allclose(fast[key], ref[key], rtol=1e-4, err_msg=key)
 
-
-def test_fit_medians_equal_the_one_sort_form():
-    # the fit's per-row partial-sort median and MAD against the one-sort masked forms, empty rows
-    # and tiny rows included
-    from carmcheck.detect import _fit_mad, _fit_median, _masked_mad, _masked_median
-
-    g = np.random.default_rng(5)
-    for _ in range(40):
-        v = g.normal(size=(7, 45))
-        m = g.random((7, 45)) < g.random()
-        m[0] = False
-        m[1] = False
-        m[1, g.integers(45)] = True
-        np.testing.assert_array_equal(_fit_median(v, m), _masked_median(v, m))
-        np.testing.assert_array_equal(_fit_mad(v, m), _masked_mad(v, m))
