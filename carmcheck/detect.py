@@ -472,6 +472,40 @@ def _describe_field(inside: np.ndarray, s: int, shape: tuple[int, int]) -> Field
 # detection
 
 
+def _single_thread_blas():
+    """Context manager limiting BLAS to one thread (threadpoolctl), or a no-op without it."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - optional
+        import contextlib
+
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def _blas_single_threaded(fn):
+    """Run ``fn`` with BLAS and OpenCV limited to one thread (restored on return).
+
+    Detection works on many small arrays: worker threads only add contention (x10 on a busy
+    machine) and, spinning after each small product, nearly double the CPU time (measured:
+    212 ms CPU for 116 ms wall per image with two BLAS and OpenCV threads, 111 / 111 with one).
+    """
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        import cv2
+
+        threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)
+        try:
+            with _single_thread_blas():
+                return fn(*args, **kwargs)
+        finally:
+            cv2.setNumThreads(threads)
+
+    return wrapper
+
+
 def _check_image(pixels: np.ndarray) -> None:
     if pixels.ndim != 2:
         raise InputError(f"expected a 2-D grey image, got an array of shape {pixels.shape}")
@@ -512,6 +546,7 @@ def _polarity_score(sig: np.ndarray, inside: np.ndarray, sigma: float, noise: fl
     return out[0], out[1]
 
 
+@_blas_single_threaded
 def detect_bbs(
     pixels: np.ndarray,
     *,
@@ -731,17 +766,15 @@ def detect_bbs(
     inside_px = None
     if field.kind != "full":
         inside_px = field.shrunk_mask((h, w), 3.0)
-    # the refinement's matrices are small: BLAS threads only add contention (x10 on a busy machine)
-    with _single_thread_blas():
-        ref = _refine(
-            sig_img, np.column_stack([cx0, cy0]), r0, max_iter=max_iter, zero_level=zero_level, inside=inside_px
-        )
-        result = _classify(
-            ref, img, sig_img, field, (h, w), pol, pol_source, (dmin, dmax), s, noise_ov,
-            snr_min=snr_min, roundness_min=roundness_min, shape_excess_max=shape_excess_max,
-            edge_margin_px=edge_margin_px,
-        )
-        return _refit(result, ref, sig_img, zero_level=zero_level, inside=inside_px)
+    ref = _refine(
+        sig_img, np.column_stack([cx0, cy0]), r0, max_iter=max_iter, zero_level=zero_level, inside=inside_px
+    )
+    result = _classify(
+        ref, img, sig_img, field, (h, w), pol, pol_source, (dmin, dmax), s, noise_ov,
+        snr_min=snr_min, roundness_min=roundness_min, shape_excess_max=shape_excess_max,
+        edge_margin_px=edge_margin_px,
+    )
+    return _refit(result, ref, sig_img, zero_level=zero_level, inside=inside_px)
 
 
 def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, inside) -> DetectionResult:
@@ -805,17 +838,6 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
     bbs.sort(key=lambda b: (b.y, b.x))
     rejected.sort(key=lambda r: (r.y, r.x))
     return result.model_copy(update={"bbs": bbs, "rejected": rejected})
-
-
-def _single_thread_blas():
-    """Context manager limiting BLAS to one thread (threadpoolctl), or a no-op without it."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover - optional
-        import contextlib
-
-        return contextlib.nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")
 
 
 def _overview_contrast(
