@@ -48,6 +48,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from carmcheck.errors import InputError
+from carmcheck.threads import single_threaded
 
 __all__ = [
     "FieldMask",
@@ -472,40 +473,6 @@ def _describe_field(inside: np.ndarray, s: int, shape: tuple[int, int]) -> Field
 # detection
 
 
-def _single_thread_blas():
-    """Context manager limiting BLAS to one thread (threadpoolctl), or a no-op without it."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover - optional
-        import contextlib
-
-        return contextlib.nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")
-
-
-def _blas_single_threaded(fn):
-    """Run ``fn`` with BLAS and OpenCV limited to one thread (restored on return).
-
-    Detection works on many small arrays: worker threads only add contention (x10 on a busy
-    machine) and, spinning after each small product, nearly double the CPU time (measured:
-    212 ms CPU for 116 ms wall per image with two BLAS and OpenCV threads, 111 / 111 with one).
-    """
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        import cv2
-
-        threads = cv2.getNumThreads()
-        cv2.setNumThreads(1)
-        try:
-            with _single_thread_blas():
-                return fn(*args, **kwargs)
-        finally:
-            cv2.setNumThreads(threads)
-
-    return wrapper
-
-
 def _check_image(pixels: np.ndarray) -> None:
     if pixels.ndim != 2:
         raise InputError(f"expected a 2-D grey image, got an array of shape {pixels.shape}")
@@ -546,7 +513,7 @@ def _polarity_score(sig: np.ndarray, inside: np.ndarray, sigma: float, noise: fl
     return out[0], out[1]
 
 
-@_blas_single_threaded
+@single_threaded
 def detect_bbs(
     pixels: np.ndarray,
     *,

@@ -32,6 +32,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from carmcheck.errors import AnalysisError
 from carmcheck.phantom import MIN_BBS, Phantom
+from carmcheck.threads import single_threaded
 
 __all__ = [
     "MatchResult",
@@ -1033,6 +1034,7 @@ def _match_once(
     return _result(scene, phantom, perm, K, best, runner, tried, n_min, max_rms_px, gate_px, ambiguity_ratio)
 
 
+@single_threaded
 def match_bbs(
     points_px: np.ndarray,
     phantom: Phantom,
