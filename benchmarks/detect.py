@@ -117,9 +117,10 @@ def main() -> None:
         for tilt in (0.0, 15.0):
             crlb(drange, tilt_deg=tilt)
     header = ("condition", "method", "RMS px", "p95 px", "recall", "false det", "false match",
-              "matched", "refused", "detect ms", "match ms")
+              "matched", "refused", "detect ms", "match ms", "detect+match ms")
     print(" | ".join(header))
     rows = []
+    all_both: list[float] = []
     for dose in (3000.0, 750.0):
         for distractors in (0, 6):
             for tilt in (0.0, 15.0):
@@ -169,14 +170,20 @@ def main() -> None:
                     row = [cond, name, f"{rms:.3f}", f"{p95:.3f}", f"{100 * a['found'] / max(a['usable'], 1):.1f}%",
                            str(a["false"])]
                     if name == "carmcheck":
+                        t_both = np.add(t_det, t_match)
                         row += [str(fm), str(matched), f"{refused}/{n}",
                                 f"{np.median(t_det):.0f} (max {max(t_det):.0f})",
-                                f"{np.median(t_match):.0f} (max {max(t_match):.0f})"]
+                                f"{np.median(t_match):.0f} (max {max(t_match):.0f})",
+                                f"{np.median(t_both):.0f} (max {t_both.max():.0f})"]
+                        all_both.extend(t_both.tolist())
                     else:
-                        row += ["", "", "", "", ""]
+                        row += ["", "", "", "", "", ""]
                     rows.append(row)
                     print(" | ".join(row), flush=True)
 
+    b = np.asarray(all_both)
+    print(f"# detect + match over all {b.size} images: median {np.median(b):.0f} ms, p90 "
+          f"{np.percentile(b, 90):.0f} ms, max {b.max():.0f} ms, {int(np.sum(b > 150))} above 150 ms")
     print(f"# load average at the end {os.getloadavg()[0]:.1f}")
 
 
