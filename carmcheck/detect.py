@@ -33,7 +33,9 @@ Pure: arrays in, pydantic out. The pipeline (:func:`detect_bbs`):
    not attenuated), vectorised over BBs, with neighbouring shadows and outliers masked out. It
    halves the centroid's systematic error and comes within ~5-15 % of the Cramer-Rao bound (see
    docs/benchmarks.md). BBs that step 6 called touching are fitted too and kept when the fitted
-   shadows leave at least ``TOUCH_GAP_PX`` of background between them.
+   shadows leave at least ``TOUCH_GAP_PX`` of background between them. A BB the model fits more
+   than ``MISFIT_RATIO`` times worse than the image's median BB (a screw's or a body's edge in
+   its window) is rejected as "irregular".
 
 The result is deterministic: no randomness, stable sorts, bbs ordered by (y, x).
 """
@@ -750,7 +752,9 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
     BBs rejected as "touching another blob" by the conservative pre-fit test (radii from the
     half-maximum, which run 5-10 % high) are fitted too, with the neighbour's shadow masked out,
     and accepted when the fitted shadows leave at least 1 px of background between them
-    (``TOUCH_GAP_PX``) and the fit is as good as the accepted BBs' fits.
+    (``TOUCH_GAP_PX``) and the fit is as good as the accepted BBs' fits (``TOUCH_MISFIT_RATIO``).
+    An accepted BB whose fit residual is more than ``MISFIT_RATIO`` times the median of the
+    accepted BBs' (with at least 5 fitted) is moved to the rejections as "irregular".
     """
     fin = np.all(np.isfinite(ref["centre"]), axis=1)
     cand_c = ref["centre"][fin]
@@ -762,15 +766,24 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
     r0 = np.concatenate([result.diameters_px() / 2.0, [r.diameter_px / 2.0 for r in touching]])
     fit = _fit_profile(sig, c0, r0, zero_level=zero_level, inside=inside, others_xy=cand_c, others_r=cand_r)
     nb = len(result.bbs)
+    ok_nb = fit["ok"][:nb]
+    chi_ref = float(np.median(fit["chi"][:nb][ok_nb])) if np.any(ok_nb) else math.nan
+    # a shadow the BB model fits much worse than the image's other BBs has something else in its
+    # window (a screw's edge, a body edge): its centre is not trusted
+    misfit = ok_nb & (fit["chi"][:nb] > MISFIT_RATIO * chi_ref) if np.count_nonzero(ok_nb) >= 5 \
+        else np.zeros(nb, bool)
     bbs = []
+    rejected = [r for r in result.rejected if r.reason != "touching another blob"]
     for i, b in enumerate(result.bbs):
+        if misfit[i]:
+            rejected.append(Rejection(x=float(fit["centre"][i, 0]), y=float(fit["centre"][i, 1]), reason="irregular",
+                                      diameter_px=b.diameter_px, snr=b.snr))
+            continue
         if fit["ok"][i]:
             b = b.model_copy(update={"x": float(fit["centre"][i, 0]), "y": float(fit["centre"][i, 1]),
                                      "centre_method": "fit"})
         bbs.append(b)
-    rejected = [r for r in result.rejected if r.reason != "touching another blob"]
     if touching:
-        chi_ref = float(np.median(fit["chi"][:nb][fit["ok"][:nb]])) if np.any(fit["ok"][:nb]) else math.nan
         # every candidate's radius: the fitted one where there is a fit, else the half-maximum one
         # scaled to the geometric radius (it runs up to 10 % high)
         fc, fr = fit["centre"], np.where(fit["ok"], fit["radius"], r0)
@@ -788,7 +801,7 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
                 unfitted &= np.hypot(*(cand_c - fc[k]).T) > 0.5 * fr[k]
             gaps_cand = (near_cand - cand_r / 1.1 - fr[i])[unfitted]
             gap = min(gaps_fit.min(initial=math.inf), gaps_cand.min(initial=math.inf))
-            good = bool(fit["ok"][i]) and math.isfinite(chi_ref) and fit["chi"][i] <= 1.5 * chi_ref
+            good = bool(fit["ok"][i]) and math.isfinite(chi_ref) and fit["chi"][i] <= TOUCH_MISFIT_RATIO * chi_ref
             if good and gap >= TOUCH_GAP_PX:
                 k = own
                 peak = float(ref["peak"][fin][k])
@@ -1529,6 +1542,13 @@ _FIT_TRACE: dict | None = None
 _FIT_DENSE_NORMAL: list | None = None
 #: shadows closer than this (fitted radii) are touching: their blurred rims overlap
 TOUCH_GAP_PX = 1.0
+#: an accepted BB whose fit's weighted RMS residual exceeds this multiple of the median over the
+#: image's accepted BBs is rejected as "irregular" (its window holds something the BB model does
+#: not: a screw's or a body's edge; measured on tuning renders with distractors: such BBs were
+#: off by 0.09-0.22 px, against 0.05 px RMS for the rest)
+MISFIT_RATIO = 2.0
+#: a touching candidate is kept only when its fit is within this multiple of that median
+TOUCH_MISFIT_RATIO = 1.5
 #: Levenberg-Marquardt trials per iteration (damping raised after a rejected step)
 _LM_TRIALS = 3
 #: fit window radius, multiples of the BB radius (plus 2 px)

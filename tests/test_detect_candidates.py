@@ -79,3 +79,38 @@ def test_small_bb_beside_a_large_dark_region_is_found():
     assert 4 in set(j[d < 0.5].tolist())
     assert np.all(d < 1.0)
     assert math.isfinite(det.noise)
+
+
+def _bb_beside_a_screw(gap_px, seed):
+    rng = np.random.default_rng(3)
+    centres = grid(n=4, step=80, start=60, jitter=4, rng=rng)
+    cx, cy = centres[5]
+    # a dense vertical screw 6 px wide whose near edge is gap_px beyond BB 5's rim (radius 7.5)
+    screw = [(cx + 7.5 + gap_px + 3.0, cy, 5.0, 0.6, 8.0, 0.0)]
+    img = synth((340, 340), centres, np.full(len(centres), 7.5), rng=np.random.default_rng(seed),
+                mu_per_px=0.25, elongated=screw)
+    return img, centres
+
+
+def test_a_bb_whose_window_holds_a_screw_edge_is_not_passed_on_biased(monkeypatch):
+    # the screw's edge inside the fit window pulls the fitted centre by ~0.15 px; the fit's misfit
+    # (twice the median of the image's BBs) rejects it as irregular instead
+    worst_without_gate = 0.0
+    for seed in (9, 10):
+        for gap in (1.0, 2.0, 3.0, 4.0, 6.0):
+            img, centres = _bb_beside_a_screw(gap, seed)
+            det = D.detect_bbs(img, diameter_px_range=(10, 30))
+            d, j = nearest(det, centres)
+            assert set(range(16)) - {5} <= set(j.tolist()), "the clean BBs are all kept"
+            assert np.all(d[j != 5] < 0.05)
+            if 5 in j.tolist():
+                assert d[j == 5][0] < 0.1, (seed, gap, d[j == 5])
+            else:
+                reasons = [r.reason for r in det.rejected if math.hypot(r.x - centres[5][0], r.y - centres[5][1]) < 5]
+                assert reasons == ["irregular"]
+            with monkeypatch.context() as mp:
+                mp.setattr(D, "MISFIT_RATIO", 1e9)
+                d0, j0 = nearest(D.detect_bbs(img, diameter_px_range=(10, 30)), centres)
+                if 5 in j0.tolist():
+                    worst_without_gate = max(worst_without_gate, float(d0[j0 == 5][0]))
+    assert worst_without_gate > 0.12  # the case is real: without the gate a biased centre is passed on
