@@ -152,6 +152,11 @@ def render_cmd(
     _check(all(abs(v) <= 500 for v in shift_mm), "--shift-mm", "valid range is -500..500 mm per axis")
     _check(fmt == _Format.dicom or photometric == _Photometric.MONOCHROME2, "--photometric",
            "MONOCHROME1 applies to DICOM output only")
+    # the file holds what --format says: a suffix naming another format would mislead every reader
+    suffixes, valid = {"dicom": (("", ".dcm", ".dicom"), "'.dcm', '.dicom' or none"),
+                       "png": ((".png",), "'.png'"), "tiff": ((".tif", ".tiff"), "'.tif' or '.tiff'")}[fmt.value]
+    _check(out.suffix.lower() in suffixes, "--out",
+           f"{out.name} does not fit --format {fmt.value}; valid suffixes: {valid}")
 
     import numpy as np
 
