@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=25)
     ap.add_argument("--unit", default="E0284")
-    ap.add_argument("--out", default="calibrate_benchmark.json")
+    ap.add_argument("--out", default=None, help="also write every row and the summary as JSON here")
     ap.add_argument("--skip-fleet", action="store_true")
     ap.add_argument("--skip-repeat", action="store_true")
     a = ap.parse_args(argv)
@@ -185,8 +185,9 @@ def main(argv: list[str] | None = None) -> int:
     def save() -> None:
         out["summary"] = summarise(out)
         out["seconds"] = time.perf_counter() - t0
-        with open(a.out, "w") as fh:
-            json.dump(out, fh, indent=1)
+        if a.out:  # saved after every row: a long run interrupted keeps what it measured
+            with open(a.out, "w") as fh:
+                json.dump(out, fh, indent=1)
 
     if not a.skip_fleet:
         fleet_part(phantom, spec, out, save)
