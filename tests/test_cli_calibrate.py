@@ -259,7 +259,7 @@ def test_missing_pixel_spacing_gives_px_only(tmp_path):
     assert res.exit_code == 0, res.output
     doc = json.loads(res.stdout)
     assert doc["views"]["AP"]["f_mm"] is None and doc["views"]["AP"]["f_px"] > 0
-    assert "AP: no ImagerPixelSpacing and no --pixel-spacing; f is reported in px only" in res.stderr
+    assert "carmcheck: AP: no ImagerPixelSpacing and no --pixel-spacing; f is reported in px only" in res.stderr
     res = invoke("calibrate", "--db", tmp_path / "r2.sqlite", "--json", "--pixel-spacing", "0.2", *files)
     doc = json.loads(res.stdout)
     assert doc["views"]["LAT"]["f_mm"] == pytest.approx(doc["views"]["LAT"]["f_px"] * 0.2)

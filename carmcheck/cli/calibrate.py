@@ -219,7 +219,7 @@ def calibrate_command(
             acq = ingest_image(path, phantom=phantom, view=view, pixel_spacing_mm=pixel_spacing)
             advance()
             if acq.sha256 in seen:
-                notice(f"{path} has the same content as {seen[acq.sha256]}; used once")
+                notice(f"carmcheck: {path} has the same content as {seen[acq.sha256]}; used once")
                 continue
             seen[acq.sha256] = path
             acqs.append(acq)
@@ -285,7 +285,7 @@ def calibrate_command(
             )
         spacing = spacings.pop() if spacings else None
         if spacing is None:
-            notice(f"{v}: no ImagerPixelSpacing and no --pixel-spacing; f is reported in px only "
+            notice(f"carmcheck: {v}: no ImagerPixelSpacing and no --pixel-spacing; f is reported in px only "
                    "(f_mm is null)")
         obs = [a.observation(phantom) for a in group]
         f_init = None
