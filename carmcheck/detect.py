@@ -1539,6 +1539,8 @@ _FIT_REWEIGHT = (1, 3)
 #: is below _FIT_TOL_R_PX (the radius sets the touching gaps) has converged and leaves the fit
 _FIT_TOL_PX = 1e-3
 _FIT_TOL_R_PX = 1e-2
+#: step of the fit's radial profile grid, px
+_FIT_STEP_U = 0.2
 
 
 def _fit_profile(
@@ -1609,23 +1611,123 @@ def _fit_profile(
     return out
 
 
+def _run_medians(flat: np.ndarray, cnt: np.ndarray, width: int) -> np.ndarray:
+    """Medians of consecutive runs of ``flat``, ``cnt`` values each, (N,) float64.
+
+    The runs are the masked entries of the rows (``width`` wide) of a float64 array, row by
+    row; the values are those of :func:`_masked_median` on that array and mask (NaNs sort after
+    the +inf that stands for each unmasked entry).
+    """
+    out = np.full(len(cnt), np.nan)
+    e = 0
+    for i, c in enumerate(cnt.tolist()):
+        if c:
+            seg = flat[e:e + c]
+            kl, kh = (c - 1) // 2, c // 2
+            part = np.partition(seg, (kl, kh))  # (a pair of kth: ~3x faster than one, numpy 2.4)
+            lo, hi = part[kl], part[kh]
+            if np.isnan(hi):  # past the row's numbers: the unmasked entries' +inf, then its NaNs
+                nn = int(np.count_nonzero(np.isnan(seg)))
+                lo, hi = ((v if not np.isnan(v) else (np.inf if kk < width - nn else np.nan))
+                          for v, kk in ((lo, kl), (hi, kh)))
+            out[i] = (lo + hi) / 2.0
+        e += c
+    return out
+
+
+def _fit_noise(z: np.ndarray, mod: np.ndarray, mask: np.ndarray, *, squared: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The outlier test's scales: ``_masked_mad(z, mask)`` and the level floor, (N,) each.
+
+    The level is ``sqrt(|median of mod|)`` over ``mask`` (squared when ``squared``); it only
+    matters where 0.01 of it exceeds the robust sigma, so it is 0 (the same maximum) where
+    0.01 of the same of ``max |mod|`` does not, and the median is taken on the other rows only.
+    Both medians of the MAD read one gather of the masked values of ``z``.
+    """
+    n, width = z.shape
+    cnt = np.count_nonzero(mask, axis=1)
+    sel = np.flatnonzero(mask)  # row-major: each row's masked entries in turn
+    zf = z.ravel().take(sel)
+    med = _run_medians(zf, cnt, width)
+    dev = np.abs(zf - np.repeat(np.nan_to_num(med), cnt))
+    sd = np.nan_to_num(1.4826 * _run_medians(dev, cnt, width), nan=0.0)
+    top = np.sqrt(np.max(np.where(mask, np.abs(mod), 0.0), axis=1, initial=0.0))
+    if squared:
+        top = top**2
+    lvl = np.zeros(n)
+    need = ~(sd >= 0.01 * top)  # (and NaN levels)
+    if np.any(need):
+        lv = np.sqrt(np.abs(np.nan_to_num(_masked_median(mod[need], mask[need]))))
+        lvl[need] = lv**2 if squared else lv
+    return sd, lvl
+
+
+def _fit_basis(half: int):
+    """Pixel offsets and basis matrices of a fit window of half-size ``half``, read-only.
+
+    Cached for the window sizes of ordinary BBs (the same few recur in every image); the very
+    large windows of an extreme diameter range are built each time.
+    """
+    if half <= 72:  # <= 7 MB each
+        return _fit_basis_cached(half)
+    return _fit_basis_cached.__wrapped__(half)
+
+
+@functools.lru_cache(maxsize=16)
+def _fit_basis_cached(half: int):
+    """:func:`_fit_basis`, built.
+
+    The P*P pixels of the square are ordered by distance from its centre (ties in raster order),
+    so that a disc about the centre is a prefix of them. Returns ``dist`` (P*P,) float64, their
+    distances (ascending); ``gx, gy`` (P*P,) float64 and ``ogx, ogy`` (P*P,) int64, their
+    offsets; the background basis ``A`` (P*P, na) (cubic, coordinates scaled by ``half`` for
+    conditioning), the monomials ``AA`` (P*P, nm) its products of pairs of columns are, and the
+    map ``pmap`` from the upper triangle's pairs ``(tri_i, tri_j)`` to those monomials; the
+    radial grid: its length ``L`` and, in FFT order, ``au`` (L,) radii and ``fq`` (L // 2 + 1,)
+    frequencies (step ``_FIT_STEP_U`` px).
+    """
+    off = np.arange(-half, half + 1)
+    gy, gx = np.meshgrid(off.astype(float), off.astype(float), indexing="ij")
+    gx, gy = gx.ravel(), gy.ravel()
+    order = np.argsort(gx * gx + gy * gy, kind="stable")
+    gx, gy = gx[order], gy[order]
+    dist = np.hypot(gx, gy)
+    # (1, u, v, u^2, u v, v^2, u^3, u^2 v, u v^2, v^3)[:_FIT_BG_TERMS], (P*P, na)
+    u, v = gx / half, gy / half
+    up = np.cumprod(np.vstack([np.ones_like(u), np.repeat(u[None], 6, axis=0)]), axis=0)  # u^0 .. u^6
+    vp = np.cumprod(np.vstack([np.ones_like(v), np.repeat(v[None], 6, axis=0)]), axis=0)
+    ex = np.array([(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2), (3, 0), (2, 1), (1, 2), (0, 3)])[:_FIT_BG_TERMS]
+    A = np.ascontiguousarray((up[ex[:, 0]] * vp[ex[:, 1]]).T)
+    tri_i, tri_j = np.triu_indices(A.shape[1])
+    # products of basis pairs are the monomials u^i v^j up to twice the degree: A^T W A from
+    # (N, M) x (M, 28) and a gather, (M, na (na + 1) / 2) never formed
+    pe = ex[tri_i] + ex[tri_j]
+    mono, pmap = np.unique(pe[:, 0] * 16 + pe[:, 1], return_inverse=True)
+    AA = np.ascontiguousarray((up[mono // 16] * vp[mono % 16]).T)  # (P*P, number of monomials)
+    umax = float(half) + 2.0 + 4.0 * 4.0  # window radius + the widest blur; no wrap-around
+    L = 1 << int(math.ceil(math.log2(2.0 * umax / _FIT_STEP_U)))
+    au = np.abs((np.arange(L) - L * (np.arange(L) >= L // 2)) * _FIT_STEP_U)  # FFT order: 0, h, ..., -h
+    fq = np.fft.rfftfreq(L, d=_FIT_STEP_U)
+    ogx, ogy = gx.astype(np.int64), gy.astype(np.int64)
+    for a in (dist, gx, gy, ogx, ogy, A, AA, tri_i, tri_j, pmap, au, fq):
+        a.flags.writeable = False
+    return dist, gx, gy, ogx, ogy, A, AA, tri_i, tri_j, pmap, L, au, fq
+
+
 def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_r, iters):
     h, w = sig.shape
     n = len(c0)
-    off = np.arange(-half, half + 1)
-    gy, gx = np.meshgrid(off.astype(float), off.astype(float), indexing="ij")
-    disc = np.hypot(gx, gy) <= float(np.max(FIT_WINDOW * r0 + 2.0)) + 1.5  # the widest window, + a centre move
-    gx, gy = gx[disc], gy[disc]  # (M,)
-    # pixels by distance from the centre: the shadow (Q > 0) is within the first Mi, beyond them
-    # (6 blur sigmas and a centre move out) the model is the background alone
-    order = np.argsort(gx * gx + gy * gy, kind="stable")
-    gx, gy = gx[order], gy[order]
-    Mi = int(np.count_nonzero(np.hypot(gx, gy) <= float(np.max(r0)) + 8.0))
+    dist, gx, gy, ogx, ogy, A, AA, tri_i, tri_j, pmap, L, au, fq = _fit_basis(half)
+    # pixels by distance from the centre: the widest window (+ a centre move) is a prefix of
+    # them; the shadow (Q > 0) is within the first Mi, beyond them (6 blur sigmas and a centre
+    # move out) the model is the background alone
+    M = int(np.searchsorted(dist, float(np.max(FIT_WINDOW * r0 + 2.0)) + 1.5, side="right"))
+    Mi = int(np.searchsorted(dist, float(np.max(r0)) + 8.0, side="right"))
+    gx, gy, ogx, ogy, A, AA = gx[:M], gy[:M], ogx[:M], ogy[:M], A[:M], AA[:M]
     gxi, gyi = gx[:Mi], gy[:Mi]
     ix = np.clip(np.rint(c0[:, 0]).astype(np.int64), 0, w - 1)
     iy = np.clip(np.rint(c0[:, 1]).astype(np.int64), 0, h - 1)
-    rows = np.clip(iy[:, None] + gy.astype(np.int64)[None, :], 0, h - 1)
-    cols = np.clip(ix[:, None] + gx.astype(np.int64)[None, :], 0, w - 1)
+    rows = np.clip(iy[:, None] + ogy[None, :], 0, h - 1)
+    cols = np.clip(ix[:, None] + ogx[None, :], 0, w - 1)
     fi = rows * w + cols
     s = (sig.take(fi) if sig.flags.c_contiguous else sig[rows, cols]).astype(np.float64)
     d = (zero_level - s) if zero_level is not None else -s
@@ -1648,53 +1750,55 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         hit = np.zeros_like(m)
         np.logical_or.at(hit, pi, covered)
         m &= ~hit
-    # background basis: cubic a(p), plane b(p); coordinates scaled for conditioning
-    # (1, u, v, u^2, u v, v^2, u^3, u^2 v, u v^2, v^3)[:_FIT_BG_TERMS], (M, na)
-    u, v = gx / half, gy / half
-    up = np.cumprod(np.vstack([np.ones_like(u), np.repeat(u[None], 6, axis=0)]), axis=0)  # u^0 .. u^6
-    vp = np.cumprod(np.vstack([np.ones_like(v), np.repeat(v[None], 6, axis=0)]), axis=0)
-    ex = np.array([(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2), (3, 0), (2, 1), (1, 2), (0, 3)])[:_FIT_BG_TERMS]
-    A = np.ascontiguousarray((up[ex[:, 0]] * vp[ex[:, 1]]).T)
-    tri_i, tri_j = np.triu_indices(A.shape[1])
-    # products of basis pairs are the monomials u^i v^j up to twice the degree: A^T W A from
-    # (N, M) x (M, 28) and a gather, (M, na (na + 1) / 2) never formed
-    pe = ex[tri_i] + ex[tri_j]
-    mono, pmap = np.unique(pe[:, 0] * 16 + pe[:, 1], return_inverse=True)
-    AA = np.ascontiguousarray((up[mono // 16] * vp[mono % 16]).T)  # (M, number of monomials)
+    # background basis: cubic a(p), A (M, na); parameter order: x, y, R, sigma, k, the na
+    # background terms, S; "V" rows: x, y, R, sigma, k, S
     na = A.shape[1]
     npar = 6 + na
-    # parameter order: x, y, R, sigma, k, the na background terms, S; "V" rows: x, y, R, sigma, k, S
     pv = np.array([0, 1, 2, 3, 4, 5 + na])
     pa = np.arange(5, 5 + na)
 
     # the blurred radial profile on a fine grid (FFT convolution, the Gaussian's transform is
     # analytic), interpolated at each pixel's radius: exact up to the 1-D (radial) blur
-    step_u = 0.2
-    umax = float(half) + 2.0 + 4.0 * 4.0  # window radius + the widest blur; no wrap-around
-    L = 1 << int(math.ceil(math.log2(2.0 * umax / step_u)))
-    au = np.abs((np.arange(L) - L * (np.arange(L) >= L // 2)) * step_u)  # FFT order: 0, h, ..., -h
-    fq = np.fft.rfftfreq(L, d=step_u)
+    step_u = _FIT_STEP_U
+    Lh = L // 2  # the tables keep u >= 0: radii up to (Lh - 1) step_u
+    # the sphere's profile is 0 beyond R <= 1.5 r0: computed on the first K grid radii only (the
+    # grid is even: sample L - j is sample j)
+    K = min(int(np.searchsorted(au[:Lh + 1], 1.5 * float(np.max(r0)), side="right")) + 1, Lh + 1)
+    auk = au[:K]
+    rows_l = np.arange(n) * Lh
+
+    def even(hp):
+        # (N, K) samples at u = 0 .. (K - 1) step_u -> the (N, L) even sequence, 0 elsewhere
+        full = np.zeros((len(hp), L))
+        full[:, :K] = hp
+        full[:, L - K + 1:] = hp[:, :0:-1]
+        return full
+
+    def table(T):
+        # (N, L) real table -> (N, Lh) complex: value + 1j (next value - value), so that one
+        # take() per pixel reads both ends of its interval
+        P = np.empty((len(T), Lh), complex)
+        P.real = T[:, :Lh]
+        np.subtract(T[:, 1:Lh + 1], T[:, :Lh], out=P.imag)
+        return P.ravel()
 
     def shape(ox, oy, R, sg, k):
-        # Q over the shadow's pixels and what its derivatives reuse, (N, Mi) and (N, L) arrays
+        # Q over the shadow's pixels and what its derivatives reuse, (N, Mi), (N, K) and (N, L)
         dx = gxi[None] - ox[:, None]
         dy = gyi[None] - oy[:, None]
         rho = np.sqrt(dx * dx + dy * dy)  # (np.hypot is ~2x slower; no overflow or underflow here)
-        qn = au[None, :] / R[:, None]
+        qn = auk[None, :] / R[:, None]
         ch = np.sqrt(np.clip(1.0 - qn * qn, 0.0, None))
         e = np.exp(-k[:, None] * ch)
         disk = qn < 1.0
         G = np.exp(-2.0 * math.pi**2 * (sg[:, None] * fq[None, :]) ** 2)
-        F0 = np.fft.rfft(np.where(disk, 1.0 - e, 0.0), axis=1) * G
-        T0 = np.fft.irfft(F0, n=L, axis=1).ravel()
+        F0 = np.fft.rfft(even(np.where(disk, 1.0 - e, 0.0)), axis=1) * G
+        T0 = table(np.fft.irfft(F0, n=L, axis=1))
         pos = rho / step_u
-        i0 = np.minimum(pos.astype(np.int64), L // 2 - 2)
+        i0 = np.minimum(pos.astype(np.int64), Lh - 2)
         fr = pos - i0
-        i0 += (np.arange(len(ox)) * L)[:, None]  # flat take() is several times faster than 2-D indexing
-        lo = T0.take(i0)
-        dl = T0.take(i0 + 1) - lo
-        i0 -= (np.arange(len(ox)) * L)[:, None]  # (rows move between arrays)
-        return {"dx": dx, "dy": dy, "rho": rho, "i0": i0, "fr": fr, "Q": lo + dl * fr,
+        v = T0.take(i0 + rows_l[:len(ox), None])  # flat take() is several times faster than 2-D indexing
+        return {"dx": dx, "dy": dy, "rho": rho, "i0": i0, "fr": fr, "Q": v.real + v.imag * fr,
                 "F0": F0, "G": G, "ke": np.where(disk, ch * e, 0.0)}
 
     def jacobian(st, bq, R, sg, out):
@@ -1702,15 +1806,13 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         F0 = st["F0"]
         Tr = np.fft.irfft(F0 * (2j * math.pi * fq[None, :]), n=L, axis=1)
         Ts = np.fft.irfft(F0 * (-4.0 * math.pi**2 * sg[:, None] * fq[None, :] ** 2), n=L, axis=1)
-        Tk = np.fft.irfft(np.fft.rfft(st["ke"], axis=1) * st["G"], n=L, axis=1)
-        flat = st["i0"] + (np.arange(len(R)) * L)[:, None]
-        flat1 = flat + 1
+        Tk = np.fft.irfft(np.fft.rfft(even(st["ke"]), axis=1) * st["G"], n=L, axis=1)
+        flat = st["i0"] + rows_l[:len(R), None]
         fr = st["fr"]
 
         def at2(tab):  # linear interpolation of (N, L) tables at the pixels' radii
-            t = tab.ravel()
-            lo = t.take(flat)
-            return lo + (t.take(flat1) - lo) * fr
+            v = table(tab).take(flat)
+            return v.real + v.imag * fr
 
         Qr, Qs = at2(Tr), at2(Ts)
         rho = st["rho"]
@@ -1782,10 +1884,7 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
             mod = dA - res
             Wt = weights(mA, mod, fA)
             z = res * np.sqrt(Wt)
-            sd = _masked_mad(z, mA)
-            lvl = np.sqrt(np.abs(np.nan_to_num(_masked_median(mod, mA))))
-            if zero_level is None:
-                lvl = lvl**2
+            sd, lvl = _fit_noise(z, mod, mA, squared=zero_level is None)
             bad = np.abs(z) > 4.5 * np.maximum(sd, 0.01 * lvl)[:, None]
             mA &= ~bad
             Wt[bad] = 0.0  # = weights(mA, mod, fA)
