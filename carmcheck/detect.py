@@ -1661,6 +1661,19 @@ def _fit_noise(z: np.ndarray, mod: np.ndarray, mask: np.ndarray, *, squared: boo
     return sd, lvl
 
 
+def _fft_size(n: int) -> int:
+    """The smallest even 5-smooth integer >= n (a fast FFT length)."""
+    m = max(int(n) + (int(n) & 1), 2)
+    while True:
+        r = m
+        for p in (2, 3, 5):
+            while r % p == 0:
+                r //= p
+        if r == 1:
+            return m
+        m += 2
+
+
 def _fit_basis(half: int):
     """Pixel offsets and basis matrices of a fit window of half-size ``half``, read-only.
 
@@ -1703,8 +1716,11 @@ def _fit_basis_cached(half: int):
     pe = ex[tri_i] + ex[tri_j]
     mono, pmap = np.unique(pe[:, 0] * 16 + pe[:, 1], return_inverse=True)
     AA = np.ascontiguousarray((up[mono // 16] * vp[mono % 16]).T)  # (P*P, number of monomials)
-    umax = float(half) + 2.0 + 4.0 * 4.0  # window radius + the widest blur; no wrap-around
-    L = 1 << int(math.ceil(math.log2(2.0 * umax / _FIT_STEP_U)))
+    # the grid's period: the profile is read out to the shadow's pixels (r0 + 8 px, + a centre
+    # move); there the periodic images of the disc (R <= 1.5 r0) blurred by the widest Gaussian
+    # (sigma <= 4 px) are below 8 sigma of tail (exp(-32)); r0 <= (half - 4) / FIT_WINDOW
+    r0m = max(half - 4.0, 1.0) / FIT_WINDOW
+    L = _fft_size(math.ceil(max(2.5 * r0m + 42.0, 3.0 * r0m + 2.0) / _FIT_STEP_U))
     au = np.abs((np.arange(L) - L * (np.arange(L) >= L // 2)) * _FIT_STEP_U)  # FFT order: 0, h, ..., -h
     fq = np.fft.rfftfreq(L, d=_FIT_STEP_U)
     ogx, ogy = gx.astype(np.int64), gy.astype(np.int64)
@@ -1947,7 +1963,8 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
             nk = np.clip(k[sub] + step[:, 4], 0.05, 8.0)
             nlin = lin[sub] + step[:, 5:]
             nst = shape(nox, noy, nR, nsg, nk)
-            nbq, nres, new = evaluate(dA[sub], nlin, nst["Q"], Wt[sub])
+            whole = len(sub) == na_  # (every BB: no (N, M) copies)
+            nbq, nres, new = evaluate(dA if whole else dA[sub], nlin, nst["Q"], Wt if whole else Wt[sub])
             better = new <= cur[sub]
             b, ok_ = sub[better], better
             if len(b):
