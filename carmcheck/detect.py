@@ -1835,7 +1835,10 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         c = bq * Qr / np.maximum(rho, 1e-9)
         np.multiply(c, st["dx"], out=out[:, 0])
         np.multiply(c, st["dy"], out=out[:, 1])
-        out[:, 2] = bq * (rho * Qr + sg[:, None] * Qs) / R[:, None]  # -bq dQ/dR (Q depends on rho / R, sigma / R)
+        o2 = np.multiply(rho, Qr, out=out[:, 2])  # -bq dQ/dR (Q depends on rho / R, sigma / R)
+        o2 += sg[:, None] * Qs
+        o2 *= bq
+        o2 /= R[:, None]
         nbq = -bq
         np.multiply(nbq, Qs, out=out[:, 3])
         np.multiply(nbq, at2(Tk), out=out[:, 4])
@@ -1912,11 +1915,12 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         # columns and Q (the S column), and the background columns A (1 - Q)
         if buf is None or buf.shape[0] != na_:
             buf = np.empty((na_, 7, Mi))
+            vw = np.empty((na_, 6, Mi))  # (reused: no fresh pages for the largest temporaries)
         jacobian(st, bq, R, sg, buf[:, :5])
         buf[:, 5] = Q
         buf[:, 6] = res[:, :Mi]
         Wi = Wt[:, :Mi]
-        VW = buf[:, :6] * Wi[:, None, :]
+        VW = np.multiply(buf[:, :6], Wi[:, None, :], out=vw)
         HV = VW @ buf.transpose(0, 2, 1)  # (N, 6, 7): V W V^T and V W r
         P1 = 1.0 - Q
         VW *= P1[:, None, :]
