@@ -1737,7 +1737,7 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     # them; the shadow (Q > 0) is within the first Mi, beyond them (6 blur sigmas and a centre
     # move out) the model is the background alone
     M = int(np.searchsorted(dist, float(np.max(FIT_WINDOW * r0 + 2.0)) + 1.5, side="right"))
-    Mi = int(np.searchsorted(dist, float(np.max(r0)) + 8.0, side="right"))
+    Mi = min(int(np.searchsorted(dist, float(np.max(r0)) + 8.0, side="right")), M)  # (of the window's pixels)
     gx, gy, ogx, ogy, A, AA = gx[:M], gy[:M], ogx[:M], ogy[:M], A[:M], AA[:M]
     gxi, gyi = gx[:Mi], gy[:Mi]
     ix = np.clip(np.rint(c0[:, 0]).astype(np.int64), 0, w - 1)
@@ -1802,7 +1802,9 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         # Q over the shadow's pixels and what its derivatives reuse, (N, Mi), (N, K) and (N, L)
         dx = gxi[None] - ox[:, None]
         dy = gyi[None] - oy[:, None]
-        rho = np.sqrt(dx * dx + dy * dy)  # (np.hypot is ~2x slower; no overflow or underflow here)
+        rho = dx * dx
+        rho += dy * dy
+        np.sqrt(rho, out=rho)  # (np.hypot is ~2x slower; no overflow or underflow here)
         qn = auk[None, :] / R[:, None]
         ch = np.sqrt(np.clip(1.0 - qn * qn, 0.0, None))
         e = np.exp(-k[:, None] * ch)
@@ -1849,7 +1851,7 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         # (N, M) background and residual; Q and the primary (N, Mi)
         a = lin[:, :na] @ A.T
         bq = a[:, :Mi] - lin[:, na:]
-        res = d_ - a
+        res = np.subtract(d_, a, out=a)
         res[:, :Mi] += bq * Q  # model a (1 - Q) + S Q
         return bq, res, np.vecdot(Wt_ * res, res)
 

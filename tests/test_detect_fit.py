@@ -138,3 +138,21 @@ def test_fit_disc_samples_mirror_into_the_full_grid():
     even[:, :K] = hp
     even[:, L - K + 1:] = hp[:, :0:-1]
     np.testing.assert_array_equal(even, full)
+
+
+def test_fit_of_small_bbs_whose_shadow_reach_exceeds_the_window():
+    # r0 < 5.6 px: r0 + 8 px reaches past the window (1.8 r0 + 2 px + 1.5); the shadow's pixels
+    # are then the whole window
+    from scipy import ndimage as ndi
+
+    yy, xx = np.mgrid[0:80, 0:80].astype(float)
+    centres = np.array([[25.3, 30.6], [55.8, 48.2]])
+    att = np.zeros((80, 80))
+    for (cx, cy), r in zip(centres, (3.0, 4.0)):
+        rho2 = (xx - cx) ** 2 + (yy - cy) ** 2
+        att += 0.3 * 2.0 * np.sqrt(np.clip(r * r - rho2, 0.0, None))
+    img = ndi.gaussian_filter(1000.0 * np.exp(-att), 0.7)
+    fit = D._fit_profile(-img, centres + 0.2, np.array([3.0, 4.0]), zero_level=0.0, inside=None,
+                         others_xy=centres, others_r=np.array([3.0, 4.0]))
+    assert fit["ok"].all()
+    assert np.hypot(*(fit["centre"] - centres).T).max() < 0.1
