@@ -1816,15 +1816,17 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         i0 = np.minimum(pos.astype(np.int64), Lh - 2)
         fr = pos - i0
         v = T0.take(i0 + rows_l[:len(ox), None])  # flat take() is several times faster than 2-D indexing
-        return {"dx": dx, "dy": dy, "rho": rho, "i0": i0, "fr": fr, "Q": v.real + v.imag * fr,
-                "F0": F0, "G": G, "ke": np.where(disk, ch * e, 0.0)}
+        # (dx, dy and G are cheaper to recompute for the Jacobian than to carry through steps)
+        return {"rho": rho, "i0": i0, "fr": fr, "Q": v.real + v.imag * fr, "F0": F0,
+                "ke": np.where(disk, ch * e, 0.0)}
 
-    def jacobian(st, bq, R, sg, out):
+    def jacobian(st, bq, ox, oy, R, sg, out):
         # the 5 shape columns -bq dQ/dp (p = x, y, R, sigma, k) into out (N, 5, Mi)
         F0 = st["F0"]
         Tr = np.fft.irfft(F0 * (2j * math.pi * fq[None, :]), n=L, axis=1)
         Ts = np.fft.irfft(F0 * (-4.0 * math.pi**2 * sg[:, None] * fq[None, :] ** 2), n=L, axis=1)
-        Tk = np.fft.irfft(np.fft.rfft(even(st["ke"]), axis=1) * st["G"], n=L, axis=1)
+        G = np.exp(-2.0 * math.pi**2 * (sg[:, None] * fq[None, :]) ** 2)
+        Tk = np.fft.irfft(np.fft.rfft(even(st["ke"]), axis=1) * G, n=L, axis=1)
         flat = st["i0"] + rows_l[:len(R), None]
         fr = st["fr"]
 
@@ -1835,8 +1837,8 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         Qr, Qs = at2(Tr), at2(Ts)
         rho = st["rho"]
         c = bq * Qr / np.maximum(rho, 1e-9)
-        np.multiply(c, st["dx"], out=out[:, 0])
-        np.multiply(c, st["dy"], out=out[:, 1])
+        np.multiply(c, np.subtract(gxi[None], ox[:, None], out=out[:, 0]), out=out[:, 0])
+        np.multiply(c, np.subtract(gyi[None], oy[:, None], out=out[:, 1]), out=out[:, 1])
         o2 = np.multiply(rho, Qr, out=out[:, 2])  # -bq dQ/dR (Q depends on rho / R, sigma / R)
         o2 += sg[:, None] * Qs
         o2 *= bq
@@ -1918,7 +1920,7 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         if buf is None or buf.shape[0] != na_:
             buf = np.empty((na_, 7, Mi))
             vw = np.empty((na_, 6, Mi))  # (reused: no fresh pages for the largest temporaries)
-        jacobian(st, bq, R, sg, buf[:, :5])
+        jacobian(st, bq, ox, oy, R, sg, buf[:, :5])
         buf[:, 5] = Q
         buf[:, 6] = res[:, :Mi]
         Wi = Wt[:, :Mi]
@@ -2014,7 +2016,7 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         st = shape(ox, oy, R, sg, k)
         bq, res, _ = evaluate(d, lin, st["Q"], np.ones_like(d))
         Jn = np.zeros((n, 5, len(gx)))
-        jacobian(st, bq, R, sg, Jn[:, :, :Mi])
+        jacobian(st, bq, ox, oy, R, sg, Jn[:, :, :Mi])
         Q = np.zeros_like(d)
         Q[:, :Mi] = st["Q"]
         J = np.concatenate([Jn.transpose(0, 2, 1), A[None] * (1.0 - Q)[..., None], Q[..., None]],
