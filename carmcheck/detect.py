@@ -86,6 +86,13 @@ WINDOW_START = 0.95
 ANNULUS_WIDTH = 0.6
 #: half maximum of a sphere's chord profile sqrt(1 - s^2) is at s = sqrt(3)/2
 _HALF_MAX_S = math.sqrt(3.0) / 2.0
+#: refinement classes: patch half sizes rounded up to a multiple of this many px
+_CLASS_STEP = 6
+#: fixed cost of a refinement batch, in candidates refined on half-size-64 patches
+_BATCH_COST = 3.0
+#: a candidate whose contrast is below this many times its annulus noise after the second
+#: background fit is noise (a BB needs snr_min, 6 by default, and half of it to be reported)
+_NOISE_FREEZE_SNR = 2.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -962,7 +969,12 @@ def _refine(
     sig: np.ndarray, c0: np.ndarray, r0: np.ndarray, *, max_iter: int, zero_level: float | None = None,
     inside: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
-    """Refine candidates in groups of similar size (patches sized to each group).
+    """Refine candidates in classes of similar size, several classes to a batch.
+
+    A candidate's class is its patch half size rounded up to ``_CLASS_STEP`` px; the candidates
+    of one class share their stopping and re-centring decisions (:func:`_refine_group`), and
+    classes are batched (:func:`_batch_classes`) so that the fixed cost of a batch is paid once
+    for several small classes.
 
     ``patch`` and ``rho`` of the result are, per candidate, the (K,) pixels of its patch nearest
     the patch centre (a disc holding the final background annulus) and their distances from the
@@ -971,13 +983,13 @@ def _refine(
     n = len(c0)
     # room for the background annulus when R grows to RADIUS_GROWTH r0
     half_of = np.ceil((1.4 + ANNULUS_WIDTH) * RADIUS_GROWTH * np.asarray(r0) + 3.0).astype(int)
-    # round half sizes up to a few classes so that candidates share array shapes
-    cls = np.ceil(half_of / 6.0).astype(int) * 6
+    cls = np.ceil(half_of / _CLASS_STEP).astype(int) * _CLASS_STEP
     out: dict[str, np.ndarray] = {}
-    for hs in np.unique(cls):
-        idx = np.nonzero(cls == hs)[0]
+    for members in _batch_classes(*np.unique(cls, return_counts=True)):
+        idx = np.nonzero(np.isin(cls, members))[0]
         part = _refine_group(
-            sig, c0[idx], r0[idx], half=int(hs), max_iter=max_iter, zero_level=zero_level, inside=inside
+            sig, c0[idx], r0[idx], half=int(members[-1]), max_iter=max_iter, zero_level=zero_level,
+            inside=inside, classes=cls[idx],
         )
         for k, v in part.items():
             if k not in out:
@@ -988,6 +1000,44 @@ def _refine(
             else:
                 out[k][idx] = v
     return out
+
+
+def _batch_classes(halves: np.ndarray, counts: np.ndarray) -> list[np.ndarray]:
+    """Partition the size classes (ascending half sizes, (G,)) into runs refined together.
+
+    A batch works on patches of its largest class, so a candidate of a smaller class costs
+    about ``(largest half / its half)^2`` times as much there; a batch has a fixed cost of
+    ``_BATCH_COST`` candidates of half size 64. The partition into contiguous runs of least
+    total cost (dynamic programming over the few classes).
+    """
+    g = len(halves)
+    area = (np.asarray(halves, float) / 64.0) ** 2
+    cum = np.concatenate([[0.0], np.cumsum(counts)])
+    best = np.zeros(g + 1)
+    cut = np.zeros(g + 1, int)
+    for j in range(1, g + 1):
+        costs = [best[i] + _BATCH_COST + area[j - 1] * (cum[j] - cum[i]) for i in range(j)]
+        cut[j] = int(np.argmin(costs))
+        best[j] = costs[cut[j]]
+    runs = []
+    j = g
+    while j > 0:
+        runs.append(np.asarray(halves[cut[j]:j]))
+        j = cut[j]
+    return runs[::-1]
+
+
+class _Rows:
+    """Per-candidate arrays (first axis) of the candidates still being iterated."""
+
+    def __init__(self, **arrays):
+        self.__dict__.update(arrays)
+
+    def keep(self, m: np.ndarray) -> None:
+        """Keep the rows where ``m`` (bool) is true."""
+        for k, v in self.__dict__.items():
+            if v is not None:
+                setattr(self, k, v[m])
 
 
 def _patch_basis(half: int, background_order: int):
@@ -1011,8 +1061,9 @@ def _patch_basis_cached(half: int, background_order: int):
     offsets; ``gx, gy`` (P*P,) float32, the same; the centroid basis [1, x, y] (P*P, 3), the
     second-moment basis (P*P, 6), the background polynomial basis (coordinates scaled by
     ``half`` for conditioning; a plane leaves the curvature of anatomy-like backgrounds, whose
-    odd part biases large BBs) (P*P, nb) and the products of its pairs of columns
-    (P*P, nb (nb + 1) / 2), all float32.
+    odd part biases large BBs) (P*P, nb) and the monomials of up to twice its degree
+    (P*P, nm), all float32; and ``gram`` (nb, nb) int, the monomial that is the product of two
+    basis columns (the normal matrix of a masked fit is the mask's sums of the monomials).
     """
     F = np.float32
     off_i = np.arange(-half, half + 1)
@@ -1030,24 +1081,36 @@ def _patch_basis_cached(half: int, background_order: int):
     for deg in range(1, background_order + 1):
         terms += [u ** (deg - k) * v**k for k in range(deg + 1)]
     bmodel = np.stack(terms, axis=1)
-    pair_i, pair_j = np.triu_indices(bmodel.shape[1])
-    cross = bmodel[:, pair_i] * bmodel[:, pair_j]
-    for a in (dist, ox, oy, gx, gy, basis, quad, bmodel, cross):
+    expo = [(deg - k, k) for deg in range(background_order + 1) for k in range(deg + 1)]
+    mono_expo = [(deg - k, k) for deg in range(2 * background_order + 1) for k in range(deg + 1)]
+    u64, v64 = u.astype(np.float64), v.astype(np.float64)
+    mono = np.stack([u64**a * v64**b for a, b in mono_expo], axis=1).astype(F)
+    where = {e: i for i, e in enumerate(mono_expo)}
+    gram = np.array([[where[(a + c, b + d)] for c, d in expo] for a, b in expo])
+    for a in (dist, ox, oy, gx, gy, basis, quad, bmodel, mono, gram):
         a.flags.writeable = False
-    return dist, ox, oy, gx, gy, basis, quad, bmodel, cross
+    return dist, ox, oy, gx, gy, basis, quad, bmodel, mono, gram
 
 
 def _refine_group(
     sig: np.ndarray, c0: np.ndarray, r0: np.ndarray, *, half: int, max_iter: int,
     zero_level: float | None = None, background_order: int = 3,
-    inside: np.ndarray | None = None,
+    inside: np.ndarray | None = None, classes: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Iterated background-plane + weighted-centroid refinement, vectorised over candidates.
 
     Every step only reads the pixels it can use: a candidate centred ``off`` from its patch
     centre sees nothing farther than ``r + off`` from it when it looks out to ``r``, so each
     step takes the prefix of the patch's distance-ordered pixels (:func:`_patch_basis`) that
-    covers the group's widest reach, and the background fit the run that covers its annuli.
+    covers the widest reach of the candidates it works on, and the background fit the run
+    that covers their annuli.
+
+    The candidates of one class stop together (once each of them moved less than 0.02 px, or
+    could not be updated) and are re-centred together (at most twice: when one of them is
+    more than 2.5 px off its patch centre; their backgrounds are then fitted again). A
+    candidate that wandered off its start (farther than max(R, 3 px): not a BB) or whose
+    contrast-to-noise after the second background fit is below ``_NOISE_FREEZE_SNR`` (noise)
+    is not iterated further. Candidates leave the working arrays as they stop.
 
     Parameters
     ----------
@@ -1062,18 +1125,23 @@ def _refine_group(
     zero_level : float, optional
         The BB-positive signal where no X-rays arrive; given, the background is treated as
         multiplicative (the signal is divided by the local background above this level).
+    inside : (H, W) bool ndarray, optional
+        Pixels usable as background (inside the field).
+    classes : (N,) int ndarray, optional
+        Each candidate's class, the patch half size it was sized for (<= ``half``; it caps
+        the radius so that the annulus fits that patch). Default: all ``half``.
     """
     h, w = sig.shape
     n = len(c0)
-    r_cap = (half - 2.0) / (1.4 + ANNULUS_WIDTH)
+    cls_half = np.full(n, half) if classes is None else np.minimum(np.asarray(classes), half)
+    _, lab = np.unique(cls_half, return_inverse=True)
+    n_cls = int(lab.max()) + 1 if n else 0
+    r_cap = (cls_half - 2.0) / (1.4 + ANNULUS_WIDTH)
     F = np.float32  # pixel arrays in single precision (memory bandwidth); sums and solves in double
-    dist, oxi, oyi, gx, gy, basis, quad, bmodel, cross = _patch_basis(half, background_order)
+    dist, oxi, oyi, gx, gy, basis, quad, bmodel, mono, gram = _patch_basis(half, background_order)
     ntot = dist.size
     flat_sig = np.ravel(sig)
     flat_in = None if inside is None else np.ravel(inside)
-    c = c0.astype(np.float64).copy()
-    R = np.minimum(r0.astype(np.float64), r_cap)
-    start = c.copy()
 
     def reach(r: np.ndarray, off: np.ndarray) -> int:
         # prefix holding every pixel within r of each centre (rounding margin: rho is float32)
@@ -1091,43 +1159,25 @@ def _refine_group(
         p = flat_sig.take(flat).astype(F, copy=False)
         return p, (None if flat_in is None else flat_in.take(flat))
 
-    # the patch pixels read so far: (N, kp), nearest the patch centre first
-    ix = np.clip(np.rint(c[:, 0]).astype(np.int64), 0, w - 1)
-    iy = np.clip(np.rint(c[:, 1]).astype(np.int64), 0, h - 1)
-    kp = 0
-    patch = np.empty((n, 0), F)
-    in_f = None if flat_in is None else np.empty((n, 0), bool)
+    def rounded(cc):
+        return (np.clip(np.rint(cc[:, 0]).astype(np.int64), 0, w - 1),
+                np.clip(np.rint(cc[:, 1]).astype(np.int64), 0, h - 1))
 
-    def ensure(k):
-        nonlocal patch, in_f, kp
-        if k > kp:
-            p, m = gather(ix, iy, kp, k)
-            patch = np.concatenate([patch, p], axis=1)
-            if m is not None:
-                in_f = np.concatenate([in_f, m], axis=1)
-            kp = k
-
-    def recentre(new_ix, new_iy):
-        # re-read the patches whose rounded centre moved (the others are the same pixels)
-        nonlocal ix, iy
-        moved = (new_ix != ix) | (new_iy != iy)
-        ix, iy = new_ix, new_iy
-        if np.any(moved) and kp:
-            p, m = gather(ix[moved], iy[moved], 0, kp)
-            patch[moved] = p
-            if m is not None:
-                in_f[moved] = m
-
-    def offsets():
-        return np.hypot(c[:, 0] - ix, c[:, 1] - iy)
-
-    def geometry(k0, k1):
-        # distances of pixels k0:k1 from the current centres, (N, k1 - k0)
-        ox = (c[:, 0] - ix).astype(F)[:, None]
-        oy = (c[:, 1] - iy).astype(F)[:, None]
+    def sq_dist(cc, jx, jy, k0, k1):
+        # squared distances of pixels k0:k1 from the centres cc (patches centred jx, jy), (M, k1 - k0)
+        ox = (cc[:, 0] - jx).astype(F)[:, None]
+        oy = (cc[:, 1] - jy).astype(F)[:, None]
         dx = gx[None, k0:k1] - ox
         dy = gy[None, k0:k1] - oy
-        return np.sqrt(dx * dx + dy * dy)
+        dx *= dx
+        dy *= dy
+        dx += dy
+        return dx
+
+    def geometry(cc, jx, jy, k0, k1):
+        # distances of pixels k0:k1 from the centres cc, (M, k1 - k0)
+        d2 = sq_dist(cc, jx, jy, k0, k1)
+        return np.sqrt(d2, out=d2)
 
     def annulus(Rad, off):
         # the run of pixels that can fall in the background annuli
@@ -1137,66 +1187,74 @@ def _refine_group(
         return k0, max(reach(r_out, off), k0)
 
     nb = bmodel.shape[1]
-    pair_i, pair_j = np.triu_indices(nb)
     eye = np.eye(nb)[None]
 
-    def solve(q, bvec):
-        A = np.empty((n, nb, nb))
-        A[:, pair_i, pair_j] = q
-        A[:, pair_j, pair_i] = q
+    def solve(mom, bvec):
+        # normal equations from the mask's monomial sums (M, nm), float64
+        A = mom[:, gram]
         # scale-free regularisation keeps a thin annulus well posed
-        A += eye * (1e-9 * np.maximum(q[:, :1], 1.0))[:, :, None]
+        A += eye * (1e-9 * np.maximum(mom[:, :1], 1.0))[:, :, None]
         return np.linalg.solve(A, bvec[..., None])[..., 0].astype(F)
 
-    def background(rr, k0, k1, k, Rad):
-        """Background fitted on the annuli (pixels k0:k1, distances rr), evaluated on pixels :k.
+    def background(patch, in_f, cc, jx, jy, Rad, k, ring=False):
+        """Background fitted on the annuli of candidates at cc, evaluated on pixels :k.
 
-        Returns the absolute and (multiplicative) relative residuals (N, k), the absolute
-        residuals on the annulus run and its final mask (N, k1 - k0), and (coef, floor) to
-        extend the residuals.
+        ``patch`` (M, >= k and the annulus run) are their pixels, ``in_f`` their field flags.
+        Returns the absolute and (multiplicative) relative residuals (M, k), with ``ring`` the
+        absolute residuals on the annulus run and its final mask (else None), (coef, floor) to
+        extend the residuals, and the clipped RMS of the annulus residuals (M,).
         """
+        off = np.hypot(cc[:, 0] - jx, cc[:, 1] - jy)
+        k0, k1 = annulus(Rad, off)
         r_in = 1.35 * Rad
         r_out = r_in + np.maximum(3.0, ANNULUS_WIDTH * Rad)
-        pp, bm, cr = patch[:, k0:k1], bmodel[k0:k1], cross[k0:k1]
-        ann = (rr >= r_in[:, None]) & (rr <= r_out[:, None])
+        pp, bm, mo = patch[:, k0:k1], bmodel[k0:k1], mono[k0:k1]
+        d2 = sq_dist(cc, jx, jy, k0, k1)
+        ann = (d2 >= (r_in * r_in).astype(F)[:, None]) & (d2 <= (r_out * r_out).astype(F)[:, None])
         if in_f is not None:
             ann &= in_f[:, k0:k1]
         mf = ann.astype(F)
-        q = (mf @ cr).astype(np.float64)
+        mom = (mf @ mo).astype(np.float64)
         bvec = ((mf * pp) @ bm).astype(np.float64)
-        coef = solve(q, bvec)
+        coef = solve(mom, bvec)
         res = pp - coef @ bm.T
         # outlier rejection (a neighbouring BB, a screw or an edge in the annulus): dense objects
         # only add signal, so the cut is one-sided above and loose below; twice, as a strong
         # object drags the first fit toward itself
         m = ann
         # floor: a noise-free (or quantisation-only) image must not clip its own rounding
-        scale = np.sum(np.where(ann, np.abs(pp), 0.0), axis=1) / np.maximum(ann.sum(axis=1), 1)
-        for _ in range(2):
-            cnt = np.maximum(m.sum(axis=1), 1)
-            sd = np.sqrt(np.sum(np.where(m, res, 0.0) ** 2, axis=1) / cnt)
+        scale = _rowdot(mf, np.abs(pp)) / np.maximum(mom[:, 0], 1)
+        for p in range(2):
+            cnt = np.maximum(mom[:, 0], 1)  # the mask's pixel count (monomial 1)
+            sd = np.sqrt(_rowdot(res * mf, res) / cnt)
             sd = np.maximum(sd, 2e-3 * scale)
-            m_new = ann & (res <= 2.5 * sd[:, None] + 1e-12) & (res >= -4.0 * sd[:, None] - 1e-12)
+            hi = (2.5 * sd + 1e-12).astype(F)[:, None]
+            lo = (-4.0 * sd - 1e-12).astype(F)[:, None]
+            m_new = ann & (res <= hi) & (res >= lo)
             # a pass drops (or restores) a few pixels: update the normal equations by the
             # columns where any mask changed
             cols = np.flatnonzero(np.any(m_new != m, axis=0))
             if cols.size:
                 dm = m_new[:, cols].astype(F) - m[:, cols].astype(F)
-                q += dm @ cr[cols]
+                mom += dm @ mo[cols]
                 bvec += (dm * pp[:, cols]) @ bm[cols]
-                coef = solve(q, bvec)
-                res = pp - coef @ bm.T
+                coef = solve(mom, bvec)
+                if p == 0 or ring:  # the last residuals only for the ring's noise
+                    res = pp - coef @ bm.T
             m = m_new
+            if p == 0:
+                mf = m.astype(F)
         bg = coef @ bmodel[:k].T
         res_abs = patch[:, :k] - bg
+        out_ring = (res, m) if ring else None
         if zero_level is None:
-            return res_abs, res_abs, (res, m), (coef, None)
+            return res_abs, res_abs, out_ring, (coef, None), sd
         # multiplicative background: the BB removes a fraction of the local fluence, so its
         # signal is divided by the local background above the zero-signal level
         den = zero_level - bg
         floor = floor_bound(coef)
         exact_floor(den, coef, floor)
-        return res_abs, res_abs / np.maximum(den, floor), (res, m), (coef, floor)
+        return res_abs, res_abs / np.maximum(den, floor), out_ring, (coef, floor), sd
 
     # the floor of the multiplicative denominator is 1e-3 of its largest magnitude over the whole
     # square patch (the background's extrapolation to the corners included). It only acts where
@@ -1213,13 +1271,11 @@ def _refine_group(
             full = zero_level - coef[low] @ bmodel.T
             floor[low] = 1e-3 * np.maximum(np.abs(full).max(axis=1, keepdims=True), 1e-12)
 
-    def extend(res, fit, k):
+    def extend(patch, res, coef, floor, k):
         # residuals of the current background out to k pixels (a centre that moved far)
-        coef, floor = fit
         k_have = res.shape[1]
         if k <= k_have:
             return res
-        ensure(k)
         bg = coef @ bmodel[k_have:k].T
         ext = patch[:, k_have:k] - bg
         if floor is not None:
@@ -1228,59 +1284,130 @@ def _refine_group(
             ext = ext / np.maximum(den, floor)
         return np.concatenate([res, ext], axis=1)
 
+    c = c0.astype(np.float64).copy()
+    R = np.minimum(r0.astype(np.float64), r_cap)
+    start = c.copy()
     ok = np.ones(n, bool)
     converged = np.zeros(n, bool)
-    res = None
-    active = np.ones(n, bool)  # candidates still being iterated (runaways are frozen)
-    recentred = 0
+    ix, iy = rounded(c)
+    # the candidates being iterated; patch: their pixels read so far, nearest the patch centre
+    # first; res, coef, floor: their background-subtracted signal and its background
+    W = _Rows(
+        row=np.arange(n), c=c.copy(), R=R.copy(), start=start, cap=r_cap, lab=lab, ix=ix, iy=iy,
+        ok=ok.copy(), conv=converged.copy(), snr=np.zeros(n), patch=np.empty((n, 0), F),
+        in_f=None if flat_in is None else np.empty((n, 0), bool), res=None, coef=None, floor=None,
+    )
+
+    def ensure(k):
+        kp = W.patch.shape[1]
+        if k > kp:
+            p, m = gather(W.ix, W.iy, kp, k)
+            W.patch = np.concatenate([W.patch, p], axis=1)
+            if m is not None:
+                W.in_f = np.concatenate([W.in_f, m], axis=1)
+
+    def leave(m):
+        # candidates m (bool over W) stop: their figures so far are final
+        rows = W.row[m]
+        c[rows], R[rows], ok[rows], converged[rows] = W.c[m], W.R[m], W.ok[m], W.conv[m]
+        W.keep(~m)
+
+    recentred = np.zeros(n_cls, int)
+    again = np.zeros(n_cls, bool)  # the class was re-centred: fit its backgrounds again
     w_reach = WINDOW_START + 0.2  # the window is 0 beyond this many R
     for it in range(max_iter):
-        off = offsets()
-        if it < 2 or res is None:  # the plane hardly changes once the centre is within ~1 px
-            # residuals out to 1.3 R (half-maximum area, and the window after R grows)
-            k0, k1 = annulus(R, off)
-            k = reach(np.maximum(1.3 * R, 1.0), off)
-            ensure(max(k, k1))
-            rho = geometry(0, k)
-            _, res, _, fit = background(geometry(k0, k1), k0, k1, k, R)
-            peak = _central_mean(res, rho, R)
-            above = (res >= 0.5 * peak[:, None]) & (rho <= 1.3 * R[:, None])
-            r50 = np.sqrt(np.count_nonzero(above, axis=1) / math.pi)
-            R = np.where((peak > 0) & active, np.clip(r50 / _HALF_MAX_S, 1.0, r_cap), R)
-        kw = reach(w_reach * R, off)
-        res = extend(res, fit, kw)
-        rho = geometry(0, kw)
-        rw = res[:, :kw] * _window(rho, R)
-        sums = (rw @ basis[:kw]).astype(np.float64)  # (N, 3): sum w, sum w gx, sum w gy
-        ok = sums[:, 0] > 0
-        safe = np.where(ok, sums[:, 0], 1.0)
-        new = np.column_stack([ix + sums[:, 1] / safe, iy + sums[:, 2] / safe])
-        upd = ok & active
-        new[~upd] = c[~upd]
-        shift = np.hypot(*(new - c).T)
-        c = new
-        # a candidate that wandered off its start is not a BB: stop iterating it
-        active &= np.hypot(*(c - start).T) <= np.maximum(R, 3.0)
-        off_centre = offsets()
-        if recentred < 2 and np.any(active & (off_centre > 2.5)):  # re-centre the patches
-            recentre(np.clip(np.rint(c[:, 0]).astype(np.int64), 0, w - 1),
-                     np.clip(np.rint(c[:, 1]).astype(np.int64), 0, h - 1))
-            res = None
-            recentred += 1
-        converged = (shift < 0.02) & ok  # the forward-model fit takes it from here
-        if it >= 2 and np.all(converged | ~upd):
+        if len(W.row) == 0:
             break
+        # the background hardly changes once the centre is within ~1 px: it is fitted on the
+        # first two steps and after a re-centring
+        fresh = np.ones(len(W.row), bool) if it < 2 else again[W.lab]
+        if np.any(fresh):
+            s = slice(None) if np.all(fresh) else np.flatnonzero(fresh)
+            cs, xs, ys, Rs = W.c[s], W.ix[s], W.iy[s], W.R[s]
+            off = np.hypot(cs[:, 0] - xs, cs[:, 1] - ys)
+            # residuals out to 1.3 R (half-maximum area, and the window after R grows)
+            k = reach(np.maximum(1.3 * Rs, 1.0), off)
+            ensure(max(k, annulus(Rs, off)[1]))
+            rho = geometry(cs, xs, ys, 0, k)
+            res_abs, res, _, (coef, floor), sd = background(
+                W.patch[s], None if W.in_f is None else W.in_f[s], cs, xs, ys, Rs, k)
+            peak = _central_mean(res, rho, Rs)
+            above = (res >= 0.5 * peak[:, None]) & (rho <= 1.3 * Rs[:, None])
+            r50 = np.sqrt(np.count_nonzero(above, axis=1) / math.pi)
+            W.R[s] = np.where(peak > 0, np.clip(r50 / _HALF_MAX_S, 1.0, W.cap[s]), Rs)
+            if isinstance(s, slice):
+                W.res, W.coef, W.floor = res, coef, floor
+            else:  # merge into the others' residuals, all to the same width
+                k_all = max(k, W.res.shape[1])
+                W.res = extend(W.patch, W.res, W.coef, W.floor, k_all)
+                W.res[s] = extend(W.patch[s], res, coef, floor, k_all)
+                W.coef[s] = coef
+                if floor is not None:
+                    W.floor[s] = floor
+            # contrast-to-noise (relative to the annulus RMS)
+            W.snr[s] = _central_mean(res_abs, rho, Rs) / np.maximum(sd, 1e-30)
+        if it == 1:
+            # noise: far below the contrast a BB needs to be reported at all
+            noise = W.snr < _NOISE_FREEZE_SNR
+            if np.any(noise):
+                leave(noise)
+                if len(W.row) == 0:
+                    break
+        off = np.hypot(W.c[:, 0] - W.ix, W.c[:, 1] - W.iy)
+        kw = reach(w_reach * W.R, off)
+        ensure(kw)
+        W.res = extend(W.patch, W.res, W.coef, W.floor, kw)
+        # the window is 1 on the pixels nearer than WINDOW_START R to every centre: only the
+        # taper beyond needs distances, and its part is taken off the plain sums
+        k_in = int(np.searchsorted(dist, float(np.min(WINDOW_START * W.R - off)) - 0.01, side="left"))
+        k_in = min(k_in, kw)
+        rho = geometry(W.c, W.ix, W.iy, k_in, kw)
+        taper = 1.0 - _window(rho, W.R)
+        taper *= W.res[:, k_in:kw]
+        sums = W.res[:, :kw] @ basis[:kw]
+        sums -= taper @ basis[k_in:kw]
+        sums = sums.astype(np.float64)  # (M, 3): sum w, sum w gx, sum w gy
+        W.ok = sums[:, 0] > 0
+        safe = np.where(W.ok, sums[:, 0], 1.0)
+        new = np.column_stack([W.ix + sums[:, 1] / safe, W.iy + sums[:, 2] / safe])
+        new[~W.ok] = W.c[~W.ok]
+        shift = np.hypot(*(new - W.c).T)
+        W.c = new
+        # a candidate that wandered off its start is not a BB: stop iterating it
+        lost = np.hypot(*(W.c - W.start).T) > np.maximum(W.R, 3.0)
+        # re-centre the patches of a class (at most twice) when one of its candidates is far off
+        far = ~lost & (np.hypot(W.c[:, 0] - W.ix, W.c[:, 1] - W.iy) > 2.5)
+        again = (np.bincount(W.lab[far], minlength=n_cls) > 0) & (recentred < 2)
+        if np.any(again):
+            recentred += again
+            sel = np.flatnonzero(again[W.lab])
+            nx, ny = rounded(W.c[sel])
+            moved = (nx != W.ix[sel]) | (ny != W.iy[sel])
+            W.ix[sel], W.iy[sel] = nx, ny
+            mv = sel[moved]
+            if mv.size:  # re-read the patches whose rounded centre moved
+                p, m = gather(W.ix[mv], W.iy[mv], 0, W.patch.shape[1])
+                W.patch[mv] = p
+                if m is not None:
+                    W.in_f[mv] = m
+        W.conv = (shift < 0.02) & W.ok  # the forward-model fit takes it from here
+        stop = lost | (it == max_iter - 1)
+        if it >= 2:  # a class stops when none of its candidates moved (or could move)
+            busy = np.bincount(W.lab[~(W.conv | ~W.ok)], minlength=n_cls) > 0
+            stop |= ~busy[W.lab]
+        if np.any(stop):
+            leave(stop)
+    if len(W.row):
+        leave(np.ones(len(W.row), bool))
 
     # final figures at the final centre
-    recentre(np.clip(np.rint(c[:, 0]).astype(np.int64), 0, w - 1),
-             np.clip(np.rint(c[:, 1]).astype(np.int64), 0, h - 1))
-    off = offsets()
+    ix, iy = rounded(c)
+    off = np.hypot(c[:, 0] - ix, c[:, 1] - iy)
     # residuals out to 1.2 R (radial misfit; window, moments and core inside it)
-    k0, k1 = annulus(R, off)
     k = reach(np.maximum(1.2 * R, 1.0), off)
-    ensure(max(k, k1))
-    rho = geometry(0, k)
-    res_abs, res, (ring_abs, bg_mask), _ = background(geometry(k0, k1), k0, k1, k, R)
+    patch, in_f = gather(ix, iy, 0, max(k, annulus(R, off)[1]))
+    rho = geometry(c, ix, iy, 0, k)
+    res_abs, res, (ring_abs, bg_mask), _, _ = background(patch, in_f, c, ix, iy, R, k, ring=True)
     sd = _masked_mad(ring_abs, bg_mask)
     peak_abs = _central_mean(res_abs, rho, R)
     peak = _central_mean(res, rho, R)
@@ -1307,6 +1434,11 @@ def _refine_group(
         "converged": converged, "roundness": roundness, "fit_rms": fit_rms,
         "patch": patch[:, :k], "rho": rho,
     }
+
+
+def _rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot products of two (N, M) arrays, (N,) (one BLAS dot per row)."""
+    return np.matmul(a[:, None, :], b[:, :, None])[:, 0, 0]
 
 
 def _window(rho: np.ndarray, R: np.ndarray) -> np.ndarray:
