@@ -22,7 +22,9 @@ Pure: arrays in, pydantic out. The pipeline (:func:`detect_bbs`):
    inside a soft circular window re-centred on each estimate, iterated to a fixed point (for a
    symmetric profile the fixed point is the profile's centre). The BB radius used for the window
    is re-estimated from the half-maximum area. Pixels are taken in order of distance from each
-   patch centre, so every step reads only the disc or annulus it uses.
+   patch centre, so every step reads only the disc or annulus it uses. Candidates are grouped in
+   size classes (a class stops and re-centres together), several classes to a batch; noise
+   (contrast under twice the annulus RMS after the second background fit) and runaways stop early.
 6. **Quality and rejection**: contrast, SNR, roundness (second moments), fit residual (against the
    blob's own radially symmetric profile), saturation; blobs outside the field or at its edge,
    of the wrong size, low contrast, saturated, elongated, touching another blob, or irregular
