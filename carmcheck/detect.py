@@ -562,7 +562,8 @@ def detect_bbs(
     edge_margin_px : float
         Extra clearance from the field edge, beyond the BB radius, for a blob to be used.
     max_iter : int
-        Centroid iterations (a size class stops earlier when every centre in it moves less than 0.02 px: the forward-model fit takes over from there).
+        Centroid iterations (a size class stops earlier when every centre in it moves less than
+        0.02 px: the forward-model fit takes over from there).
     background : {"multiplicative", "additive"}
         ``multiplicative`` (default, right for linear detector data such as raw frames and
         rendered images): a BB removes a fraction of the local fluence, so its background-subtracted
