@@ -763,8 +763,10 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
     half-maximum, which run 5-10 % high) are fitted too, with the neighbour's shadow masked out,
     and accepted when the fitted shadows leave at least 1 px of background between them
     (``TOUCH_GAP_PX``) and the fit is as good as the accepted BBs' fits (``TOUCH_MISFIT_RATIO``).
-    An accepted BB whose fit residual is more than ``MISFIT_RATIO`` times the median of the
-    accepted BBs' (with at least 5 fitted) is moved to the rejections as "irregular".
+    Where the fit succeeds for at least 5 and half of the accepted BBs, an accepted BB whose fit
+    residual is more than ``MISFIT_RATIO`` times their median is moved to the rejections as
+    "irregular", and one whose fit failed (moved > 1.5 px, non-finite) as "did not converge";
+    otherwise a BB whose fit failed keeps its centroid centre (``centre_method="centroid"``).
     """
     fin = np.all(np.isfinite(ref["centre"]), axis=1)
     cand_c = ref["centre"][fin]
@@ -778,15 +780,19 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
     nb = len(result.bbs)
     ok_nb = fit["ok"][:nb]
     chi_ref = float(np.median(fit["chi"][:nb][ok_nb])) if np.any(ok_nb) else math.nan
-    # a shadow the BB model fits much worse than the image's other BBs has something else in its
-    # window (a screw's edge, a body edge): its centre is not trusted
-    misfit = ok_nb & (fit["chi"][:nb] > MISFIT_RATIO * chi_ref) if np.count_nonzero(ok_nb) >= 5 \
-        else np.zeros(nb, bool)
+    # where the BB model fits most of the image's BBs, a shadow it fits much worse, or not at all,
+    # has something else in its window (a screw's edge, a body edge): its centre is not trusted.
+    # Where it fits few, the image is unlike the model and every BB keeps its centroid (flagged).
+    n_ok = int(np.count_nonzero(ok_nb))
+    model_holds = n_ok >= 5 and n_ok >= 0.5 * nb
+    misfit = ok_nb & (fit["chi"][:nb] > MISFIT_RATIO * chi_ref) if model_holds else np.zeros(nb, bool)
+    failed = ~ok_nb if model_holds else np.zeros(nb, bool)
     bbs = []
     rejected = [r for r in result.rejected if r.reason != "touching another blob"]
     for i, b in enumerate(result.bbs):
-        if misfit[i]:
-            rejected.append(Rejection(x=float(fit["centre"][i, 0]), y=float(fit["centre"][i, 1]), reason="irregular",
+        if misfit[i] or failed[i]:
+            x, y = (fit["centre"][i] if misfit[i] else (b.x, b.y))
+            rejected.append(Rejection(x=float(x), y=float(y), reason="irregular" if misfit[i] else "did not converge",
                                       diameter_px=b.diameter_px, snr=b.snr))
             continue
         if fit["ok"][i]:

@@ -114,3 +114,29 @@ def test_a_bb_whose_window_holds_a_screw_edge_is_not_passed_on_biased(monkeypatc
                 if 5 in j0.tolist():
                     worst_without_gate = max(worst_without_gate, float(d0[j0 == 5][0]))
     assert worst_without_gate > 0.12  # the case is real: without the gate a biased centre is passed on
+
+
+def test_a_bb_whose_fit_alone_fails_is_rejected_not_passed_on_as_centroid(monkeypatch):
+    # the model fits the image's other BBs: the one it cannot fit is not trusted ("did not
+    # converge"); when the fit fails for most BBs, all keep their centroids (flagged), as before
+    rng = np.random.default_rng(8)
+    centres = grid(n=3, rng=rng)
+    img = synth((400, 400), centres, np.full(len(centres), 9.0), rng=rng)
+    real_fit = D._fit_profile
+
+    def fit_failing_for(k):
+        def fit(sig, c0, *args, **kw):
+            out = real_fit(sig, c0, *args, **kw)
+            out["ok"] = out["ok"].copy()
+            out["ok"][:k] = False
+            return out
+        return fit
+
+    monkeypatch.setattr(D, "_fit_profile", fit_failing_for(1))
+    det = D.detect_bbs(img, diameter_px_range=(10, 30))
+    assert len(det.bbs) == len(centres) - 1 and {b.centre_method for b in det.bbs} == {"fit"}
+    assert [r.reason for r in det.rejected] == ["did not converge"]
+
+    monkeypatch.setattr(D, "_fit_profile", fit_failing_for(len(centres)))
+    det = D.detect_bbs(img, diameter_px_range=(10, 30))
+    assert len(det.bbs) == len(centres) and {b.centre_method for b in det.bbs} == {"centroid"}
