@@ -18,6 +18,30 @@ __all__ = ["single_thread", "single_threaded"]
 F = TypeVar("F", bound=Callable)
 
 
+_controller = None
+_controller_modules = -1
+
+
+def _blas_controller():
+    """A threadpoolctl controller of the BLAS libraries loaded now, or None without threadpoolctl.
+
+    Finding the libraries costs ~1.4 ms (``threadpool_limits`` does it on every call, twice per
+    detected image); the controller is kept and found again only when modules were imported since
+    (a new extension may have brought another BLAS).
+    """
+    global _controller, _controller_modules
+    import sys
+
+    if _controller is None or len(sys.modules) != _controller_modules:
+        try:
+            from threadpoolctl import ThreadpoolController
+        except ImportError:  # pragma: no cover - optional
+            return None
+        _controller = ThreadpoolController()
+        _controller_modules = len(sys.modules)
+    return _controller
+
+
 @contextlib.contextmanager
 def single_thread() -> Iterator[None]:
     """BLAS (threadpoolctl, when installed) and OpenCV on one thread; both restored on exit."""
@@ -26,12 +50,11 @@ def single_thread() -> Iterator[None]:
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        try:
-            from threadpoolctl import threadpool_limits
-        except ImportError:  # pragma: no cover - optional
+        controller = _blas_controller()
+        if controller is None:  # pragma: no cover - optional
             yield
         else:
-            with threadpool_limits(limits=1, user_api="blas"):
+            with controller.limit(limits=1, user_api="blas"):
                 yield
     finally:
         cv2.setNumThreads(threads)
