@@ -23,7 +23,8 @@ centres and OpenCV ``SimpleBlobDetector`` centres:
   covered by a distractor); found = a detection within 2 px;
 - false detections: accepted detections not within 2 px of any BB (a distractor or noise passed on);
 - for carmcheck only: false matches (an id that is not the BB there), matched BBs, refused matches,
-  detection and matching time per image (CPU ms, single-threaded BLAS set below).
+  detection and matching time per image (CPU ms, single-threaded BLAS set below; the least of
+  ``--passes`` runs of the same image, and over all images also the first run's).
 """
 
 from __future__ import annotations
@@ -107,6 +108,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--images", type=int, default=None)
     ap.add_argument("--crlb", action="store_true", help="also print the Cramer-Rao bound of the centres")
+    ap.add_argument("--passes", type=int, default=3,
+                    help="time detect + match this many times per image and keep the least (the shared "
+                         "machine's speed drifts by ~10 %% within minutes); the first pass is reported too")
     args = ap.parse_args()
     n = args.images or (2 if args.quick else 6)
     ph = default_phantom()
@@ -121,6 +125,7 @@ def main() -> None:
     print(" | ".join(header))
     rows = []
     all_both: list[float] = []
+    first_both: list[float] = []  # each image's first pass (the first image pays the imports)
     for dose in (3000.0, 750.0):
         for distractors in (0, 6):
             for tilt in (0.0, 15.0):
@@ -136,14 +141,19 @@ def main() -> None:
                     usable = np.array([b.inside_field and not b.overlapped and not b.occluded and b.x is not None
                                        for b in r.truth.bbs])
                     truth = np.where(np.isfinite(truth), truth, -1e6)
-                    c0 = time.process_time()
-                    det = detect_bbs(img, diameter_px_range=drange)
-                    c1 = time.process_time()
-                    m = match_bbs(det.points_px(), ph, K, diameters_px=det.diameters_px(), view_hint=view,
-                                  image_shape=img.shape) if len(det.bbs) >= 6 else None
-                    c2 = time.process_time()
-                    t_det.append((c1 - c0) * 1e3)
-                    t_match.append((c2 - c1) * 1e3)
+                    runs = []  # (detect ms, match ms) of each pass over the same image
+                    for _ in range(args.passes):
+                        c0 = time.process_time()
+                        det = detect_bbs(img, diameter_px_range=drange)
+                        c1 = time.process_time()
+                        m = match_bbs(det.points_px(), ph, K, diameters_px=det.diameters_px(), view_hint=view,
+                                      image_shape=img.shape) if len(det.bbs) >= 6 else None
+                        c2 = time.process_time()
+                        runs.append(((c1 - c0) * 1e3, (c2 - c1) * 1e3))
+                    first_both.append(sum(runs[0]))
+                    best = min(runs, key=sum)
+                    t_det.append(best[0])
+                    t_match.append(best[1])
                     sc = score(det.points_px(), truth, usable)
                     if m is None or not m.ok:
                         refused += 1
@@ -181,9 +191,10 @@ def main() -> None:
                     rows.append(row)
                     print(" | ".join(row), flush=True)
 
-    b = np.asarray(all_both)
-    print(f"# detect + match over all {b.size} images: median {np.median(b):.0f} ms, p90 "
-          f"{np.percentile(b, 90):.0f} ms, max {b.max():.0f} ms, {int(np.sum(b > 150))} above 150 ms")
+    for name, vals in ((f"least of {args.passes} passes", all_both), ("first pass", first_both)):
+        b = np.asarray(vals)
+        print(f"# detect + match over all {b.size} images, {name}: median {np.median(b):.0f} ms, p90 "
+              f"{np.percentile(b, 90):.0f} ms, max {b.max():.0f} ms, {int(np.sum(b > 150))} above 150 ms")
     print(f"# load average at the end {os.getloadavg()[0]:.1f}")
 
 
