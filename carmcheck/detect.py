@@ -1685,9 +1685,9 @@ _FIT_DENSE_NORMAL: list | None = None
 TOUCH_GAP_PX = 1.0
 #: an accepted BB whose fit's weighted RMS residual exceeds this multiple of the median over the
 #: image's accepted BBs is rejected as "irregular" (its window holds something the BB model does
-#: not: a screw's or a body's edge; measured on tuning renders with distractors: such BBs were
-#: off by 0.09-0.22 px, against 0.05 px RMS for the rest)
-MISFIT_RATIO = 2.0
+#: not: a screw's or a body's edge). On the 72 tuning renders, 2.0 cost up to 1.6 % recall with
+#: distractors for no better RMS than 2.5; without the rule such BBs went out 0.1-0.2 px off
+MISFIT_RATIO = 2.5
 #: a touching candidate is kept only when its fit is within this multiple of that median
 TOUCH_MISFIT_RATIO = 1.5
 #: Levenberg-Marquardt trials per iteration (damping raised after a rejected step)

@@ -94,7 +94,7 @@ def _bb_beside_a_screw(gap_px, seed):
 
 def test_a_bb_whose_window_holds_a_screw_edge_is_not_passed_on_biased(monkeypatch):
     # the screw's edge inside the fit window pulls the fitted centre by ~0.15 px; the fit's misfit
-    # (twice the median of the image's BBs) rejects it as irregular instead
+    # (over MISFIT_RATIO times the median of the image's BBs) rejects it as irregular instead
     worst_without_gate = 0.0
     for seed in (9, 10):
         for gap in (1.0, 2.0, 3.0, 4.0, 6.0):
