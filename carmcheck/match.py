@@ -136,17 +136,24 @@ def _polymul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 def _frames(P: np.ndarray) -> np.ndarray:
     """Orthonormal frames (B, 3, 3) (columns) built on triangles P (B, 3, 3)."""
+    # cross products and norms written out (np.cross and np.linalg.norm are slow on small
+    # arrays); the same operations in the same order, so the same bits
     e1 = P[:, 1] - P[:, 0]
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e3 = np.cross(e1, P[:, 2] - P[:, 0])
-    e3 /= np.linalg.norm(e3, axis=1, keepdims=True)
-    e2 = np.cross(e3, e1)
+    e1 /= np.sqrt(e1[:, 0] * e1[:, 0] + e1[:, 1] * e1[:, 1] + e1[:, 2] * e1[:, 2])[:, None]
+    e3 = _cross(e1, P[:, 2] - P[:, 0])
+    e3 /= np.sqrt(e3[:, 0] * e3[:, 0] + e3[:, 1] * e3[:, 1] + e3[:, 2] * e3[:, 2])[:, None]
+    e2 = _cross(e3, e1)
     return np.stack([e1, e2, e3], axis=2)
 
 
-def _triangle_pose(Xw: np.ndarray, Pc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rigid transforms mapping congruent triangles Xw[b] onto Pc[b]: (B, 3, 3), (B, 3)."""
-    R = _frames(Pc) @ np.transpose(_frames(Xw), (0, 2, 1))
+def _triangle_pose(Xw: np.ndarray, Pc: np.ndarray, Fw: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid transforms mapping congruent triangles Xw[b] onto Pc[b]: (B, 3, 3), (B, 3).
+
+    ``Fw``, when given, is ``_frames(Xw)`` computed beforehand.
+    """
+    if Fw is None:
+        Fw = _frames(Xw)
+    R = _frames(Pc) @ np.transpose(Fw, (0, 2, 1))
     t = Pc[:, 0] - np.einsum("bij,bj->bi", R, Xw[:, 0])
     return R, t
 
@@ -231,20 +238,21 @@ def p3p(X_mm: np.ndarray, bearings: np.ndarray) -> tuple[np.ndarray, np.ndarray,
     Pc = j[prob] * s[:, :, None]
     # spurious roots (E(v) = 0 was divided out) and round-off: check the three side lengths
     Xw = X[prob]
-    dc = np.stack(
-        [
-            np.linalg.norm(Pc[:, 1] - Pc[:, 2], axis=1),
-            np.linalg.norm(Pc[:, 0] - Pc[:, 2], axis=1),
-            np.linalg.norm(Pc[:, 0] - Pc[:, 1], axis=1),
-        ],
-        axis=1,
-    )
+    dc = np.empty((Pc.shape[0], 3))
+    for k, (i0, i1) in enumerate(((1, 2), (0, 2), (0, 1))):
+        e = Pc[:, i0] - Pc[:, i1]
+        dc[:, k] = np.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1] + e[:, 2] * e[:, 2])
     dw = np.sqrt(np.stack([a2[prob], b2[prob], c2[prob]], axis=1))
     keep = np.all(np.abs(dc - dw) <= 1e-4 * np.maximum(dw, 1e-9), axis=1)
     prob, Pc, Xw = prob[keep], Pc[keep], Xw[keep]
     if prob.size == 0:
         return np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0, int)
-    R, t = _triangle_pose(Xw, Pc)
+    # the phantom triangles' frames once per problem, not once per solution
+    with np.errstate(divide="ignore", invalid="ignore"):
+        Fw = _frames(X[idx])
+    pos = np.empty(B, np.intp)
+    pos[idx] = np.arange(idx.size)
+    R, t = _triangle_pose(Xw, Pc, Fw[pos[prob]])
     return R, t, prob
 
 
@@ -483,7 +491,7 @@ class _Scene:
         cx = np.clip(np.round((self.x[:, 0] - lo[0]) / cell).astype(int), 0, shape[1] - 1)
         cy = np.clip(np.round((self.x[:, 1] - lo[1]) / cell).astype(int), 0, shape[0] - 1)
         owner[cy, cx] = np.arange(self.N)
-        _, (iy, ix) = distance_transform_edt(owner < 0, return_indices=True)
+        iy, ix = distance_transform_edt(owner < 0, return_distances=False, return_indices=True)
         self.grid = owner[iy, ix]
         self.grid_lo, self.grid_cell = lo, cell
 
@@ -514,8 +522,25 @@ class _Scene:
         return np.max(beam @ self.beams.T, axis=1) >= self.cos_tilt
 
 
+_SPREAD_CACHE: dict[tuple, np.ndarray] = {}
+
+
 def _spread_subset(X: np.ndarray, k: int) -> np.ndarray:
-    """Indices of ``k`` points of X spread out (farthest-point order from the centroid)."""
+    """Indices of ``k`` points of X spread out (farthest-point order from the centroid).
+
+    Depends on the phantom alone: cached (a few phantoms per process at most).
+    """
+    key = (X.tobytes(), X.shape, k)
+    hit = _SPREAD_CACHE.get(key)
+    if hit is None:
+        if len(_SPREAD_CACHE) > 8:
+            _SPREAD_CACHE.clear()
+        hit = _SPREAD_CACHE[key] = _spread_subset_uncached(X, k)
+        hit.setflags(write=False)
+    return hit
+
+
+def _spread_subset_uncached(X: np.ndarray, k: int) -> np.ndarray:
     k = min(k, X.shape[0])
     d = np.linalg.norm(X - X.mean(axis=0), axis=1)
     chosen = [int(np.argmax(d))]
@@ -534,9 +559,16 @@ def _size_votes(d: np.ndarray, D: np.ndarray) -> list[float]:
     cands = np.unique(v.ravel())
     inside = np.abs(v[None, :, :] - cands[:, None, None]) <= _SIZE_LOG_TOL  # (K, N, C)
     support = inside.any(axis=2).sum(axis=1)
+    # the values within the window of a candidate are a run of the sorted values (the rounded
+    # difference is monotone in the value): their median without a boolean gather per candidate
+    vs = np.sort(v.ravel())
+    run = np.abs(vs[None, :] - cands[:, None]) <= _SIZE_LOG_TOL  # (K, N C)
+    first, size = run.argmax(axis=1).tolist(), run.sum(axis=1).tolist()
+    vs = vs.tolist()
     out: list[float] = []
-    for k in np.argsort(-support, kind="stable"):
-        mu = float(np.median(v[inside[k]]))
+    for k in np.argsort(-support, kind="stable").tolist():
+        lo, m = first[k], size[k]
+        mu = vs[lo + m // 2] if m % 2 else (vs[lo + m // 2 - 1] + vs[lo + m // 2]) / 2
         if all(abs(mu - o) > _SIZE_LOG_TOL for o in out):
             out.append(mu)
         if len(out) == 3:
