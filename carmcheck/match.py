@@ -598,7 +598,9 @@ def _detection_triples(scene: _Scene, compat: np.ndarray, rng, limit: int = 1500
         tri = np.array(list(combinations(range(n), 3)))
     else:
         tri = np.sort(np.argsort(rng.random((limit, n)), axis=1)[:, :3], axis=1)
-        tri = np.unique(tri, axis=0)
+        # np.unique(tri, axis=0) through one integer per triple (same rows, same order)
+        code = np.unique((tri[:, 0] * n + tri[:, 1]) * n + tri[:, 2])
+        tri = np.stack([code // (n * n), code // n % n, code % n], axis=1)
     tri = usable[tri]
     p = scene.x[tri]
     sides = np.stack(
@@ -633,25 +635,33 @@ def _phantom_triples(scene: _Scene, compat: np.ndarray, tri: tuple) -> np.ndarra
     """
     a, b, c = tri
     ia, ib, ic = (np.nonzero(compat[k])[0] for k in (a, b, c))
-    g = np.stack(np.meshgrid(ia, ib, ic, indexing="ij"), axis=-1).reshape(-1, 3)
-    g = g[(g[:, 0] != g[:, 1]) & (g[:, 0] != g[:, 2]) & (g[:, 1] != g[:, 2])]
-    if scene.beams is None or g.shape[0] == 0:
-        return g
-    x = scene.x
-    ell = np.array([np.linalg.norm(x[a] - x[b]), np.linalg.norm(x[a] - x[c]), np.linalg.norm(x[b] - x[c])])
-    e1, e2 = x[b] - x[a], x[c] - x[a]
-    area_sign = np.sign(e1[0] * e2[1] - e1[1] * e2[0])
-    sides = ((g[:, 0], g[:, 1]), (g[:, 0], g[:, 2]), (g[:, 1], g[:, 2]))
-    keep = np.zeros(g.shape[0], bool)
-    for v in range(scene.beams.shape[0]):
-        lo = np.max(np.stack([ell[k] / scene.L_hi[v][i, j] for k, (i, j) in enumerate(sides)]), axis=0)
-        with np.errstate(divide="ignore"):
-            hi = np.min(np.stack([ell[k] / scene.L_lo[v][i, j] for k, (i, j) in enumerate(sides)]), axis=0)
-        ok = lo <= _DEPTH_RATIO * hi
-        sense = scene.sense[v][g[:, 0], g[:, 1], g[:, 2]]
-        ok &= (sense == 0) | (sense == area_sign)
-        keep |= ok
-    return g[keep]
+    # on the (ia, ib, ic) grid by broadcasting: the same tests element by element as on the
+    # list of pairings, and np.nonzero gives the pairings in the same (C) order
+    A, Bv, C = ia[:, None, None], ib[None, :, None], ic[None, None, :]
+    keep = (A != Bv) & (A != C) & (Bv != C)
+    if scene.beams is not None and keep.any():
+        x = scene.x
+        ell = np.array([np.linalg.norm(x[a] - x[b]), np.linalg.norm(x[a] - x[c]), np.linalg.norm(x[b] - x[c])])
+        e1, e2 = x[b] - x[a], x[c] - x[a]
+        area_sign = np.sign(e1[0] * e2[1] - e1[1] * e2[0])
+        ab, ac, bc = np.ix_(ia, ib), np.ix_(ia, ic), np.ix_(ib, ic)
+        shown = np.zeros(keep.shape, bool)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for v in range(scene.beams.shape[0]):
+                Lh, Ll = scene.L_hi[v], scene.L_lo[v]
+                lo = np.maximum(
+                    np.maximum(ell[0] / Lh[ab][:, :, None], ell[1] / Lh[ac][:, None, :]), ell[2] / Lh[bc][None, :, :]
+                )
+                hi = np.minimum(
+                    np.minimum(ell[0] / Ll[ab][:, :, None], ell[1] / Ll[ac][:, None, :]), ell[2] / Ll[bc][None, :, :]
+                )
+                ok = lo <= _DEPTH_RATIO * hi
+                sense = scene.sense[v][np.ix_(ia, ib, ic)]
+                ok &= (sense == 0) | (sense == area_sign)
+                shown |= ok
+        keep &= shown
+    i, j, k = np.nonzero(keep)
+    return np.stack([ia[i], ib[j], ic[k]], axis=1)
 
 
 def _score(scene: _Scene, compat: np.ndarray, R: np.ndarray, t: np.ndarray, gate: float, bbs=None):
