@@ -359,19 +359,19 @@ def _refine(
         Z = P[:, 2]
         iz = 1.0 / Z
         # d(proj)/d(x_cam): rows u, v
-        Ju = np.stack([f * iz, np.zeros(n), -f * P[:, 0] * iz * iz], axis=1)
-        Jv = np.stack([np.zeros(n), f * iz, -f * P[:, 1] * iz * iz], axis=1)
+        fz = f * iz
+        Ju = np.zeros((n, 3))
+        Ju[:, 0], Ju[:, 2] = fz, -f * P[:, 0] * iz * iz
+        Jv = np.zeros((n, 3))
+        Jv[:, 1], Jv[:, 2] = fz, -f * P[:, 1] * iz * iz
         RX = P - t
         # x_cam(w) = exp([w]x) R X + t, so d/dw of J . x_cam is J . (w x RX) = w . (RX x J)
-        Jw_u, Jw_v = _cross(RX, Ju), _cross(RX, Jv)
-        cols_u = [Jw_u, Ju]
-        cols_v = [Jw_v, Jv]
-        if free_f:
-            cols_u.append((proj[:, 0:1] - c[0]))
-            cols_v.append((proj[:, 1:2] - c[1]))
         J = np.empty((2 * n, 7 if free_f else 6))
-        J[0::2] = np.hstack(cols_u)
-        J[1::2] = np.hstack(cols_v)
+        Ju_rows, Jv_rows = J[0::2], J[1::2]
+        Ju_rows[:, 0:3], Jv_rows[:, 0:3] = _cross(RX, Ju), _cross(RX, Jv)
+        Ju_rows[:, 3:6], Jv_rows[:, 3:6] = Ju, Jv
+        if free_f:
+            Ju_rows[:, 6], Jv_rows[:, 6] = proj[:, 0] - c[0], proj[:, 1] - c[1]
         JtJ = J.T @ J
         g = J.T @ r
         improved = False
@@ -487,7 +487,7 @@ class _Scene:
             lo = np.minimum(lo, [-0.5, -0.5])
             hi = np.maximum(hi, [image_shape[1] - 0.5, image_shape[0] - 0.5])
         shape = (int(math.ceil((hi[1] - lo[1]) / cell)) + 1, int(math.ceil((hi[0] - lo[0]) / cell)) + 1)
-        owner = np.full(shape, -1, dtype=np.int32)
+        owner = np.full(shape, -1, dtype=np.int64)
         cx = np.clip(np.round((self.x[:, 0] - lo[0]) / cell).astype(int), 0, shape[1] - 1)
         cy = np.clip(np.round((self.x[:, 1] - lo[1]) / cell).astype(int), 0, shape[0] - 1)
         owner[cy, cx] = np.arange(self.N)
@@ -500,10 +500,10 @@ class _Scene:
         gx = np.round((pts[..., 0] - self.grid_lo[0]) / self.grid_cell)
         gy = np.round((pts[..., 1] - self.grid_lo[1]) / self.grid_cell)
         H, W = self.grid.shape
-        inside = np.isfinite(gx) & np.isfinite(gy) & (gx >= 0) & (gy >= 0) & (gx < W) & (gy < H)
-        out = np.full(pts.shape[:-1], -1, dtype=np.int64)
-        out[inside] = self.grid[gy[inside].astype(int), gx[inside].astype(int)]
-        return out
+        inside = (gx >= 0) & (gy >= 0) & (gx < W) & (gy < H)  # false for NaN and inf too
+        gxi = np.where(inside, gx, 0).astype(np.intp)
+        gyi = np.where(inside, gy, 0).astype(np.intp)
+        return np.where(inside, self.grid[gyi, gxi], -1)
 
     def project(self, R, t, f=None):
         """Projections (M, 2) and depths (M,) of the phantom under one pose."""
@@ -681,9 +681,10 @@ def _score(scene: _Scene, compat: np.ndarray, R: np.ndarray, t: np.ndarray, gate
     safe = np.where(has, near, 0)
     diff = uv - scene.x[safe]
     d2 = diff[..., 0] ** 2 + diff[..., 1] ** 2
-    ok = has & (d2 <= gate * gate) & compat[safe, cols[None, :]]
+    ok = (d2 <= gate * gate) & has
+    ok &= compat.ravel()[safe * scene.M + cols]  # compat[safe, cols] with one flat gather
     ok &= front[:, None]
-    score = np.sum(np.where(ok, 1.0 - 0.5 * d2 / (gate * gate), 0.0), axis=1)
+    score = np.where(ok, 1.0 - 0.5 * d2 / (gate * gate), 0.0).sum(axis=1)
     return score, ok.sum(axis=1), np.where(ok, near, -1)
 
 
