@@ -922,6 +922,15 @@ def _match_once(
     tried = 0
     enumerated: set[tuple] = set()
     early_count = math.ceil(0.7 * min(M, N))
+    ph_memo: dict[tuple, np.ndarray] = {}
+    compats: list[np.ndarray] = []  # kept alive: the memo is keyed on their id
+
+    def phantom_triples(compat, tri):
+        key = (id(compat), tri)
+        hit = ph_memo.get(key)
+        if hit is None:
+            hit = ph_memo[key] = _phantom_triples(scene, compat, tri)
+        return hit
 
     def run(compat, triples, budget):
         """P3P + scoring over the triples' phantom pairings; returns the hypotheses tried."""
@@ -961,7 +970,7 @@ def _match_once(
         for tri in triples:
             if used >= budget:
                 break
-            ph = _phantom_triples(scene, compat, tri)
+            ph = phantom_triples(compat, tri)
             if ph.shape[0] == 0:
                 continue
             enumerated.add(tri)
@@ -1005,13 +1014,14 @@ def _match_once(
 
     for mu in mus:
         compat = _compat(scene, mu)
+        compats.append(compat)
         if int(compat.any(axis=1).sum()) < 3:
             continue
         pool = []
         early = None
         triples, cost_bits, width = _detection_triples(scene, compat, rng)
         # without size classes one triple has M (M-1) (M-2) pairings: allow a few of them
-        per_triple = max((_phantom_triples(scene, compat, tuple(int(v) for v in t)).shape[0] for t in triples[:3]), default=0)
+        per_triple = max((phantom_triples(compat, tuple(int(v) for v in t)).shape[0] for t in triples[:3]), default=0)
         budget = max(max_hypotheses, 3 * per_triple)
         done = np.zeros(len(triples), bool)
         failures = np.zeros(N)
