@@ -597,7 +597,15 @@ def _detection_triples(scene: _Scene, compat: np.ndarray, rng, limit: int = 1500
 
         tri = np.array(list(combinations(range(n), 3)))
     else:
-        tri = np.sort(np.argsort(rng.random((limit, n)), axis=1)[:, :3], axis=1)
+        r = rng.random((limit, n))
+        # the three smallest of each row, in index order: np.sort(np.argsort(r)[:, :3]) when
+        # no value ties the third smallest (then exactly three per row pass the threshold)
+        below = r <= np.partition(r, 2, axis=1)[:, 2:3]
+        rows, cols = np.nonzero(below)
+        if rows.size == 3 * limit:
+            tri = cols.reshape(limit, 3)
+        else:  # pragma: no cover - a tie between two random doubles
+            tri = np.sort(np.argsort(r, axis=1)[:, :3], axis=1)
         # np.unique(tri, axis=0) through one integer per triple (same rows, same order)
         code = np.unique((tri[:, 0] * n + tri[:, 1]) * n + tri[:, 2])
         tri = np.stack([code // (n * n), code // n % n, code % n], axis=1)
