@@ -717,12 +717,24 @@ class _Fit:
         return {(int(i), int(j)) for i, j in self.pairs}
 
 
+def _median(a: np.ndarray) -> float:
+    """``float(np.median(a))`` of a small 1-D array (the same value, without numpy's overhead)."""
+    v = a.tolist()
+    if not v or any(e != e for e in v):
+        return float(np.median(a))
+    v.sort()
+    n = len(v)
+    return v[n // 2] if n % 2 else (v[n // 2 - 1] + v[n // 2]) / 2
+
+
 def _assign(scene, compat, R, t, f, gate, size_scale):
     """Optimal one-to-one assignment inside ``gate``; returns (pairs (n,2), dist (M,N))."""
     from scipy.optimize import linear_sum_assignment
 
     uv, z = scene.project(R, t, f)
-    dist = np.linalg.norm(uv[:, None, :] - scene.x[None, :, :], axis=2)
+    dx = uv[:, 0:1] - scene.x[None, :, 0]
+    dy = uv[:, 1:2] - scene.x[None, :, 1]
+    dist = np.sqrt(dx * dx + dy * dy)  # np.linalg.norm(..., axis=2), same operations
     valid = np.isfinite(dist) & (dist <= gate) & compat.T
     if scene.d is not None and size_scale is not None:
         pred = scene.D * f / np.where(z > 0, z, np.nan)
@@ -754,7 +766,7 @@ def _refine_hypothesis(scene, compat, R, t, gate_px, min_gate_px, *, iters: int 
         if scene.d is not None:
             _, z = scene.project(R, t, f)
             pred = scene.D[pairs[:, 0]] * f / z[pairs[:, 0]]
-            size_scale = float(np.exp(np.median(np.log(scene.d[pairs[:, 1]] / pred))))
+            size_scale = float(np.exp(_median(np.log(scene.d[pairs[:, 1]] / pred))))
         key = pairs.tobytes()
         if gate <= gate_px and key == prev:
             break
@@ -766,7 +778,7 @@ def _refine_hypothesis(scene, compat, R, t, gate_px, min_gate_px, *, iters: int 
     # be is not taken for it when the others fit to a tenth of a pixel
     _, dist, _ = _assign(scene, compat, R, t, f, gate, size_scale)
     res_now = dist[pairs[:, 0], pairs[:, 1]]
-    sigma = float(np.median(res_now)) / 1.1774
+    sigma = _median(res_now) / 1.1774
     g_final = float(min(gate_px, max(min_gate_px, 6.0 * sigma)))
     pairs, dist, _ = _assign(scene, compat, R, t, f, g_final, size_scale)
     # anything two candidates could claim inside the nominal gate is left out, not guessed

@@ -99,3 +99,12 @@ def test_spread_subset_cached_and_read_only():
     a, b = m._spread_subset(X, 12), m._spread_subset(X.copy(), 12)
     assert a is b and not a.flags.writeable
     assert np.array_equal(a, m._spread_subset_uncached(X, 12))
+
+
+def test_median_as_numpy():
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3, 4, 7, 10, 31):
+        for _ in range(20):
+            a = rng.normal(size=n) * rng.uniform(0.1, 100)
+            assert m._median(a) == float(np.median(a))
+    assert math.isnan(m._median(np.array([1.0, math.nan, 2.0])))
