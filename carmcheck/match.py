@@ -237,14 +237,15 @@ def p3p(X_mm: np.ndarray, bearings: np.ndarray) -> tuple[np.ndarray, np.ndarray,
     s = np.stack([s1, u * s1, v * s1], axis=1)
     Pc = j[prob] * s[:, :, None]
     # spurious roots (E(v) = 0 was divided out) and round-off: check the three side lengths
-    Xw = X[prob]
     dc = np.empty((Pc.shape[0], 3))
     for k, (i0, i1) in enumerate(((1, 2), (0, 2), (0, 1))):
         e = Pc[:, i0] - Pc[:, i1]
         dc[:, k] = np.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1] + e[:, 2] * e[:, 2])
     dw = np.sqrt(np.stack([a2[prob], b2[prob], c2[prob]], axis=1))
     keep = np.all(np.abs(dc - dw) <= 1e-4 * np.maximum(dw, 1e-9), axis=1)
-    prob, Pc, Xw = prob[keep], Pc[keep], Xw[keep]
+    sel = np.flatnonzero(keep)
+    prob, Pc = prob[sel], Pc[sel]
+    Xw = X[prob]
     if prob.size == 0:
         return np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0, int)
     # the phantom triangles' frames once per problem, not once per solution
