@@ -136,17 +136,24 @@ def _polymul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 def _frames(P: np.ndarray) -> np.ndarray:
     """Orthonormal frames (B, 3, 3) (columns) built on triangles P (B, 3, 3)."""
+    # cross products and norms written out (np.cross and np.linalg.norm are slow on small
+    # arrays); the same operations in the same order, so the same bits
     e1 = P[:, 1] - P[:, 0]
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e3 = np.cross(e1, P[:, 2] - P[:, 0])
-    e3 /= np.linalg.norm(e3, axis=1, keepdims=True)
-    e2 = np.cross(e3, e1)
+    e1 /= np.sqrt(e1[:, 0] * e1[:, 0] + e1[:, 1] * e1[:, 1] + e1[:, 2] * e1[:, 2])[:, None]
+    e3 = _cross(e1, P[:, 2] - P[:, 0])
+    e3 /= np.sqrt(e3[:, 0] * e3[:, 0] + e3[:, 1] * e3[:, 1] + e3[:, 2] * e3[:, 2])[:, None]
+    e2 = _cross(e3, e1)
     return np.stack([e1, e2, e3], axis=2)
 
 
-def _triangle_pose(Xw: np.ndarray, Pc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rigid transforms mapping congruent triangles Xw[b] onto Pc[b]: (B, 3, 3), (B, 3)."""
-    R = _frames(Pc) @ np.transpose(_frames(Xw), (0, 2, 1))
+def _triangle_pose(Xw: np.ndarray, Pc: np.ndarray, Fw: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid transforms mapping congruent triangles Xw[b] onto Pc[b]: (B, 3, 3), (B, 3).
+
+    ``Fw``, when given, is ``_frames(Xw)`` computed beforehand.
+    """
+    if Fw is None:
+        Fw = _frames(Xw)
+    R = _frames(Pc) @ np.transpose(Fw, (0, 2, 1))
     t = Pc[:, 0] - np.einsum("bij,bj->bi", R, Xw[:, 0])
     return R, t
 
@@ -230,21 +237,23 @@ def p3p(X_mm: np.ndarray, bearings: np.ndarray) -> tuple[np.ndarray, np.ndarray,
     s = np.stack([s1, u * s1, v * s1], axis=1)
     Pc = j[prob] * s[:, :, None]
     # spurious roots (E(v) = 0 was divided out) and round-off: check the three side lengths
-    Xw = X[prob]
-    dc = np.stack(
-        [
-            np.linalg.norm(Pc[:, 1] - Pc[:, 2], axis=1),
-            np.linalg.norm(Pc[:, 0] - Pc[:, 2], axis=1),
-            np.linalg.norm(Pc[:, 0] - Pc[:, 1], axis=1),
-        ],
-        axis=1,
-    )
+    dc = np.empty((Pc.shape[0], 3))
+    for k, (i0, i1) in enumerate(((1, 2), (0, 2), (0, 1))):
+        e = Pc[:, i0] - Pc[:, i1]
+        dc[:, k] = np.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1] + e[:, 2] * e[:, 2])
     dw = np.sqrt(np.stack([a2[prob], b2[prob], c2[prob]], axis=1))
     keep = np.all(np.abs(dc - dw) <= 1e-4 * np.maximum(dw, 1e-9), axis=1)
-    prob, Pc, Xw = prob[keep], Pc[keep], Xw[keep]
+    sel = np.flatnonzero(keep)
+    prob, Pc = prob[sel], Pc[sel]
+    Xw = X[prob]
     if prob.size == 0:
         return np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0, int)
-    R, t = _triangle_pose(Xw, Pc)
+    # the phantom triangles' frames once per problem, not once per solution
+    with np.errstate(divide="ignore", invalid="ignore"):
+        Fw = _frames(X[idx])
+    pos = np.empty(B, np.intp)
+    pos[idx] = np.arange(idx.size)
+    R, t = _triangle_pose(Xw, Pc, Fw[pos[prob]])
     return R, t, prob
 
 
@@ -351,19 +360,19 @@ def _refine(
         Z = P[:, 2]
         iz = 1.0 / Z
         # d(proj)/d(x_cam): rows u, v
-        Ju = np.stack([f * iz, np.zeros(n), -f * P[:, 0] * iz * iz], axis=1)
-        Jv = np.stack([np.zeros(n), f * iz, -f * P[:, 1] * iz * iz], axis=1)
+        fz = f * iz
+        Ju = np.zeros((n, 3))
+        Ju[:, 0], Ju[:, 2] = fz, -f * P[:, 0] * iz * iz
+        Jv = np.zeros((n, 3))
+        Jv[:, 1], Jv[:, 2] = fz, -f * P[:, 1] * iz * iz
         RX = P - t
         # x_cam(w) = exp([w]x) R X + t, so d/dw of J . x_cam is J . (w x RX) = w . (RX x J)
-        Jw_u, Jw_v = _cross(RX, Ju), _cross(RX, Jv)
-        cols_u = [Jw_u, Ju]
-        cols_v = [Jw_v, Jv]
-        if free_f:
-            cols_u.append((proj[:, 0:1] - c[0]))
-            cols_v.append((proj[:, 1:2] - c[1]))
         J = np.empty((2 * n, 7 if free_f else 6))
-        J[0::2] = np.hstack(cols_u)
-        J[1::2] = np.hstack(cols_v)
+        Ju_rows, Jv_rows = J[0::2], J[1::2]
+        Ju_rows[:, 0:3], Jv_rows[:, 0:3] = _cross(RX, Ju), _cross(RX, Jv)
+        Ju_rows[:, 3:6], Jv_rows[:, 3:6] = Ju, Jv
+        if free_f:
+            Ju_rows[:, 6], Jv_rows[:, 6] = proj[:, 0] - c[0], proj[:, 1] - c[1]
         JtJ = J.T @ J
         g = J.T @ r
         improved = False
@@ -479,11 +488,11 @@ class _Scene:
             lo = np.minimum(lo, [-0.5, -0.5])
             hi = np.maximum(hi, [image_shape[1] - 0.5, image_shape[0] - 0.5])
         shape = (int(math.ceil((hi[1] - lo[1]) / cell)) + 1, int(math.ceil((hi[0] - lo[0]) / cell)) + 1)
-        owner = np.full(shape, -1, dtype=np.int32)
+        owner = np.full(shape, -1, dtype=np.int64)
         cx = np.clip(np.round((self.x[:, 0] - lo[0]) / cell).astype(int), 0, shape[1] - 1)
         cy = np.clip(np.round((self.x[:, 1] - lo[1]) / cell).astype(int), 0, shape[0] - 1)
         owner[cy, cx] = np.arange(self.N)
-        _, (iy, ix) = distance_transform_edt(owner < 0, return_indices=True)
+        iy, ix = distance_transform_edt(owner < 0, return_distances=False, return_indices=True)
         self.grid = owner[iy, ix]
         self.grid_lo, self.grid_cell = lo, cell
 
@@ -492,10 +501,10 @@ class _Scene:
         gx = np.round((pts[..., 0] - self.grid_lo[0]) / self.grid_cell)
         gy = np.round((pts[..., 1] - self.grid_lo[1]) / self.grid_cell)
         H, W = self.grid.shape
-        inside = np.isfinite(gx) & np.isfinite(gy) & (gx >= 0) & (gy >= 0) & (gx < W) & (gy < H)
-        out = np.full(pts.shape[:-1], -1, dtype=np.int64)
-        out[inside] = self.grid[gy[inside].astype(int), gx[inside].astype(int)]
-        return out
+        inside = (gx >= 0) & (gy >= 0) & (gx < W) & (gy < H)  # false for NaN and inf too
+        gxi = np.where(inside, gx, 0).astype(np.intp)
+        gyi = np.where(inside, gy, 0).astype(np.intp)
+        return np.where(inside, self.grid[gyi, gxi], -1)
 
     def project(self, R, t, f=None):
         """Projections (M, 2) and depths (M,) of the phantom under one pose."""
@@ -514,8 +523,25 @@ class _Scene:
         return np.max(beam @ self.beams.T, axis=1) >= self.cos_tilt
 
 
+_SPREAD_CACHE: dict[tuple, np.ndarray] = {}
+
+
 def _spread_subset(X: np.ndarray, k: int) -> np.ndarray:
-    """Indices of ``k`` points of X spread out (farthest-point order from the centroid)."""
+    """Indices of ``k`` points of X spread out (farthest-point order from the centroid).
+
+    Depends on the phantom alone: cached (a few phantoms per process at most).
+    """
+    key = (X.tobytes(), X.shape, k)
+    hit = _SPREAD_CACHE.get(key)
+    if hit is None:
+        if len(_SPREAD_CACHE) > 8:
+            _SPREAD_CACHE.clear()
+        hit = _SPREAD_CACHE[key] = _spread_subset_uncached(X, k)
+        hit.setflags(write=False)
+    return hit
+
+
+def _spread_subset_uncached(X: np.ndarray, k: int) -> np.ndarray:
     k = min(k, X.shape[0])
     d = np.linalg.norm(X - X.mean(axis=0), axis=1)
     chosen = [int(np.argmax(d))]
@@ -534,9 +560,16 @@ def _size_votes(d: np.ndarray, D: np.ndarray) -> list[float]:
     cands = np.unique(v.ravel())
     inside = np.abs(v[None, :, :] - cands[:, None, None]) <= _SIZE_LOG_TOL  # (K, N, C)
     support = inside.any(axis=2).sum(axis=1)
+    # the values within the window of a candidate are a run of the sorted values (the rounded
+    # difference is monotone in the value): their median without a boolean gather per candidate
+    vs = np.sort(v.ravel())
+    run = np.abs(vs[None, :] - cands[:, None]) <= _SIZE_LOG_TOL  # (K, N C)
+    first, size = run.argmax(axis=1).tolist(), run.sum(axis=1).tolist()
+    vs = vs.tolist()
     out: list[float] = []
-    for k in np.argsort(-support, kind="stable"):
-        mu = float(np.median(v[inside[k]]))
+    for k in np.argsort(-support, kind="stable").tolist():
+        lo, m = first[k], size[k]
+        mu = vs[lo + m // 2] if m % 2 else (vs[lo + m // 2 - 1] + vs[lo + m // 2]) / 2
         if all(abs(mu - o) > _SIZE_LOG_TOL for o in out):
             out.append(mu)
         if len(out) == 3:
@@ -565,8 +598,18 @@ def _detection_triples(scene: _Scene, compat: np.ndarray, rng, limit: int = 1500
 
         tri = np.array(list(combinations(range(n), 3)))
     else:
-        tri = np.sort(np.argsort(rng.random((limit, n)), axis=1)[:, :3], axis=1)
-        tri = np.unique(tri, axis=0)
+        r = rng.random((limit, n))
+        # the three smallest of each row, in index order: np.sort(np.argsort(r)[:, :3]) when
+        # no value ties the third smallest (then exactly three per row pass the threshold)
+        below = r <= np.partition(r, 2, axis=1)[:, 2:3]
+        rows, cols = np.nonzero(below)
+        if rows.size == 3 * limit:
+            tri = cols.reshape(limit, 3)
+        else:  # pragma: no cover - a tie between two random doubles
+            tri = np.sort(np.argsort(r, axis=1)[:, :3], axis=1)
+        # np.unique(tri, axis=0) through one integer per triple (same rows, same order)
+        code = np.unique((tri[:, 0] * n + tri[:, 1]) * n + tri[:, 2])
+        tri = np.stack([code // (n * n), code // n % n, code % n], axis=1)
     tri = usable[tri]
     p = scene.x[tri]
     sides = np.stack(
@@ -601,25 +644,33 @@ def _phantom_triples(scene: _Scene, compat: np.ndarray, tri: tuple) -> np.ndarra
     """
     a, b, c = tri
     ia, ib, ic = (np.nonzero(compat[k])[0] for k in (a, b, c))
-    g = np.stack(np.meshgrid(ia, ib, ic, indexing="ij"), axis=-1).reshape(-1, 3)
-    g = g[(g[:, 0] != g[:, 1]) & (g[:, 0] != g[:, 2]) & (g[:, 1] != g[:, 2])]
-    if scene.beams is None or g.shape[0] == 0:
-        return g
-    x = scene.x
-    ell = np.array([np.linalg.norm(x[a] - x[b]), np.linalg.norm(x[a] - x[c]), np.linalg.norm(x[b] - x[c])])
-    e1, e2 = x[b] - x[a], x[c] - x[a]
-    area_sign = np.sign(e1[0] * e2[1] - e1[1] * e2[0])
-    sides = ((g[:, 0], g[:, 1]), (g[:, 0], g[:, 2]), (g[:, 1], g[:, 2]))
-    keep = np.zeros(g.shape[0], bool)
-    for v in range(scene.beams.shape[0]):
-        lo = np.max(np.stack([ell[k] / scene.L_hi[v][i, j] for k, (i, j) in enumerate(sides)]), axis=0)
-        with np.errstate(divide="ignore"):
-            hi = np.min(np.stack([ell[k] / scene.L_lo[v][i, j] for k, (i, j) in enumerate(sides)]), axis=0)
-        ok = lo <= _DEPTH_RATIO * hi
-        sense = scene.sense[v][g[:, 0], g[:, 1], g[:, 2]]
-        ok &= (sense == 0) | (sense == area_sign)
-        keep |= ok
-    return g[keep]
+    # on the (ia, ib, ic) grid by broadcasting: the same tests element by element as on the
+    # list of pairings, and np.nonzero gives the pairings in the same (C) order
+    A, Bv, C = ia[:, None, None], ib[None, :, None], ic[None, None, :]
+    keep = (A != Bv) & (A != C) & (Bv != C)
+    if scene.beams is not None and keep.any():
+        x = scene.x
+        ell = np.array([np.linalg.norm(x[a] - x[b]), np.linalg.norm(x[a] - x[c]), np.linalg.norm(x[b] - x[c])])
+        e1, e2 = x[b] - x[a], x[c] - x[a]
+        area_sign = np.sign(e1[0] * e2[1] - e1[1] * e2[0])
+        ab, ac, bc = np.ix_(ia, ib), np.ix_(ia, ic), np.ix_(ib, ic)
+        shown = np.zeros(keep.shape, bool)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for v in range(scene.beams.shape[0]):
+                Lh, Ll = scene.L_hi[v], scene.L_lo[v]
+                lo = np.maximum(
+                    np.maximum(ell[0] / Lh[ab][:, :, None], ell[1] / Lh[ac][:, None, :]), ell[2] / Lh[bc][None, :, :]
+                )
+                hi = np.minimum(
+                    np.minimum(ell[0] / Ll[ab][:, :, None], ell[1] / Ll[ac][:, None, :]), ell[2] / Ll[bc][None, :, :]
+                )
+                ok = lo <= _DEPTH_RATIO * hi
+                sense = scene.sense[v][np.ix_(ia, ib, ic)]
+                ok &= (sense == 0) | (sense == area_sign)
+                shown |= ok
+        keep &= shown
+    i, j, k = np.nonzero(keep)
+    return np.stack([ia[i], ib[j], ic[k]], axis=1)
 
 
 def _score(scene: _Scene, compat: np.ndarray, R: np.ndarray, t: np.ndarray, gate: float, bbs=None):
@@ -639,9 +690,10 @@ def _score(scene: _Scene, compat: np.ndarray, R: np.ndarray, t: np.ndarray, gate
     safe = np.where(has, near, 0)
     diff = uv - scene.x[safe]
     d2 = diff[..., 0] ** 2 + diff[..., 1] ** 2
-    ok = has & (d2 <= gate * gate) & compat[safe, cols[None, :]]
+    ok = (d2 <= gate * gate) & has
+    ok &= compat.ravel()[safe * scene.M + cols]  # compat[safe, cols] with one flat gather
     ok &= front[:, None]
-    score = np.sum(np.where(ok, 1.0 - 0.5 * d2 / (gate * gate), 0.0), axis=1)
+    score = np.where(ok, 1.0 - 0.5 * d2 / (gate * gate), 0.0).sum(axis=1)
     return score, ok.sum(axis=1), np.where(ok, near, -1)
 
 
@@ -666,12 +718,24 @@ class _Fit:
         return {(int(i), int(j)) for i, j in self.pairs}
 
 
+def _median(a: np.ndarray) -> float:
+    """``float(np.median(a))`` of a small 1-D array (the same value, without numpy's overhead)."""
+    v = a.tolist()
+    if not v or any(e != e for e in v):
+        return float(np.median(a))
+    v.sort()
+    n = len(v)
+    return v[n // 2] if n % 2 else (v[n // 2 - 1] + v[n // 2]) / 2
+
+
 def _assign(scene, compat, R, t, f, gate, size_scale):
     """Optimal one-to-one assignment inside ``gate``; returns (pairs (n,2), dist (M,N))."""
     from scipy.optimize import linear_sum_assignment
 
     uv, z = scene.project(R, t, f)
-    dist = np.linalg.norm(uv[:, None, :] - scene.x[None, :, :], axis=2)
+    dx = uv[:, 0:1] - scene.x[None, :, 0]
+    dy = uv[:, 1:2] - scene.x[None, :, 1]
+    dist = np.sqrt(dx * dx + dy * dy)  # np.linalg.norm(..., axis=2), same operations
     valid = np.isfinite(dist) & (dist <= gate) & compat.T
     if scene.d is not None and size_scale is not None:
         pred = scene.D * f / np.where(z > 0, z, np.nan)
@@ -703,7 +767,7 @@ def _refine_hypothesis(scene, compat, R, t, gate_px, min_gate_px, *, iters: int 
         if scene.d is not None:
             _, z = scene.project(R, t, f)
             pred = scene.D[pairs[:, 0]] * f / z[pairs[:, 0]]
-            size_scale = float(np.exp(np.median(np.log(scene.d[pairs[:, 1]] / pred))))
+            size_scale = float(np.exp(_median(np.log(scene.d[pairs[:, 1]] / pred))))
         key = pairs.tobytes()
         if gate <= gate_px and key == prev:
             break
@@ -715,7 +779,7 @@ def _refine_hypothesis(scene, compat, R, t, gate_px, min_gate_px, *, iters: int 
     # be is not taken for it when the others fit to a tenth of a pixel
     _, dist, _ = _assign(scene, compat, R, t, f, gate, size_scale)
     res_now = dist[pairs[:, 0], pairs[:, 1]]
-    sigma = float(np.median(res_now)) / 1.1774
+    sigma = _median(res_now) / 1.1774
     g_final = float(min(gate_px, max(min_gate_px, 6.0 * sigma)))
     pairs, dist, _ = _assign(scene, compat, R, t, f, g_final, size_scale)
     # anything two candidates could claim inside the nominal gate is left out, not guessed
@@ -879,6 +943,15 @@ def _match_once(
     tried = 0
     enumerated: set[tuple] = set()
     early_count = math.ceil(0.7 * min(M, N))
+    ph_memo: dict[tuple, np.ndarray] = {}
+    compats: list[np.ndarray] = []  # kept alive: the memo is keyed on their id
+
+    def phantom_triples(compat, tri):
+        key = (id(compat), tri)
+        hit = ph_memo.get(key)
+        if hit is None:
+            hit = ph_memo[key] = _phantom_triples(scene, compat, tri)
+        return hit
 
     def run(compat, triples, budget):
         """P3P + scoring over the triples' phantom pairings; returns the hypotheses tried."""
@@ -918,7 +991,7 @@ def _match_once(
         for tri in triples:
             if used >= budget:
                 break
-            ph = _phantom_triples(scene, compat, tri)
+            ph = phantom_triples(compat, tri)
             if ph.shape[0] == 0:
                 continue
             enumerated.add(tri)
@@ -962,13 +1035,14 @@ def _match_once(
 
     for mu in mus:
         compat = _compat(scene, mu)
+        compats.append(compat)
         if int(compat.any(axis=1).sum()) < 3:
             continue
         pool = []
         early = None
         triples, cost_bits, width = _detection_triples(scene, compat, rng)
         # without size classes one triple has M (M-1) (M-2) pairings: allow a few of them
-        per_triple = max((_phantom_triples(scene, compat, tuple(int(v) for v in t)).shape[0] for t in triples[:3]), default=0)
+        per_triple = max((phantom_triples(compat, tuple(int(v) for v in t)).shape[0] for t in triples[:3]), default=0)
         budget = max(max_hypotheses, 3 * per_triple)
         done = np.zeros(len(triples), bool)
         failures = np.zeros(N)
