@@ -751,7 +751,7 @@ def detect_bbs(
     result = _classify(
         ref, img, sig_img, field, (h, w), pol, pol_source, (dmin, dmax), s, noise_ov,
         snr_min=snr_min, roundness_min=roundness_min, shape_excess_max=shape_excess_max,
-        edge_margin_px=edge_margin_px,
+        edge_margin_px=edge_margin_px, min_fraction=min_fraction if zero_level is not None else 0.0,
     )
     return _refit(result, ref, sig_img, zero_level=zero_level, inside=inside_px)
 
@@ -764,7 +764,8 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
     and accepted when the fitted shadows leave at least 1 px of background between them
     (``TOUCH_GAP_PX``) and the fit is as good as the accepted BBs' fits (``TOUCH_MISFIT_RATIO``).
     Where the fit succeeds for at least 5 and half of the accepted BBs, an accepted BB whose fit
-    residual is more than ``MISFIT_RATIO`` times their median is moved to the rejections as
+    residual is more than ``MISFIT_RATIO`` times their median (and times ``MODEL_ERROR_FRACTION``
+    of its own contrast) is moved to the rejections as
     "irregular", and one whose fit failed (moved > 1.5 px, non-finite) as "did not converge";
     otherwise a BB whose fit failed keeps its centroid centre (``centre_method="centroid"``).
     """
@@ -785,7 +786,8 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
     # Where it fits few, the image is unlike the model and every BB keeps its centroid (flagged).
     n_ok = int(np.count_nonzero(ok_nb))
     model_holds = n_ok >= 5 and n_ok >= 0.5 * nb
-    misfit = ok_nb & (fit["chi"][:nb] > MISFIT_RATIO * chi_ref) if model_holds else np.zeros(nb, bool)
+    lim = MISFIT_RATIO * np.maximum(chi_ref, MODEL_ERROR_FRACTION * np.abs(fit["amp"][:nb]))
+    misfit = ok_nb & (fit["chi"][:nb] > lim) if model_holds else np.zeros(nb, bool)
     failed = ~ok_nb if model_holds else np.zeros(nb, bool)
     bbs = []
     rejected = [r for r in result.rejected if r.reason != "touching another blob"]
@@ -1574,7 +1576,7 @@ def _core_fraction_at(patches: list, rhos: list, R: np.ndarray, vext: float) -> 
 
 def _classify(
     ref, img, sig_img, field, shape, pol, pol_source, drange, s, noise_ov, *,
-    snr_min, roundness_min, shape_excess_max, edge_margin_px,
+    snr_min, roundness_min, shape_excess_max, edge_margin_px, min_fraction,
 ) -> DetectionResult:
     h, w = shape
     dmin, dmax = drange
@@ -1610,7 +1612,7 @@ def _classify(
             reason[i] = "saturated"
         elif ref["roundness"][i] < roundness_min:  # before contrast: a screw crossing the
             reason[i] = "elongated"  # background annulus loses contrast but stays elongated
-        elif snr[i] < snr_min:
+        elif snr[i] < snr_min or peak[i] < min_fraction:  # (a faint blob in a clean image)
             reason[i] = "low contrast"
         elif not (0.75 * dmin <= diam[i] <= 1.25 * dmax):
             reason[i] = "wrong size"
@@ -1688,6 +1690,10 @@ TOUCH_GAP_PX = 1.0
 #: not: a screw's or a body's edge). On the 72 tuning renders, 2.0 cost up to 1.6 % recall with
 #: distractors for no better RMS than 2.5; without the rule such BBs went out 0.1-0.2 px off
 MISFIT_RATIO = 2.5
+#: ... and over this fraction of its own contrast (in the fit's noise units) times the same
+#: ratio: the BB model's own misfit on a clean shadow (noise-free renders: 99th percentile 0.8 %),
+#: which would make every BB of a very clean image "irregular" against a median near zero
+MODEL_ERROR_FRACTION = 0.01
 #: a touching candidate is kept only when its fit is within this multiple of that median
 TOUCH_MISFIT_RATIO = 1.5
 #: Levenberg-Marquardt trials per iteration (damping raised after a rejected step)
@@ -1702,6 +1708,15 @@ _FIT_TOL_PX = 1e-3
 _FIT_TOL_R_PX = 1e-2
 #: step of the fit's radial profile grid, px
 _FIT_STEP_U = 0.2
+#: outliers of a fit window that form a cluster of at least this many pixels (8-connected) beyond
+#: the BB's rim + _OBJECT_FAR_PX are an object's shadow: they are grown by _OBJECT_GROW_PX (its
+#: blurred edge, ~3 blur sigmas), not into the BB's own rim + _OBJECT_NEAR_PX. On the tuning
+#: renders with distractors: recall 99.0 -> 99.8 %, RMS 0.0555 -> 0.0511 px (tilted), the same
+#: without distractors
+_OBJECT_MIN_PX = 6
+_OBJECT_GROW_PX = 5
+_OBJECT_FAR_PX = 1.5
+_OBJECT_NEAR_PX = 0.5
 
 
 def _fit_profile(
@@ -1727,7 +1742,8 @@ def _fit_profile(
     below ``_FIT_TOL_PX`` / ``_FIT_TOL_R_PX`` after the last reweighting). Pixels are weighted
     by their Poisson variance (proportional to ``d``, from the model after the first pass);
     pixels outside the field, on a neighbouring candidate's shadow, or outliers (a screw
-    crossing the window; 4.5 robust sigma, twice) have weight 0.
+    crossing the window; 4.5 robust sigma, twice; a cluster of them grown by its blurred
+    edge, ``_OBJECT_MIN_PX``) have weight 0.
 
     Parameters
     ----------
@@ -1746,15 +1762,16 @@ def _fit_profile(
 
     Returns
     -------
-    dict with centre (N, 2), radius, sigma, k, ok (finite, moved < 1.5 px, positive primary)
-    and chi (weighted RMS residual), all (N,).
+    dict with centre (N, 2), radius, sigma, k, ok (finite, moved < 1.5 px, positive primary),
+    chi (weighted RMS residual) and amp (the primary the BB removes at its centre, in the units
+    of chi), all (N,).
     """
     n = len(c0)
     half_of = np.ceil(FIT_WINDOW * np.asarray(r0) + 4.0).astype(int)
     cls = np.ceil(half_of / 4.0).astype(int) * 4
     out = {"centre": np.array(c0, dtype=float, copy=True), "radius": np.array(r0, dtype=float, copy=True),
            "sigma": np.full(n, np.nan), "k": np.full(n, np.nan), "ok": np.zeros(n, bool),
-           "chi": np.full(n, np.nan)}
+           "chi": np.full(n, np.nan), "amp": np.full(n, np.nan)}
     # one group per window size, a size within 20 % of a larger group's joining it (a group's
     # fixed cost exceeds fitting a few BBs in a slightly larger window)
     groups = []
@@ -1770,6 +1787,49 @@ def _fit_profile(
         for key, v in part.items():
             out[key][idx] = v
     return out
+
+
+def _grow_objects(bad, gx, gy, ogx, ogy, half, ox, oy, R) -> np.ndarray:
+    """The pixels of a fit window next to an object's outliers (see ``_OBJECT_MIN_PX``).
+
+    Parameters
+    ----------
+    bad : (N, M) bool ndarray
+        Outlier pixels of each BB's window, in the window's pixel order (``gx, gy`` (M,) offsets
+        from the window's centre pixel, ``ogx, ogy`` the same as integers, within ``half``).
+    ox, oy, R : (N,) ndarray
+        The BBs' current centres (relative to the window's centre pixel) and radii, px.
+
+    Returns
+    -------
+    (N, M) bool ndarray
+        Pixels within ``_OBJECT_GROW_PX`` of a cluster of at least ``_OBJECT_MIN_PX`` outliers
+        beyond ``R + _OBJECT_FAR_PX``, and beyond ``R + _OBJECT_NEAR_PX`` themselves.
+    """
+    import cv2
+
+    rho = np.hypot(gx[None] - ox[:, None], gy[None] - oy[:, None])
+    seed = bad & (rho > (R + _OBJECT_FAR_PX)[:, None])
+    grown = np.zeros_like(bad)
+    rows = np.nonzero(np.count_nonzero(seed, axis=1) >= _OBJECT_MIN_PX)[0]
+    if len(rows) == 0:
+        return grown
+    # the windows' squares stacked into one image, each padded by the growth: no cluster or
+    # growth crosses from one BB's window into the next
+    g = _OBJECT_GROW_PX
+    P = 2 * (half + g) + 1
+    flat = (ogy + half + g) * P + (ogx + half + g)
+    G = np.zeros((len(rows), P * P), np.uint8)
+    G[:, flat] = seed[rows]
+    G = G.reshape(len(rows) * P, P)
+    _, lab, stats, _ = cv2.connectedComponentsWithStats(G, connectivity=8)
+    big = stats[:, cv2.CC_STAT_AREA] >= _OBJECT_MIN_PX
+    big[0] = False  # (the background)
+    G = big[lab].astype(np.uint8)
+    G = cv2.dilate(G, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * g + 1, 2 * g + 1)),
+                   borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    grown[rows] = G.reshape(len(rows), P * P)[:, flat].astype(bool)
+    return grown & (rho > (R + _OBJECT_NEAR_PX)[:, None])
 
 
 def _run_medians(flat: np.ndarray, cnt: np.ndarray, width: int) -> np.ndarray:
@@ -2070,6 +2130,9 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
             z = res * np.sqrt(Wt)
             sd, lvl = _fit_noise(z, mod, mA, squared=zero_level is None)
             bad = np.abs(z) > 4.5 * np.maximum(sd, 0.01 * lvl)[:, None]
+            # a dense object in the window (screw, clip): its blurred edge is no outlier pixel by
+            # pixel but bends the background; its outliers, grown, take the edge out too
+            bad |= _grow_objects(bad & mA, gx, gy, ogx, ogy, half, ox, oy, R) & mA
             mA &= ~bad
             Wt[bad] = 0.0  # = weights(mA, mod, fA)
             hh_out = Wt[:, Mi:] @ AA[Mi:]
@@ -2187,4 +2250,8 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     moved = np.hypot(centre[:, 0] - c0[:, 0], centre[:, 1] - c0[:, 1])
     chi = np.sqrt(cur / np.maximum(m.sum(axis=1), 1))
     ok = np.all(np.isfinite(centre), axis=1) & (moved < 1.5) & (lin[:, 0] - lin[:, na] > 0)
-    return {"centre": centre, "radius": R, "sigma": sg, "k": k, "ok": ok, "chi": chi}
+    # the primary the BB removes at its centre, in the units of chi (the weights' square root)
+    amp = lin[:, 0] - lin[:, na]
+    if zero_level is not None:
+        amp = amp / np.sqrt(np.maximum(lin[:, 0], 1e-12))
+    return {"centre": centre, "radius": R, "sigma": sg, "k": k, "ok": ok, "chi": chi, "amp": amp}

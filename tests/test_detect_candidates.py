@@ -95,6 +95,7 @@ def _bb_beside_a_screw(gap_px, seed):
 def test_a_bb_whose_window_holds_a_screw_edge_is_not_passed_on_biased(monkeypatch):
     # the screw's edge inside the fit window pulls the fitted centre by ~0.15 px; the fit's misfit
     # (over MISFIT_RATIO times the median of the image's BBs) rejects it as irregular instead
+    # (where the growth of the screw's outliers does not take the edge out: closer than ~3 px)
     worst_without_gate = 0.0
     for seed in (9, 10):
         for gap in (1.0, 2.0, 3.0, 4.0, 6.0):
@@ -110,6 +111,8 @@ def test_a_bb_whose_window_holds_a_screw_edge_is_not_passed_on_biased(monkeypatc
                 assert reasons == ["irregular"]
             with monkeypatch.context() as mp:
                 mp.setattr(D, "MISFIT_RATIO", 1e9)
+                # (the screw's edge left in the window: the growth of its outliers takes it out)
+                mp.setattr(D, "_OBJECT_MIN_PX", 10**9)
                 d0, j0 = nearest(D.detect_bbs(img, diameter_px_range=(10, 30)), centres)
                 if 5 in j0.tolist():
                     worst_without_gate = max(worst_without_gate, float(d0[j0 == 5][0]))
@@ -140,3 +143,114 @@ def test_a_bb_whose_fit_alone_fails_is_rejected_not_passed_on_as_centroid(monkey
     monkeypatch.setattr(D, "_fit_profile", fit_failing_for(len(centres)))
     det = D.detect_bbs(img, diameter_px_range=(10, 30))
     assert len(det.bbs) == len(centres) and {b.centre_method for b in det.bbs} == {"centroid"}
+
+
+def test_a_bb_a_few_px_from_a_screw_is_kept_and_accurate(monkeypatch):
+    # the screw's dense core is outliers of the fit; grown by its blurred edge
+    # (_OBJECT_GROW_PX), the edge leaves the background too, and the BB is measured, not lost
+    missed_without_growth = 0
+    for seed in (9, 10, 11):
+        for gap in (3.0, 4.0, 6.0):
+            img, centres = _bb_beside_a_screw(gap, seed)
+            d, j = nearest(D.detect_bbs(img, diameter_px_range=(10, 30)), centres)
+            assert 5 in j.tolist(), (seed, gap)
+            assert d[j == 5][0] < 0.05, (seed, gap, d[j == 5])
+            with monkeypatch.context() as mp:
+                mp.setattr(D, "_OBJECT_MIN_PX", 10**9)
+                d0, j0 = nearest(D.detect_bbs(img, diameter_px_range=(10, 30)), centres)
+                missed_without_growth += 5 not in j0.tolist() or d0[j0 == 5][0] >= 0.05
+    assert missed_without_growth >= 3  # the case is real: without the growth it is lost or biased
+
+
+def _reference_grow(bad, ogx, ogy, half, ox, oy, R):
+    """:func:`D._grow_objects` one window at a time on its 2-D square (scipy labels and dilation)."""
+    import cv2
+    from scipy import ndimage as ndi
+
+    g = D._OBJECT_GROW_PX
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * g + 1, 2 * g + 1)).astype(bool)
+    out = np.zeros_like(bad)
+    for i in range(len(bad)):
+        rho = np.hypot(ogx - ox[i], ogy - oy[i])
+        sq = np.zeros((2 * half + 1, 2 * half + 1), bool)
+        sq[ogy + half, ogx + half] = bad[i] & (rho > R[i] + D._OBJECT_FAR_PX)
+        lab, n = ndi.label(sq, structure=np.ones((3, 3)))
+        sizes = np.bincount(lab.ravel(), minlength=n + 1)
+        big = (sizes >= D._OBJECT_MIN_PX) & (np.arange(n + 1) > 0)
+        grown = ndi.binary_dilation(big[lab], structure=kernel)
+        out[i] = grown[ogy + half, ogx + half] & (rho > R[i] + D._OBJECT_NEAR_PX)
+    return out
+
+
+def test_object_growth_equals_the_per_window_reference():
+    rng = np.random.default_rng(5)
+    half = 24
+    dist, gx, gy, ogx, ogy = D._fit_basis(half)[:5]
+    M = int(np.searchsorted(dist, 22.0, side="right"))
+    gx, gy, ogx, ogy = gx[:M], gy[:M], ogx[:M], ogy[:M]
+    n = 6
+    ox, oy = rng.uniform(-0.5, 0.5, n), rng.uniform(-0.5, 0.5, n)
+    R = rng.uniform(6.0, 9.0, n)
+    bad = rng.random((n, M)) < 0.01  # scattered noise outliers: never grown
+    # objects: a bar across the window's edge (BB 0), a blob touching the rim (BB 1: grown only
+    # beyond R + _OBJECT_NEAR_PX), a 5-pixel cluster (BB 2: too small), nothing (BB 3), two (BB 4)
+    bad[0] |= (gx > 14) & (np.abs(gy) < 3)
+    bad[1] |= np.hypot(gx - R[1] - 4, gy) < 2.6
+    bad[2] |= np.isin(gx * 100 + gy, [1500, 1501, 1600, 1601, 1502])
+    bad[4] |= (np.abs(gx + 16) < 2) | (np.hypot(gx - 10, gy - 12) < 3)
+    got = D._grow_objects(bad, gx, gy, ogx, ogy, half, ox, oy, R)
+    ref = _reference_grow(bad, ogx, ogy, half, ox, oy, R)
+    assert np.array_equal(got, ref)
+    assert got[0].sum() > bad[0].sum() and got[4].sum() > 0
+    assert not got[2].any() and not got[3].any()
+    rho1 = np.hypot(gx - ox[1], gy - oy[1])
+    assert got[1].any() and not np.any(got[1] & (rho1 <= R[1] + D._OBJECT_NEAR_PX))
+
+
+def test_a_very_clean_image_keeps_its_bbs():
+    # without noise the image's median fit residual is the model's own small misfit: the misfit
+    # rule's floor (MODEL_ERROR_FRACTION of each BB's contrast) keeps clean BBs from "irregular"
+    from carmcheck.fleet import view_pose
+    from carmcheck.geometry import intrinsics
+    from carmcheck.phantom import default_phantom
+    from carmcheck.render import RenderSettings, render
+
+    R, t = view_pose("AP")
+    r = render(default_phantom(), intrinsics(4800.0, 511.5, 511.5), R, t, rng=np.random.default_rng(4),
+               settings=RenderSettings(noise=False))
+    det = D.detect_bbs(r.image.astype(np.float32), diameter_px_range=(10.5, 40.0))
+    truth = r.truth.points_px()
+    usable = [k for k, b in enumerate(r.truth.bbs) if b.inside_field and not b.overlapped and not b.occluded]
+    d, j = nearest(det, truth)
+    assert set(usable) <= set(j.tolist())
+    assert np.sqrt(np.mean(d[np.isin(j, usable)] ** 2)) < 0.03
+    assert "irregular" not in [x.reason for x in det.rejected]
+
+
+def test_a_faint_blob_in_a_very_clean_image_is_low_contrast_not_a_bb():
+    # a render at 100x the default dose: a broad anatomy blob that removes 4 % of the fluence
+    # passes the SNR test when the noise is tiny, but no metal BB is that faint (min_fraction,
+    # as on the overview)
+    from scipy.spatial import cKDTree
+
+    from carmcheck.fleet import Placement, view_pose
+    from carmcheck.geometry import intrinsics
+    from carmcheck.phantom import default_phantom
+    from carmcheck.render import RenderSettings, render
+
+    rng = np.random.default_rng(9516)
+    # (the draws of the benchmark scene this case was found in: the same anatomy follows)
+    rng.choice([-1, 1]), rng.choice([-1, 1]), rng.uniform(0, 360), rng.uniform(0, 360), rng.uniform(-10, 10, 3)
+    R, t = view_pose("LAT", placement=Placement(
+        shift_mm=(6.390048091035428, -2.547153767905737, 2.317516426234274), tilt_deg=(345.45193129346814, 15.0, -15.0)))
+    r = render(default_phantom(), intrinsics(4850.0, 511.5, 511.5), R, t, rng=rng,
+               settings=RenderSettings(dose=300000.0))
+    img = r.image.astype(np.float32)
+    tree = cKDTree(r.truth.points_px())
+    det = D.detect_bbs(img, diameter_px_range=(10.46, 39.96))
+    assert np.all(tree.query(det.points_px())[0] < 2.0), "every accepted detection is a BB"
+    assert all(b.contrast >= 0.12 for b in det.bbs)
+    loose = D.detect_bbs(img, diameter_px_range=(10.46, 39.96), min_fraction=0.0)
+    far = tree.query(loose.points_px())[0] >= 2.0
+    assert far.sum() >= 1  # the case is real: without the floor the faint blob is passed on
+    assert all(b.contrast < 0.12 for b, f in zip(loose.bbs, far) if f)
