@@ -22,8 +22,10 @@ centres and OpenCV ``SimpleBlobDetector`` centres:
 - recall over the *usable* BBs (shadow wholly inside the field, not overlapping another BB, not
   covered by a distractor); found = a detection within 2 px;
 - false detections: accepted detections not within 2 px of any BB (a distractor or noise passed on);
-- for carmcheck only: false matches (an id that is not the BB there), matched BBs, refused matches,
-  detection and matching time per image (CPU ms, single-threaded BLAS set below; the least of
+- for carmcheck only: BBs passed on though their shadow overlaps another BB's or a distractor's
+  (inside the field; they must be rejected as touching: count of such BBs, and the largest
+  error of those passed on), false matches (an id that is not the BB there), matched BBs, refused
+  matches, detection and matching time per image (CPU ms, single-threaded BLAS set below; the least of
   ``--passes`` runs of the same image, and over all images also the first run's).
 """
 
@@ -120,10 +122,12 @@ def main() -> None:
     if args.crlb:
         for tilt in (0.0, 15.0):
             crlb(drange, tilt_deg=tilt)
-    header = ("condition", "method", "RMS px", "p95 px", "recall", "false det", "false match",
+    header = ("condition", "method", "RMS px", "p95 px", "recall", "false det", "passed on touching", "false match",
               "matched", "refused", "detect ms", "match ms", "detect+match ms")
     print(" | ".join(header))
     rows = []
+    pooled: dict[float, list[float]] = {}  # carmcheck's errors per dose, all conditions
+    touch_all = [0, 0, []]  # touching BBs, passed on, their errors
     all_both: list[float] = []
     first_both: list[float] = []  # each image's first pass (the first image pays the imports)
     for dose in (3000.0, 750.0):
@@ -132,6 +136,7 @@ def main() -> None:
                 rng = np.random.default_rng(int(dose) * 100 + distractors * 10 + int(tilt))
                 acc = {m: {"err": [], "found": 0, "usable": 0, "false": 0} for m in ("carmcheck", "blob_log", "SimpleBlobDetector")}
                 fm = matched = refused = 0
+                n_touch, passed_err = 0, []
                 t_det: list[float] = []
                 t_match: list[float] = []
                 for k in range(n):
@@ -140,6 +145,8 @@ def main() -> None:
                     truth = np.array([[np.nan, np.nan] if b.x is None else [b.x, b.y] for b in r.truth.bbs])
                     usable = np.array([b.inside_field and not b.overlapped and not b.occluded and b.x is not None
                                        for b in r.truth.bbs])
+                    touch = np.array([b.inside_field and (b.overlapped or b.occluded) and b.x is not None
+                                      for b in r.truth.bbs])
                     truth = np.where(np.isfinite(truth), truth, -1e6)
                     runs = []  # (detect ms, match ms) of each pass over the same image
                     for _ in range(args.passes):
@@ -155,6 +162,10 @@ def main() -> None:
                     t_det.append(best[0])
                     t_match.append(best[1])
                     sc = score(det.points_px(), truth, usable)
+                    n_touch += int(touch.sum())
+                    if len(sc["j"]):
+                        hit = (sc["d"] < FOUND_PX) & touch[sc["j"]]
+                        passed_err.extend(sc["d"][hit].tolist())
                     if m is None or not m.ok:
                         refused += 1
                     else:
@@ -180,6 +191,11 @@ def main() -> None:
                     row = [cond, name, f"{rms:.3f}", f"{p95:.3f}", f"{100 * a['found'] / max(a['usable'], 1):.1f}%",
                            str(a["false"])]
                     if name == "carmcheck":
+                        pooled.setdefault(dose, []).extend(a["err"])
+                        touch_all[0] += n_touch
+                        touch_all[1] += len(passed_err)
+                        touch_all[2] += passed_err
+                        row += [f"{len(passed_err)}/{n_touch}" + (f" (max {max(passed_err):.2f} px)" if passed_err else "")]
                         t_both = np.add(t_det, t_match)
                         row += [str(fm), str(matched), f"{refused}/{n}",
                                 f"{np.median(t_det):.0f} (max {max(t_det):.0f})",
@@ -187,10 +203,15 @@ def main() -> None:
                                 f"{np.median(t_both):.0f} (max {t_both.max():.0f})"]
                         all_both.extend(t_both.tolist())
                     else:
-                        row += ["", "", "", "", "", ""]
+                        row += ["", "", "", "", "", "", ""]
                     rows.append(row)
                     print(" | ".join(row), flush=True)
 
+    for dose, e in pooled.items():
+        print(f"# carmcheck, dose {int(dose)}, all conditions: RMS {np.sqrt(np.mean(np.square(e))):.4f} px over {len(e)} BBs")
+    te = np.asarray(touch_all[2])
+    print(f"# BBs overlapping another BB or a distractor passed on: {touch_all[1]} of {touch_all[0]}"
+          + (f", errors median {np.median(te):.3f} px, max {te.max():.3f} px, {int(np.sum(te > 0.1))} over 0.1 px" if te.size else ""))
     for name, vals in ((f"least of {args.passes} passes", all_both), ("first pass", first_both)):
         b = np.asarray(vals)
         print(f"# detect + match over all {b.size} images, {name}: median {np.median(b):.0f} ms, p90 "
