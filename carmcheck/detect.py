@@ -27,17 +27,20 @@ Pure: arrays in, pydantic out. The pipeline (:func:`detect_bbs`):
    (contrast under twice the annulus RMS after the second background fit) and runaways stop early.
 6. **Quality and rejection**: contrast, SNR, roundness (second moments), fit residual (against the
    blob's own radially symmetric profile), saturation; blobs outside the field or at its edge,
-   of the wrong size, low contrast, saturated, elongated, touching another blob, or irregular
+   of the wrong size, low contrast (also: removing less than ``min_fraction`` of the fluence,
+   multiplicative model), saturated, elongated, touching another blob, or irregular
    are returned in ``rejected`` with that reason and never in ``bbs``.
 7. **Forward-model fit** (:func:`_fit_profile`): the final centre of every accepted BB is a
    Poisson-weighted least-squares fit of the physics of its shadow (Beer-Lambert transmission of
    a sphere's chord, Gaussian blur, local cubic background of which a constant scatter level is
-   not attenuated), vectorised over BBs, with neighbouring shadows and outliers masked out. It
+   not attenuated), vectorised over BBs, with neighbouring shadows and outliers masked out (a
+   cluster of outliers beyond the rim, a dense object, with its blurred edge). It
    halves the centroid's systematic error and comes within ~5-15 % of the Cramer-Rao bound (see
    docs/benchmarks.md). BBs that step 6 called touching are fitted too and kept when the fitted
    shadows leave at least ``TOUCH_GAP_PX`` of background between them. A BB the model fits more
    than ``MISFIT_RATIO`` times worse than the image's median BB (a screw's or a body's edge in
-   its window) is rejected as "irregular".
+   its window), and worse than that ratio times ``MODEL_ERROR_FRACTION`` of its own contrast (the
+   model's own misfit, which rules in a very clean image), is rejected as "irregular".
 
 The result is deterministic: no randomness, stable sorts, bbs ordered by (y, x).
 """
