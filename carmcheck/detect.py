@@ -1811,10 +1811,14 @@ def _grow_objects(bad, gx, gy, ogx, ogy, half, ox, oy, R) -> np.ndarray:
     """
     import cv2
 
-    rho = np.hypot(gx[None] - ox[:, None], gy[None] - oy[:, None])
-    seed = bad & (rho > (R + _OBJECT_FAR_PX)[:, None])
     grown = np.zeros_like(bad)
-    rows = np.nonzero(np.count_nonzero(seed, axis=1) >= _OBJECT_MIN_PX)[0]
+    rows = np.nonzero(np.count_nonzero(bad, axis=1) >= _OBJECT_MIN_PX)[0]  # (most windows have none)
+    if len(rows) == 0:
+        return grown
+    rho = np.hypot(gx[None] - ox[rows, None], gy[None] - oy[rows, None])
+    seed = bad[rows] & (rho > (R[rows] + _OBJECT_FAR_PX)[:, None])
+    big_rows = np.count_nonzero(seed, axis=1) >= _OBJECT_MIN_PX
+    rows, rho, seed = rows[big_rows], rho[big_rows], seed[big_rows]
     if len(rows) == 0:
         return grown
     # the windows' squares stacked into one image, each padded by the growth: no cluster or
@@ -1823,7 +1827,7 @@ def _grow_objects(bad, gx, gy, ogx, ogy, half, ox, oy, R) -> np.ndarray:
     P = 2 * (half + g) + 1
     flat = (ogy + half + g) * P + (ogx + half + g)
     G = np.zeros((len(rows), P * P), np.uint8)
-    G[:, flat] = seed[rows]
+    G[:, flat] = seed
     G = G.reshape(len(rows) * P, P)
     _, lab, stats, _ = cv2.connectedComponentsWithStats(G, connectivity=8)
     big = stats[:, cv2.CC_STAT_AREA] >= _OBJECT_MIN_PX
@@ -1831,8 +1835,8 @@ def _grow_objects(bad, gx, gy, ogx, ogy, half, ox, oy, R) -> np.ndarray:
     G = big[lab].astype(np.uint8)
     G = cv2.dilate(G, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * g + 1, 2 * g + 1)),
                    borderType=cv2.BORDER_CONSTANT, borderValue=0)
-    grown[rows] = G.reshape(len(rows), P * P)[:, flat].astype(bool)
-    return grown & (rho > (R + _OBJECT_NEAR_PX)[:, None])
+    grown[rows] = G.reshape(len(rows), P * P)[:, flat].astype(bool) & (rho > (R[rows] + _OBJECT_NEAR_PX)[:, None])
+    return grown
 
 
 def _run_medians(flat: np.ndarray, cnt: np.ndarray, width: int) -> np.ndarray:
