@@ -30,6 +30,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from carmcheck.detect import TOUCH_GAP_PX
 from carmcheck.errors import AnalysisError
 from carmcheck.phantom import MIN_BBS, Phantom
 from carmcheck.threads import single_threaded
@@ -105,6 +106,10 @@ class MatchResult(BaseModel):
     projected_px: list[list[float]] = Field(default_factory=list)
     #: phantom BB ids left unassigned because two detections (or two BBs) fell inside the gate
     conflicts: list[str] = Field(default_factory=list)
+    #: phantom BB ids left unassigned because, under the pose, their shadow comes within
+    #: ``carmcheck.detect.TOUCH_GAP_PX`` of another BB's: a centre measured there is not trusted
+    #: (the detector cannot always see it, e.g. a small BB's shadow inside a large one's)
+    touching: list[str] = Field(default_factory=list)
     min_matched: int = 0
     gate_px: float = DEFAULT_GATE_PX
     hypotheses: int = 0
@@ -700,11 +705,12 @@ def _score(scene: _Scene, compat: np.ndarray, R: np.ndarray, t: np.ndarray, gate
 class _Fit:
     """A refined hypothesis: assignment (bb -> detection), pose, focal length, residuals."""
 
-    def __init__(self, pairs, R, t, f, res, conflicts=()):
+    def __init__(self, pairs, R, t, f, res, conflicts=(), touching=()):
         self.pairs = pairs  # (n, 2) int: bb index, detection index
         self.R, self.t, self.f = R, t, f
         self.res = res  # (n,) px
         self.conflicts = list(conflicts)
+        self.touching = list(touching)
 
     @property
     def n(self) -> int:
@@ -749,6 +755,15 @@ def _assign(scene, compat, R, t, f, gate, size_scale):
     return np.stack([rows[keep], cols[keep]], axis=1), dist, valid
 
 
+def _touching_bbs(scene, R, t, f) -> np.ndarray:
+    """(M,) bool: phantom BBs whose projected shadow comes within TOUCH_GAP_PX of another's."""
+    uv, z = scene.project(R, t, f)
+    diam = scene.D * f / np.where(z > 0, z, np.nan)
+    gap = np.hypot(uv[:, None, 0] - uv[None, :, 0], uv[:, None, 1] - uv[None, :, 1]) - (diam[:, None] + diam[None, :]) / 2
+    np.fill_diagonal(gap, np.inf)
+    return np.any(gap <= TOUCH_GAP_PX, axis=1)  # (NaN: behind the source, never touching)
+
+
 def _refine_hypothesis(scene, compat, R, t, gate_px, min_gate_px, *, iters: int = 10) -> _Fit | None:
     f = scene.f0
     gate = scene.g_coarse
@@ -791,6 +806,11 @@ def _refine_hypothesis(scene, compat, R, t, gate_px, min_gate_px, *, iters: int 
         clash = (per_bb[pairs[:, 0]] > 1) | (per_det[pairs[:, 1]] > 1)
         conflicts = [int(i) for i in pairs[clash, 0]]
         pairs = pairs[~clash]
+    touching = []
+    if pairs.shape[0]:
+        near = _touching_bbs(scene, R, t, f)[pairs[:, 0]]
+        touching = [int(i) for i in pairs[near, 0]]
+        pairs = pairs[~near]
     if pairs.shape[0] < 4:
         return None
     R, t, f, r = _refine(
@@ -808,7 +828,7 @@ def _refine_hypothesis(scene, compat, R, t, gate_px, min_gate_px, *, iters: int 
         )
         res = np.hypot(r[:, 0], r[:, 1])
     order = np.argsort(pairs[:, 0])
-    fit = _Fit(pairs[order], R, t, f, res[order], conflicts)
+    fit = _Fit(pairs[order], R, t, f, res[order], conflicts, touching)
     fit.gate = g_final
     return fit
 
@@ -1198,6 +1218,7 @@ def _result(scene, phantom, perm, K, fit, runner, tried, n_min, max_rms_px, gate
         source_distance_mm=float(np.linalg.norm(fit.R.T @ fit.t)),
         projected_px=[[float(a), float(b)] for a, b in uv],
         conflicts=[phantom.bbs[i].id for i in fit.conflicts],
+        touching=[phantom.bbs[i].id for i in fit.touching],
         min_matched=n_min,
         gate_px=fit.gate,
         hypotheses=tried,

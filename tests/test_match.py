@@ -466,3 +466,26 @@ def test_phantom_upside_down_needs_the_orientation_prior_off(phantom):
     assert found.ok and wrong_ids(found, case["truth"]) == 0
     # the beam (third row of R) runs along -z of the flipped phantom's frame
     assert np.array(found.R)[2] @ np.array([0.0, 0.0, 1.0]) < -0.8
+
+
+@pytest.mark.parametrize("sep_mm, touching", [(2.05, True), (2.6, False)])
+def test_bbs_whose_shadows_touch_under_the_pose_are_left_unassigned(sep_mm, touching):
+    # a second 2 mm BB beside B01 (2 mm) at its depth: 0.3-0.5 px between the shadows at
+    # 2.05 mm, 3-5 px at 2.6 mm. A centre measured beside another shadow is not trusted, even
+    # where the detector passed both on: both ids are left out, the rest is matched
+    base = random_phantom(np.random.default_rng(7))
+    small = next(b for b in base.bbs if b.diameter_mm == 2.0)
+    x, y, z = small.xyz_mm
+    extra = BB(id="T01", xyz_mm=(x + sep_mm, y, z), diameter_mm=2.0)
+    ph = Phantom(name="with-a-neighbour", bbs=[*base.bbs, extra])
+    case = make_case(np.random.default_rng(8), ph, view="AP", drop_frac=(0.0, 0.0), n_distractors=(0, 0),
+                     noise_px=(0.05, 0.05), max_tilt_deg=0.0)
+    res = run(case, ph, view_hint="AP")
+    assert res.ok and wrong_ids(res, case["truth"]) == 0
+    pair = {small.id, "T01"}
+    if touching:
+        assert set(res.touching) == pair
+        assert pair <= set(res.missing) and not pair & set(res.ids)
+        assert res.matched == len(ph.bbs) - 2
+    else:
+        assert res.touching == [] and res.matched == len(ph.bbs)
