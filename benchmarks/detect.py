@@ -22,9 +22,9 @@ centres and OpenCV ``SimpleBlobDetector`` centres:
 - recall over the *usable* BBs (shadow wholly inside the field, not overlapping another BB, not
   covered by a distractor); found = a detection within 2 px;
 - false detections: accepted detections not within 2 px of any BB (a distractor or noise passed on);
-- for carmcheck only: BBs passed on though their shadow overlaps another BB's or a distractor's
-  (inside the field; they must be rejected as touching: count of such BBs, and the largest
-  error of those passed on), false matches (an id that is not the BB there), matched BBs, refused
+- for carmcheck only: BBs whose shadow overlaps another BB's or a distractor's (inside the
+  field) passed on anyway: accepted by the detector / given an id by the matcher, of all such BBs,
+  and the largest error of those with an id; false matches (an id that is not the BB there), matched BBs, refused
   matches, detection and matching time per image (CPU ms, single-threaded BLAS set below; the least of
   ``--passes`` runs of the same image, and over all images also the first run's).
 """
@@ -122,12 +122,12 @@ def main() -> None:
     if args.crlb:
         for tilt in (0.0, 15.0):
             crlb(drange, tilt_deg=tilt)
-    header = ("condition", "method", "RMS px", "p95 px", "recall", "false det", "passed on touching", "false match",
+    header = ("condition", "method", "RMS px", "p95 px", "recall", "false det", "touching passed on (det/id)", "false match",
               "matched", "refused", "detect ms", "match ms", "detect+match ms")
     print(" | ".join(header))
     rows = []
     pooled: dict[float, list[float]] = {}  # carmcheck's errors per dose, all conditions
-    touch_all = [0, 0, []]  # touching BBs, passed on, their errors
+    touch_all = [0, 0, []]  # touching BBs, accepted by the detector, errors of those given an id
     all_both: list[float] = []
     first_both: list[float] = []  # each image's first pass (the first image pays the imports)
     for dose in (3000.0, 750.0):
@@ -136,7 +136,7 @@ def main() -> None:
                 rng = np.random.default_rng(int(dose) * 100 + distractors * 10 + int(tilt))
                 acc = {m: {"err": [], "found": 0, "usable": 0, "false": 0} for m in ("carmcheck", "blob_log", "SimpleBlobDetector")}
                 fm = matched = refused = 0
-                n_touch, passed_err = 0, []
+                n_touch, n_touch_det, passed_err = 0, 0, []
                 t_det: list[float] = []
                 t_match: list[float] = []
                 for k in range(n):
@@ -165,7 +165,10 @@ def main() -> None:
                     n_touch += int(touch.sum())
                     if len(sc["j"]):
                         hit = (sc["d"] < FOUND_PX) & touch[sc["j"]]
-                        passed_err.extend(sc["d"][hit].tolist())
+                        n_touch_det += int(hit.sum())
+                        if m is not None and m.ok:
+                            with_id = hit & np.array([bid is not None for bid in m.ids])
+                            passed_err.extend(sc["d"][with_id].tolist())
                     if m is None or not m.ok:
                         refused += 1
                     else:
@@ -193,9 +196,9 @@ def main() -> None:
                     if name == "carmcheck":
                         pooled.setdefault(dose, []).extend(a["err"])
                         touch_all[0] += n_touch
-                        touch_all[1] += len(passed_err)
+                        touch_all[1] += n_touch_det
                         touch_all[2] += passed_err
-                        row += [f"{len(passed_err)}/{n_touch}" + (f" (max {max(passed_err):.2f} px)" if passed_err else "")]
+                        row += [f"{n_touch_det}/{len(passed_err)} of {n_touch}" + (f" (max {max(passed_err):.2f} px)" if passed_err else "")]
                         t_both = np.add(t_det, t_match)
                         row += [str(fm), str(matched), f"{refused}/{n}",
                                 f"{np.median(t_det):.0f} (max {max(t_det):.0f})",
@@ -210,8 +213,9 @@ def main() -> None:
     for dose, e in pooled.items():
         print(f"# carmcheck, dose {int(dose)}, all conditions: RMS {np.sqrt(np.mean(np.square(e))):.4f} px over {len(e)} BBs")
     te = np.asarray(touch_all[2])
-    print(f"# BBs overlapping another BB or a distractor passed on: {touch_all[1]} of {touch_all[0]}"
-          + (f", errors median {np.median(te):.3f} px, max {te.max():.3f} px, {int(np.sum(te > 0.1))} over 0.1 px" if te.size else ""))
+    print(f"# BBs overlapping another BB or a distractor: {touch_all[0]}; accepted by the detector {touch_all[1]}, "
+          f"given an id {te.size}" + (f" (errors median {np.median(te):.3f} px, max {te.max():.3f} px, "
+                                      f"{int(np.sum(te > 0.1))} over 0.1 px)" if te.size else ""))
     for name, vals in ((f"least of {args.passes} passes", all_both), ("first pass", first_both)):
         b = np.asarray(vals)
         print(f"# detect + match over all {b.size} images, {name}: median {np.median(b):.0f} ms, p90 "
