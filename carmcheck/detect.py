@@ -679,22 +679,32 @@ def detect_bbs(
         # (a centre found at the wrong scale may be off by an overview pixel or two)
         best = _overview_contrast(norm, blobs)
         base = blobs.copy()
+        prev = None
         for f in (0.7, 0.5, 0.35):
+            sig_f = np.maximum(base[:, 2] * f, sig_lo)
+            step_f = np.maximum(1.0, f * base[:, 2])
+            # a blob whose scale and shifts are those of the previous factor (both floored: most
+            # blobs are noise at the smallest scale) would repeat the same trials: skipped
+            todo = np.flatnonzero(np.ones(len(base), bool) if prev is None
+                                  else (sig_f != prev[0]) | (step_f != prev[1]))
+            prev = (sig_f, step_f)
+            if todo.size == 0:
+                continue
             # the 9 shifts of one scale in one call (the same sizes: masks shared)
             trials = []
             for oy in (-1, 0, 1):
                 for ox in (-1, 0, 1):
-                    trial = base.copy()
-                    trial[:, 2] = np.maximum(base[:, 2] * f, sig_lo)
-                    trial[:, 0] += oy * np.maximum(1.0, f * base[:, 2])
-                    trial[:, 1] += ox * np.maximum(1.0, f * base[:, 2])
+                    trial = base[todo].copy()
+                    trial[:, 2] = sig_f[todo]
+                    trial[:, 0] += oy * step_f[todo]
+                    trial[:, 1] += ox * step_f[todo]
                     trials.append(trial)
             con_all = _overview_contrast(norm, trials[0], centres=np.stack([t[:, :2] for t in trials]))
             for t, trial in enumerate(trials):
                 con_f = con_all[t]
-                better = con_f > best
-                best = np.where(better, con_f, best)
-                blobs[better] = trial[better]
+                better = con_f > best[todo]
+                best[todo] = np.where(better, con_f, best[todo])
+                blobs[todo[better]] = trial[better]
         con = best
         ref_con = float(np.sort(con)[::-1][min(4, len(con) - 1)])
         # ... and at least half the per-pixel contrast-to-noise a BB needs (the overview's noise
@@ -702,15 +712,19 @@ def detect_bbs(
         keep = con >= max(0.1 * ref_con, 0.5 * snr_min * math.sqrt(s), 3.0)
         # step edges (body, tissue) are not blobs: their ring does not fit a plane. Strong
         # candidates stay (a touching BB pair fails the ring test too, and must be reported)
-        edge_like = _ring_step(norm, blobs) > 0.25 * np.maximum(con, 1e-12) + 2.0
-        keep &= ~(edge_like & (con < 0.6 * ref_con))
-        if zero_level is not None and min_fraction > 0:
+        # (the tests below only on the blobs still kept: most fail the contrast test)
+        tst = np.flatnonzero(keep & (con < 0.6 * ref_con))
+        if tst.size:
+            edge_like = _ring_step(norm, blobs[tst]) > 0.25 * np.maximum(con[tst], 1e-12) + 2.0
+            keep[tst[edge_like]] = False
+        if zero_level is not None and min_fraction > 0 and np.any(keep):
             # a metal BB removes a good part of the local fluence; anatomy-sized blobs of tissue
             # do not (multiplicative model only: the zero-signal level is needed)
-            ring = _overview_contrast(norm, blobs, ring_only=True)
+            tst = np.flatnonzero(keep)
+            ring = _overview_contrast(norm, blobs[tst], ring_only=True)
             level = sign * (med_in + sign * ring * noise_ov)  # BB-positive local background
-            frac = con * noise_ov / np.maximum(np.abs(zero_level - level), 1e-12)
-            keep &= frac >= min_fraction
+            frac = con[tst] * noise_ov / np.maximum(np.abs(zero_level - level), 1e-12)
+            keep[tst[frac < min_fraction]] = False
         blobs, con = blobs[keep], con[keep]
         blobs, con = _merge_duplicates(blobs, con)
         if len(blobs) > MAX_CANDIDATES:  # bound the work on pathological images
