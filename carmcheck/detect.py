@@ -23,8 +23,10 @@ Pure: arrays in, pydantic out. The pipeline (:func:`detect_bbs`):
    symmetric profile the fixed point is the profile's centre). The BB radius used for the window
    is re-estimated from the half-maximum area. Pixels are taken in order of distance from each
    patch centre, so every step reads only the disc or annulus it uses. Candidates are grouped in
-   size classes (a class stops and re-centres together), several classes to a batch; noise
-   (contrast under twice the annulus RMS after the second background fit) and runaways stop early.
+   size classes (the round candidates of a class stop and re-centre together; an elongated one
+   stops on its own), several classes to a batch; noise (contrast under twice the annulus RMS
+   after the second background fit), elongated candidates with no other candidate near them
+   (roundness under ``_ROUND_FREEZE`` there: pieces of wires and screws) and runaways stop early.
 6. **Quality and rejection**: contrast, SNR, roundness (second moments), fit residual (against the
    blob's own radially symmetric profile), saturation; blobs outside the field or at its edge,
    of the wrong size, low contrast, saturated, elongated, touching another blob, or irregular
@@ -97,6 +99,10 @@ _BATCH_COST = 3.0
 #: a candidate whose contrast is below this many times its annulus noise after the second
 #: background fit is noise (a BB needs snr_min, 6 by default, and half of it to be reported)
 _NOISE_FREEZE_SNR = 2.0
+#: a candidate whose roundness after the second background fit is below this (or below 0.8
+#: roundness_min, when smaller) is elongated, a piece of a wire or a screw: on the 72 tuning
+#: renders every BB was >= 0.94 there, the elongated rejections 0.52-0.9
+_ROUND_FREEZE = 0.75
 
 
 # ---------------------------------------------------------------------------------------------
@@ -760,7 +766,8 @@ def detect_bbs(
     if field.kind != "full":
         inside_px = field.shrunk_mask((h, w), 3.0)
     ref = _refine(
-        sig_img, np.column_stack([cx0, cy0]), r0, max_iter=max_iter, zero_level=zero_level, inside=inside_px
+        sig_img, np.column_stack([cx0, cy0]), r0, max_iter=max_iter, zero_level=zero_level, inside=inside_px,
+        round_freeze=min(_ROUND_FREEZE, 0.8 * roundness_min),
     )
     result = _classify(
         ref, img, sig_img, field, (h, w), pol, pol_source, (dmin, dmax), s, noise_ov,
@@ -1003,14 +1010,17 @@ def _log_noise(sigma: float) -> float:
 
 def _refine(
     sig: np.ndarray, c0: np.ndarray, r0: np.ndarray, *, max_iter: int, zero_level: float | None = None,
-    inside: np.ndarray | None = None,
+    inside: np.ndarray | None = None, round_freeze: float | None = None,
 ) -> dict[str, np.ndarray]:
     """Refine candidates in classes of similar size, several classes to a batch.
 
-    A candidate's class is its patch half size rounded up to ``_CLASS_STEP`` px; the candidates
-    of one class share their stopping and re-centring decisions (:func:`_refine_group`), and
-    classes are batched (:func:`_batch_classes`) so that the fixed cost of a batch is paid once
-    for several small classes.
+    A candidate's class is its patch half size rounded up to ``_CLASS_STEP`` px; the round
+    candidates of one class share their stopping and re-centring decisions
+    (:func:`_refine_group`), and classes are batched (:func:`_batch_classes`) so that the fixed
+    cost of a batch is paid once for several small classes. An elongated candidate (roundness
+    under ``round_freeze`` after the second background fit) stops there when no other candidate
+    is within 1.3 times their summed radii plus 6 px (where it ends up decides a neighbour's
+    touching test), else once it does not move.
 
     ``patch`` and ``rho`` of the result are, per candidate, the (K,) pixels of its patch nearest
     the patch centre (a disc holding the final background annulus) and their distances from the
@@ -1020,12 +1030,18 @@ def _refine(
     # room for the background annulus when R grows to RADIUS_GROWTH r0
     half_of = np.ceil((1.4 + ANNULUS_WIDTH) * RADIUS_GROWTH * np.asarray(r0) + 3.0).astype(int)
     cls = np.ceil(half_of / _CLASS_STEP).astype(int) * _CLASS_STEP
+    # only a candidate with no other near it may be frozen as elongated: where a neighbour is,
+    # where it ends up decides the neighbour's touching test
+    rr = np.asarray(r0, dtype=float)
+    dj = np.hypot(c0[:, None, 0] - c0[None, :, 0], c0[:, None, 1] - c0[None, :, 1])
+    np.fill_diagonal(dj, np.inf)
+    alone = np.all(dj > 1.3 * (rr[:, None] + rr[None, :]) + 6.0, axis=1)
     out: dict[str, np.ndarray] = {}
     for members in _batch_classes(*np.unique(cls, return_counts=True)):
         idx = np.nonzero(np.isin(cls, members))[0]
         part = _refine_group(
             sig, c0[idx], r0[idx], half=int(members[-1]), max_iter=max_iter, zero_level=zero_level,
-            inside=inside, classes=cls[idx],
+            inside=inside, classes=cls[idx], round_freeze=round_freeze, may_freeze=alone[idx],
         )
         for k, v in part.items():
             if k not in out:
@@ -1131,7 +1147,8 @@ def _patch_basis_cached(half: int, background_order: int):
 def _refine_group(
     sig: np.ndarray, c0: np.ndarray, r0: np.ndarray, *, half: int, max_iter: int,
     zero_level: float | None = None, background_order: int = 3,
-    inside: np.ndarray | None = None, classes: np.ndarray | None = None,
+    inside: np.ndarray | None = None, classes: np.ndarray | None = None, round_freeze: float | None = None,
+    may_freeze: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Iterated background-plane + weighted-centroid refinement, vectorised over candidates.
 
@@ -1141,12 +1158,15 @@ def _refine_group(
     covers the widest reach of the candidates it works on, and the background fit the run
     that covers their annuli.
 
-    The candidates of one class stop together (once each of them moved less than 0.02 px, or
-    could not be updated) and are re-centred together (at most twice: when one of them is
-    more than 2.5 px off its patch centre; their backgrounds are then fitted again). A
-    candidate that wandered off its start (farther than max(R, 3 px): not a BB) or whose
-    contrast-to-noise after the second background fit is below ``_NOISE_FREEZE_SNR`` (noise)
-    is not iterated further. Candidates leave the working arrays as they stop.
+    The round candidates of one class stop together (once each of them moved less than 0.02 px,
+    or could not be updated) and all of a class are re-centred together (at most twice: when
+    one of them is more than 2.5 px off its patch centre; their backgrounds are then fitted
+    again). A candidate whose roundness after the second background fit is below
+    ``round_freeze`` is elongated: it does not hold its class, and stops on its own once it does
+    not move, or there, when ``may_freeze`` allows it (no other candidate near it). A candidate
+    that wandered off its start (farther than max(R, 3 px): not a BB) or whose contrast-to-noise
+    after the second background fit is below ``_NOISE_FREEZE_SNR`` (noise) is not iterated
+    further. Candidates leave the working arrays as they stop.
 
     Parameters
     ----------
@@ -1166,6 +1186,10 @@ def _refine_group(
     classes : (N,) int ndarray, optional
         Each candidate's class, the patch half size it was sized for (<= ``half``; it caps
         the radius so that the annulus fits that patch). Default: all ``half``.
+    round_freeze : float, optional
+        Roundness (:func:`_roundness`) below which a candidate is elongated. Default: none is.
+    may_freeze : (N,) bool ndarray, optional
+        Which elongated candidates stop after the second background fit. Default: all.
     """
     h, w = sig.shape
     n = len(c0)
@@ -1329,8 +1353,10 @@ def _refine_group(
     # the candidates being iterated; patch: their pixels read so far, nearest the patch centre
     # first; res, coef, floor: their background-subtracted signal and its background
     W = _Rows(
-        row=np.arange(n), c=c.copy(), R=R.copy(), start=start, cap=r_cap, lab=lab, ix=ix, iy=iy,
-        ok=ok.copy(), conv=converged.copy(), snr=np.zeros(n), patch=np.empty((n, 0), F),
+        row=np.arange(n), c=c.copy(), R=R.copy(), start=start, cap=r_cap, ix=ix, iy=iy,
+        ok=ok.copy(), conv=converged.copy(), snr=np.zeros(n), lab=lab, again=np.zeros(n, bool),
+        alone=np.ones(n, bool) if may_freeze is None else np.asarray(may_freeze, bool), el=np.zeros(n, bool),
+        patch=np.empty((n, 0), F),
         in_f=None if flat_in is None else np.empty((n, 0), bool), res=None, coef=None, floor=None,
     )
 
@@ -1349,14 +1375,13 @@ def _refine_group(
         W.keep(~m)
 
     recentred = np.zeros(n_cls, int)
-    again = np.zeros(n_cls, bool)  # the class was re-centred: fit its backgrounds again
     w_reach = WINDOW_START + 0.2  # the window is 0 beyond this many R
     for it in range(max_iter):
         if len(W.row) == 0:
             break
         # the background hardly changes once the centre is within ~1 px: it is fitted on the
         # first two steps and after a re-centring
-        fresh = np.ones(len(W.row), bool) if it < 2 else again[W.lab]
+        fresh = np.ones(len(W.row), bool) if it < 2 else W.again
         if np.any(fresh):
             s = slice(None) if np.all(fresh) else np.flatnonzero(fresh)
             cs, xs, ys, Rs = W.c[s], W.ix[s], W.iy[s], W.R[s]
@@ -1385,6 +1410,10 @@ def _refine_group(
         if it == 1:
             # noise: far below the contrast a BB needs to be reported at all
             noise = W.snr < _NOISE_FREEZE_SNR
+            if round_freeze is not None:
+                # elongated (a wire's or a screw's piece): its window will not become round
+                W.el = _roundness(res, rho, W.R, quad[:rho.shape[1]]) < round_freeze
+                noise |= W.el & W.alone
             if np.any(noise):
                 leave(noise)
                 if len(W.row) == 0:
@@ -1414,9 +1443,10 @@ def _refine_group(
         # re-centre the patches of a class (at most twice) when one of its candidates is far off
         far = ~lost & (np.hypot(W.c[:, 0] - W.ix, W.c[:, 1] - W.iy) > 2.5)
         again = (np.bincount(W.lab[far], minlength=n_cls) > 0) & (recentred < 2)
+        W.again = again[W.lab]
         if np.any(again):
             recentred += again
-            sel = np.flatnonzero(again[W.lab])
+            sel = np.flatnonzero(W.again)
             nx, ny = rounded(W.c[sel])
             moved = (nx != W.ix[sel]) | (ny != W.iy[sel])
             W.ix[sel], W.iy[sel] = nx, ny
@@ -1428,9 +1458,12 @@ def _refine_group(
                     W.in_f[mv] = m
         W.conv = (shift < 0.02) & W.ok  # the forward-model fit takes it from here
         stop = lost | (it == max_iter - 1)
-        if it >= 2:  # a class stops when none of its candidates moved (or could move)
-            busy = np.bincount(W.lab[~(W.conv | ~W.ok)], minlength=n_cls) > 0
-            stop |= ~busy[W.lab]
+        if it >= 2:
+            # a class stops when none of its round candidates moved (or could move); an elongated
+            # one (its wander decides a neighbour's touching test) stops on its own
+            idle = W.conv | ~W.ok
+            busy = np.bincount(W.lab[~idle & ~W.el], minlength=n_cls) > 0
+            stop |= np.where(W.el, idle, ~busy[W.lab])
         if np.any(stop):
             leave(stop)
     if len(W.row):
@@ -1449,10 +1482,25 @@ def _refine_group(
     peak = _central_mean(res, rho, R)
     noise_rel = sd * np.where(peak_abs != 0, peak / np.where(peak_abs != 0, peak_abs, 1.0), 0.0)
     ok = ok & ((res * _window(rho, R)).sum(axis=1) > 0)
-    # roundness from second moments of the positive signal inside 0.9 R (excludes a touching
-    # neighbour, keeps a screw crossing the blob)
+    roundness = _roundness(res, rho, R, quad[:k])
+    fit_rms = _radial_misfit(res, rho, R)
+    return {
+        "centre": c, "start": start, "radius": R, "peak": peak, "peak_abs": peak_abs,
+        "noise_abs": sd, "noise": noise_rel, "ok": ok,
+        "converged": converged, "roundness": roundness, "fit_rms": fit_rms,
+        "patch": patch[:, :k], "rho": rho,
+    }
+
+
+def _roundness(res: np.ndarray, rho: np.ndarray, R: np.ndarray, quad: np.ndarray) -> np.ndarray:
+    """sqrt(minor / major) second moment of the positive signal inside 0.9 R, (N,) ndarray.
+
+    ``res`` (N, K) signal and ``rho`` (N, K) distances from the centres of the first K pixels of
+    the patches, ``quad`` (K, 6) their second-moment basis. The 0.9 R window excludes a touching
+    neighbour and keeps a screw crossing the blob.
+    """
     wp = np.where(rho <= 0.9 * R[:, None], np.clip(res, 0, None), 0.0)
-    mom = (wp @ quad[:k]).astype(np.float64)  # sums of w, w x, w y, w xx, w xy, w yy (patch-centred)
+    mom = (wp @ quad).astype(np.float64)  # sums of w, w x, w y, w xx, w xy, w yy (patch-centred)
     m0 = np.maximum(mom[:, 0], 1e-12)
     mx, my = mom[:, 1] / m0, mom[:, 2] / m0
     sxx = mom[:, 3] / m0 - mx**2
@@ -1462,14 +1510,7 @@ def _refine_group(
     det = sxx * syy - sxy**2
     disc = np.sqrt(np.maximum(tr**2 / 4 - det, 0.0))
     lmax, lmin = tr / 2 + disc, np.maximum(tr / 2 - disc, 0.0)
-    roundness = np.sqrt(lmin / np.maximum(lmax, 1e-12))
-    fit_rms = _radial_misfit(res, rho, R)
-    return {
-        "centre": c, "start": start, "radius": R, "peak": peak, "peak_abs": peak_abs,
-        "noise_abs": sd, "noise": noise_rel, "ok": ok,
-        "converged": converged, "roundness": roundness, "fit_rms": fit_rms,
-        "patch": patch[:, :k], "rho": rho,
-    }
+    return np.sqrt(lmin / np.maximum(lmax, 1e-12))
 
 
 def _rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
