@@ -876,17 +876,23 @@ def _overview_contrast(
     ix = np.rint(cen[..., 1]).astype(np.int64)
     S, N = iy.shape
     P = off.size
-    rows = np.clip(iy[..., None] + off, 0, oh - 1)
-    cols = np.clip(ix[..., None] + off, 0, ow - 1)
-    flat = (rows[..., :, None] * ow + cols[..., None, :]).reshape(S, N, P * P)
-    p = np.ascontiguousarray(norm, dtype=np.float32).ravel().take(flat)  # (S, N, P*P)
-    rho = (np.hypot(off[None, :, None], off[None, None, :]) / r[:, None, None]).reshape(N, P * P)
+    # (N, S, P, P) patches, edge pixels repeated outside the image: blocks of a padded copy
+    # (a trial shift puts a centre at most a few pixels off the image)
+    m = max(0, -int(min(iy.min(), ix.min())), int(iy.max()) - (oh - 1), int(ix.max()) - (ow - 1))
+    pad = half + m
+    src = np.pad(np.asarray(norm, dtype=np.float32), pad, mode="edge")
+    win = np.lib.stride_tricks.sliding_window_view(src, (P, P))  # win[i, j] = src[i:i + P, j:j + P]
+    p = win[iy.T + m, ix.T + m].reshape(N, S, P * P)
+    # the masks of each distinct radius (the trials share few)
+    ru, inv = np.unique(r, return_inverse=True)
+    rho = (np.hypot(off[None, :, None], off[None, None, :]) / ru[:, None, None]).reshape(len(ru), P * P)
     inner = rho <= 0.7
     ring = (rho >= 1.5) & (rho <= 2.2)
     # both means as one product per blob: (N, S, P*P) @ (N, P*P, 2)
-    weights = np.stack([inner / np.maximum(inner.sum(axis=1), 1)[:, None],
-                        ring / np.maximum(ring.sum(axis=1), 1)[:, None]], axis=2).astype(np.float32)
-    means = np.matmul(p.transpose(1, 0, 2), weights).astype(np.float64)  # (N, S, 2)
+    wu = np.empty((len(ru), P * P, 2), np.float32)
+    wu[..., 0] = inner / np.maximum(inner.sum(axis=1), 1)[:, None]
+    wu[..., 1] = ring / np.maximum(ring.sum(axis=1), 1)[:, None]
+    means = np.matmul(p, wu[inv.ravel()]).astype(np.float64)  # (N, S, 2)
     mi, mo = means[..., 0].T, means[..., 1].T
     out = mo if ring_only else mi - mo
     return out[0] if centres is None else out
