@@ -25,7 +25,7 @@ Pure: arrays in, pydantic out. The pipeline (:func:`detect_bbs`):
    patch centre, so every step reads only the disc or annulus it uses. Candidates are grouped in
    size classes (the round candidates of a class stop and re-centre together; an elongated one
    stops on its own), several classes to a batch; noise (contrast under twice the annulus RMS
-   after the second background fit), elongated candidates with no other candidate near them
+   after the second background fit), elongated candidates with no round candidate near them
    (roundness under ``_ROUND_FREEZE`` there: pieces of wires and screws) and runaways stop early.
 6. **Quality and rejection**: contrast, SNR, roundness (second moments), fit residual (against the
    blob's own radially symmetric profile), saturation; blobs outside the field or at its edge,
@@ -103,6 +103,10 @@ _NOISE_FREEZE_SNR = 2.0
 #: roundness_min, when smaller) is elongated, a piece of a wire or a screw: on the 72 tuning
 #: renders every BB was >= 0.94 there, the elongated rejections 0.52-0.9
 _ROUND_FREEZE = 0.75
+#: candidates at least this round on the overview (second moments of the start centroid's
+#: weights: every BB >= 0.72 on the tuning renders, most elongated rejections < 0.6) count as
+#: neighbours that keep an elongated candidate near them from stopping early
+_ROUND_NEIGHBOUR = 0.6
 
 
 # ---------------------------------------------------------------------------------------------
@@ -746,7 +750,7 @@ def detect_bbs(
     blobs = blobs[order]
     # the blob scale is coarse (steps of 1.5) and its centre an overview pixel: start from the
     # half-maximum radius and a sub-pixel centre on the overview
-    start_rc, r_ov = _overview_start(norm, blobs, 0.5 * dmin / s)
+    start_rc, r_ov, round_ov = _overview_start(norm, blobs, 0.5 * dmin / s, roundness=True)
     cy0 = _ds_to_full(start_rc[:, 0], s)
     cx0 = _ds_to_full(start_rc[:, 1], s)
     r0 = np.clip(r_ov * s, 0.75 * dmin / 2.0, 1.25 * dmax / 2.0)
@@ -755,7 +759,7 @@ def detect_bbs(
     # are not analysed and not reported: the (vignetted, blurred) field edge itself answers the
     # blob filter all along its length, and a BB there could not be used anyway
     keep = field.inside_distance_px(np.column_stack([cx0, cy0]), (h, w)) >= r0 + edge_margin_px
-    cx0, cy0, r0 = cx0[keep], cy0[keep], r0[keep]
+    cx0, cy0, r0, round_ov = cx0[keep], cy0[keep], r0[keep], round_ov[keep]
     if len(r0) == 0:
         return DetectionResult(
             shape=(h, w), polarity=pol, polarity_source=pol_source, field=field,
@@ -767,7 +771,7 @@ def detect_bbs(
         inside_px = field.shrunk_mask((h, w), 3.0)
     ref = _refine(
         sig_img, np.column_stack([cx0, cy0]), r0, max_iter=max_iter, zero_level=zero_level, inside=inside_px,
-        round_freeze=min(_ROUND_FREEZE, 0.8 * roundness_min),
+        round_freeze=min(_ROUND_FREEZE, 0.8 * roundness_min), round_ov=round_ov,
     )
     result = _classify(
         ref, img, sig_img, field, (h, w), pol, pol_source, (dmin, dmax), s, noise_ov,
@@ -962,7 +966,7 @@ def _ring_step(norm: np.ndarray, blobs: np.ndarray) -> np.ndarray:
     return np.sqrt(np.sum(e**2, axis=1) / np.maximum(ring.sum(axis=1), 1))
 
 
-def _overview_start(norm: np.ndarray, blobs: np.ndarray, r_floor: float) -> tuple[np.ndarray, np.ndarray]:
+def _overview_start(norm: np.ndarray, blobs: np.ndarray, r_floor: float, *, roundness: bool = False):
     """Sub-pixel start centre and half-maximum radius of each blob on the overview.
 
     The blob's centre is an overview pixel (up to ~0.7 overview pixel, i.e. 2-3 image pixels,
@@ -978,6 +982,9 @@ def _overview_start(norm: np.ndarray, blobs: np.ndarray, r_floor: float) -> tupl
         (row, col) on the overview.
     radius : (N,) ndarray
         Overview pixels.
+    roundness : (N,) ndarray
+        With ``roundness``: sqrt(minor / major) second moment of the centroid's weights (1 for a
+        blob without signal).
     """
     r_blob = blobs[:, 2] * math.sqrt(2.0)
     r = np.maximum(r_blob, r_floor)
@@ -1000,7 +1007,16 @@ def _overview_start(norm: np.ndarray, blobs: np.ndarray, r_floor: float) -> tupl
     above = (p - bg[:, None, None] >= 0.5 * (pk - bg)[:, None, None]) & (rho <= 1.5)
     r50 = np.sqrt(np.count_nonzero(above, axis=(1, 2)) / math.pi)
     out = r50 / _HALF_MAX_S
-    return centres, np.where((pk > bg) & (out > 0), out, r_blob)
+    radius = np.where((pk > bg) & (out > 0), out, r_blob)
+    if not roundness:
+        return centres, radius
+    o = off.astype(float)
+    sxx = np.where(tot > 0, np.einsum("npq,q->n", w, o * o) / safe, 0.0) - dx * dx
+    syy = np.where(tot > 0, np.einsum("npq,p->n", w, o * o) / safe, 0.0) - dy * dy
+    sxy = np.where(tot > 0, np.einsum("npq,q->n", w * o[None, :, None], o) / safe, 0.0) - dx * dy
+    disc = np.sqrt(np.maximum((sxx - syy) ** 2 / 4 + sxy**2, 0.0))
+    lmax, lmin = (sxx + syy) / 2 + disc, np.maximum((sxx + syy) / 2 - disc, 0.0)
+    return centres, radius, np.where(lmax > 0, np.sqrt(lmin / np.maximum(lmax, 1e-12)), 1.0)
 
 
 def _log_noise(sigma: float) -> float:
@@ -1016,7 +1032,7 @@ def _log_noise(sigma: float) -> float:
 
 def _refine(
     sig: np.ndarray, c0: np.ndarray, r0: np.ndarray, *, max_iter: int, zero_level: float | None = None,
-    inside: np.ndarray | None = None, round_freeze: float | None = None,
+    inside: np.ndarray | None = None, round_freeze: float | None = None, round_ov: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Refine candidates in classes of similar size, several classes to a batch.
 
@@ -1024,9 +1040,10 @@ def _refine(
     candidates of one class share their stopping and re-centring decisions
     (:func:`_refine_group`), and classes are batched (:func:`_batch_classes`) so that the fixed
     cost of a batch is paid once for several small classes. An elongated candidate (roundness
-    under ``round_freeze`` after the second background fit) stops there when no other candidate
-    is within 1.3 times their summed radii plus 6 px (where it ends up decides a neighbour's
-    touching test), else once it does not move.
+    under ``round_freeze`` after the second background fit) stops there when no round candidate
+    (``round_ov``, the overview roundness, at least ``_ROUND_NEIGHBOUR``; every candidate when
+    not given) is within 1.3 times their summed radii plus 6 px (where it ends up decides a
+    neighbour's touching test), else once it does not move.
 
     ``patch`` and ``rho`` of the result are, per candidate, the (K,) pixels of its patch nearest
     the patch centre (a disc holding the final background annulus) and their distances from the
@@ -1036,12 +1053,15 @@ def _refine(
     # room for the background annulus when R grows to RADIUS_GROWTH r0
     half_of = np.ceil((1.4 + ANNULUS_WIDTH) * RADIUS_GROWTH * np.asarray(r0) + 3.0).astype(int)
     cls = np.ceil(half_of / _CLASS_STEP).astype(int) * _CLASS_STEP
-    # only a candidate with no other near it may be frozen as elongated: where a neighbour is,
-    # where it ends up decides the neighbour's touching test
+    # only a candidate with no round one near it may be frozen as elongated: where it ends up
+    # decides the neighbour's touching test (other pieces of the same wire do not count)
     rr = np.asarray(r0, dtype=float)
     dj = np.hypot(c0[:, None, 0] - c0[None, :, 0], c0[:, None, 1] - c0[None, :, 1])
     np.fill_diagonal(dj, np.inf)
-    alone = np.all(dj > 1.3 * (rr[:, None] + rr[None, :]) + 6.0, axis=1)
+    far = dj > 1.3 * (rr[:, None] + rr[None, :]) + 6.0
+    if round_ov is not None:
+        far |= (np.asarray(round_ov) < _ROUND_NEIGHBOUR)[None, :]
+    alone = np.all(far, axis=1)
     out: dict[str, np.ndarray] = {}
     for members in _batch_classes(*np.unique(cls, return_counts=True)):
         idx = np.nonzero(np.isin(cls, members))[0]
