@@ -1189,7 +1189,7 @@ def _refine_group(
     one of them is more than 2.5 px off its patch centre; their backgrounds are then fitted
     again). A candidate whose roundness after the second background fit is below
     ``round_freeze`` is elongated: it does not hold its class, and stops on its own once it does
-    not move, or there, when ``may_freeze`` allows it (no other candidate near it). A candidate
+    not move, or there, when ``may_freeze`` allows it (no round candidate near it). A candidate
     that wandered off its start (farther than max(R, 3 px): not a BB) or whose contrast-to-noise
     after the second background fit is below ``_NOISE_FREEZE_SNR`` (noise) is not iterated
     further. Candidates leave the working arrays as they stop.
