@@ -23,8 +23,10 @@ Pure: arrays in, pydantic out. The pipeline (:func:`detect_bbs`):
    symmetric profile the fixed point is the profile's centre). The BB radius used for the window
    is re-estimated from the half-maximum area. Pixels are taken in order of distance from each
    patch centre, so every step reads only the disc or annulus it uses. Candidates are grouped in
-   size classes (a class stops and re-centres together), several classes to a batch; noise
-   (contrast under twice the annulus RMS after the second background fit) and runaways stop early.
+   size classes (the round candidates of a class stop and re-centre together; an elongated one
+   stops on its own), several classes to a batch; noise (contrast under twice the annulus RMS
+   after the second background fit), elongated candidates with no round candidate near them
+   (roundness under ``_ROUND_FREEZE`` there: pieces of wires and screws) and runaways stop early.
 6. **Quality and rejection**: contrast, SNR, roundness (second moments), fit residual (against the
    blob's own radially symmetric profile), saturation; blobs outside the field or at its edge,
    of the wrong size, low contrast (also: removing less than ``min_fraction`` of the fluence,
@@ -100,6 +102,14 @@ _BATCH_COST = 3.0
 #: a candidate whose contrast is below this many times its annulus noise after the second
 #: background fit is noise (a BB needs snr_min, 6 by default, and half of it to be reported)
 _NOISE_FREEZE_SNR = 2.0
+#: a candidate whose roundness after the second background fit is below this (or below 0.8
+#: roundness_min, when smaller) is elongated, a piece of a wire or a screw: on the 72 tuning
+#: renders every BB was >= 0.94 there, the elongated rejections 0.52-0.9
+_ROUND_FREEZE = 0.75
+#: candidates at least this round on the overview (second moments of the start centroid's
+#: weights: every BB >= 0.72 on the tuning renders, most elongated rejections < 0.6) count as
+#: neighbours that keep an elongated candidate near them from stopping early
+_ROUND_NEIGHBOUR = 0.6
 
 
 # ---------------------------------------------------------------------------------------------
@@ -682,22 +692,32 @@ def detect_bbs(
         # (a centre found at the wrong scale may be off by an overview pixel or two)
         best = _overview_contrast(norm, blobs)
         base = blobs.copy()
+        prev = None
         for f in (0.7, 0.5, 0.35):
+            sig_f = np.maximum(base[:, 2] * f, sig_lo)
+            step_f = np.maximum(1.0, f * base[:, 2])
+            # a blob whose scale and shifts are those of the previous factor (both floored: most
+            # blobs are noise at the smallest scale) would repeat the same trials: skipped
+            todo = np.flatnonzero(np.ones(len(base), bool) if prev is None
+                                  else (sig_f != prev[0]) | (step_f != prev[1]))
+            prev = (sig_f, step_f)
+            if todo.size == 0:
+                continue
             # the 9 shifts of one scale in one call (the same sizes: masks shared)
             trials = []
             for oy in (-1, 0, 1):
                 for ox in (-1, 0, 1):
-                    trial = base.copy()
-                    trial[:, 2] = np.maximum(base[:, 2] * f, sig_lo)
-                    trial[:, 0] += oy * np.maximum(1.0, f * base[:, 2])
-                    trial[:, 1] += ox * np.maximum(1.0, f * base[:, 2])
+                    trial = base[todo].copy()
+                    trial[:, 2] = sig_f[todo]
+                    trial[:, 0] += oy * step_f[todo]
+                    trial[:, 1] += ox * step_f[todo]
                     trials.append(trial)
             con_all = _overview_contrast(norm, trials[0], centres=np.stack([t[:, :2] for t in trials]))
             for t, trial in enumerate(trials):
                 con_f = con_all[t]
-                better = con_f > best
-                best = np.where(better, con_f, best)
-                blobs[better] = trial[better]
+                better = con_f > best[todo]
+                best[todo] = np.where(better, con_f, best[todo])
+                blobs[todo[better]] = trial[better]
         con = best
         ref_con = float(np.sort(con)[::-1][min(4, len(con) - 1)])
         # ... and at least half the per-pixel contrast-to-noise a BB needs (the overview's noise
@@ -705,15 +725,19 @@ def detect_bbs(
         keep = con >= max(0.1 * ref_con, 0.5 * snr_min * math.sqrt(s), 3.0)
         # step edges (body, tissue) are not blobs: their ring does not fit a plane. Strong
         # candidates stay (a touching BB pair fails the ring test too, and must be reported)
-        edge_like = _ring_step(norm, blobs) > 0.25 * np.maximum(con, 1e-12) + 2.0
-        keep &= ~(edge_like & (con < 0.6 * ref_con))
-        if zero_level is not None and min_fraction > 0:
+        # (the tests below only on the blobs still kept: most fail the contrast test)
+        tst = np.flatnonzero(keep & (con < 0.6 * ref_con))
+        if tst.size:
+            edge_like = _ring_step(norm, blobs[tst]) > 0.25 * np.maximum(con[tst], 1e-12) + 2.0
+            keep[tst[edge_like]] = False
+        if zero_level is not None and min_fraction > 0 and np.any(keep):
             # a metal BB removes a good part of the local fluence; anatomy-sized blobs of tissue
             # do not (multiplicative model only: the zero-signal level is needed)
-            ring = _overview_contrast(norm, blobs, ring_only=True)
+            tst = np.flatnonzero(keep)
+            ring = _overview_contrast(norm, blobs[tst], ring_only=True)
             level = sign * (med_in + sign * ring * noise_ov)  # BB-positive local background
-            frac = con * noise_ov / np.maximum(np.abs(zero_level - level), 1e-12)
-            keep &= frac >= min_fraction
+            frac = con[tst] * noise_ov / np.maximum(np.abs(zero_level - level), 1e-12)
+            keep[tst[frac < min_fraction]] = False
         blobs, con = blobs[keep], con[keep]
         blobs, con = _merge_duplicates(blobs, con)
         if len(blobs) > MAX_CANDIDATES:  # bound the work on pathological images
@@ -729,7 +753,7 @@ def detect_bbs(
     blobs = blobs[order]
     # the blob scale is coarse (steps of 1.5) and its centre an overview pixel: start from the
     # half-maximum radius and a sub-pixel centre on the overview
-    start_rc, r_ov = _overview_start(norm, blobs, 0.5 * dmin / s)
+    start_rc, r_ov, round_ov = _overview_start(norm, blobs, 0.5 * dmin / s, roundness=True)
     cy0 = _ds_to_full(start_rc[:, 0], s)
     cx0 = _ds_to_full(start_rc[:, 1], s)
     r0 = np.clip(r_ov * s, 0.75 * dmin / 2.0, 1.25 * dmax / 2.0)
@@ -738,7 +762,7 @@ def detect_bbs(
     # are not analysed and not reported: the (vignetted, blurred) field edge itself answers the
     # blob filter all along its length, and a BB there could not be used anyway
     keep = field.inside_distance_px(np.column_stack([cx0, cy0]), (h, w)) >= r0 + edge_margin_px
-    cx0, cy0, r0 = cx0[keep], cy0[keep], r0[keep]
+    cx0, cy0, r0, round_ov = cx0[keep], cy0[keep], r0[keep], round_ov[keep]
     if len(r0) == 0:
         return DetectionResult(
             shape=(h, w), polarity=pol, polarity_source=pol_source, field=field,
@@ -749,7 +773,8 @@ def detect_bbs(
     if field.kind != "full":
         inside_px = field.shrunk_mask((h, w), 3.0)
     ref = _refine(
-        sig_img, np.column_stack([cx0, cy0]), r0, max_iter=max_iter, zero_level=zero_level, inside=inside_px
+        sig_img, np.column_stack([cx0, cy0]), r0, max_iter=max_iter, zero_level=zero_level, inside=inside_px,
+        round_freeze=min(_ROUND_FREEZE, 0.8 * roundness_min), round_ov=round_ov,
     )
     result = _classify(
         ref, img, sig_img, field, (h, w), pol, pol_source, (dmin, dmax), s, noise_ov,
@@ -860,17 +885,23 @@ def _overview_contrast(
     ix = np.rint(cen[..., 1]).astype(np.int64)
     S, N = iy.shape
     P = off.size
-    rows = np.clip(iy[..., None] + off, 0, oh - 1)
-    cols = np.clip(ix[..., None] + off, 0, ow - 1)
-    flat = (rows[..., :, None] * ow + cols[..., None, :]).reshape(S, N, P * P)
-    p = np.ascontiguousarray(norm, dtype=np.float32).ravel().take(flat)  # (S, N, P*P)
-    rho = (np.hypot(off[None, :, None], off[None, None, :]) / r[:, None, None]).reshape(N, P * P)
+    # (N, S, P, P) patches, edge pixels repeated outside the image: blocks of a padded copy
+    # (a trial shift puts a centre at most a few pixels off the image)
+    m = max(0, -int(min(iy.min(), ix.min())), int(iy.max()) - (oh - 1), int(ix.max()) - (ow - 1))
+    pad = half + m
+    src = np.pad(np.asarray(norm, dtype=np.float32), pad, mode="edge")
+    win = np.lib.stride_tricks.sliding_window_view(src, (P, P))  # win[i, j] = src[i:i + P, j:j + P]
+    p = win[iy.T + m, ix.T + m].reshape(N, S, P * P)
+    # the masks of each distinct radius (the trials share few)
+    ru, inv = np.unique(r, return_inverse=True)
+    rho = (np.hypot(off[None, :, None], off[None, None, :]) / ru[:, None, None]).reshape(len(ru), P * P)
     inner = rho <= 0.7
     ring = (rho >= 1.5) & (rho <= 2.2)
     # both means as one product per blob: (N, S, P*P) @ (N, P*P, 2)
-    weights = np.stack([inner / np.maximum(inner.sum(axis=1), 1)[:, None],
-                        ring / np.maximum(ring.sum(axis=1), 1)[:, None]], axis=2).astype(np.float32)
-    means = np.matmul(p.transpose(1, 0, 2), weights).astype(np.float64)  # (N, S, 2)
+    wu = np.empty((len(ru), P * P, 2), np.float32)
+    wu[..., 0] = inner / np.maximum(inner.sum(axis=1), 1)[:, None]
+    wu[..., 1] = ring / np.maximum(ring.sum(axis=1), 1)[:, None]
+    means = np.matmul(p, wu[inv.ravel()]).astype(np.float64)  # (N, S, 2)
     mi, mo = means[..., 0].T, means[..., 1].T
     out = mo if ring_only else mi - mo
     return out[0] if centres is None else out
@@ -940,7 +971,7 @@ def _ring_step(norm: np.ndarray, blobs: np.ndarray) -> np.ndarray:
     return np.sqrt(np.sum(e**2, axis=1) / np.maximum(ring.sum(axis=1), 1))
 
 
-def _overview_start(norm: np.ndarray, blobs: np.ndarray, r_floor: float) -> tuple[np.ndarray, np.ndarray]:
+def _overview_start(norm: np.ndarray, blobs: np.ndarray, r_floor: float, *, roundness: bool = False):
     """Sub-pixel start centre and half-maximum radius of each blob on the overview.
 
     The blob's centre is an overview pixel (up to ~0.7 overview pixel, i.e. 2-3 image pixels,
@@ -956,6 +987,9 @@ def _overview_start(norm: np.ndarray, blobs: np.ndarray, r_floor: float) -> tupl
         (row, col) on the overview.
     radius : (N,) ndarray
         Overview pixels.
+    roundness : (N,) ndarray
+        With ``roundness``: sqrt(minor / major) second moment of the centroid's weights (1 for a
+        blob without signal).
     """
     r_blob = blobs[:, 2] * math.sqrt(2.0)
     r = np.maximum(r_blob, r_floor)
@@ -978,7 +1012,16 @@ def _overview_start(norm: np.ndarray, blobs: np.ndarray, r_floor: float) -> tupl
     above = (p - bg[:, None, None] >= 0.5 * (pk - bg)[:, None, None]) & (rho <= 1.5)
     r50 = np.sqrt(np.count_nonzero(above, axis=(1, 2)) / math.pi)
     out = r50 / _HALF_MAX_S
-    return centres, np.where((pk > bg) & (out > 0), out, r_blob)
+    radius = np.where((pk > bg) & (out > 0), out, r_blob)
+    if not roundness:
+        return centres, radius
+    o = off.astype(float)
+    sxx = np.where(tot > 0, np.einsum("npq,q->n", w, o * o) / safe, 0.0) - dx * dx
+    syy = np.where(tot > 0, np.einsum("npq,p->n", w, o * o) / safe, 0.0) - dy * dy
+    sxy = np.where(tot > 0, np.einsum("npq,q->n", w * o[None, :, None], o) / safe, 0.0) - dx * dy
+    disc = np.sqrt(np.maximum((sxx - syy) ** 2 / 4 + sxy**2, 0.0))
+    lmax, lmin = (sxx + syy) / 2 + disc, np.maximum((sxx + syy) / 2 - disc, 0.0)
+    return centres, radius, np.where(lmax > 0, np.sqrt(lmin / np.maximum(lmax, 1e-12)), 1.0)
 
 
 def _log_noise(sigma: float) -> float:
@@ -994,14 +1037,18 @@ def _log_noise(sigma: float) -> float:
 
 def _refine(
     sig: np.ndarray, c0: np.ndarray, r0: np.ndarray, *, max_iter: int, zero_level: float | None = None,
-    inside: np.ndarray | None = None,
+    inside: np.ndarray | None = None, round_freeze: float | None = None, round_ov: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Refine candidates in classes of similar size, several classes to a batch.
 
-    A candidate's class is its patch half size rounded up to ``_CLASS_STEP`` px; the candidates
-    of one class share their stopping and re-centring decisions (:func:`_refine_group`), and
-    classes are batched (:func:`_batch_classes`) so that the fixed cost of a batch is paid once
-    for several small classes.
+    A candidate's class is its patch half size rounded up to ``_CLASS_STEP`` px; the round
+    candidates of one class share their stopping and re-centring decisions
+    (:func:`_refine_group`), and classes are batched (:func:`_batch_classes`) so that the fixed
+    cost of a batch is paid once for several small classes. An elongated candidate (roundness
+    under ``round_freeze`` after the second background fit) stops there when no round candidate
+    (``round_ov``, the overview roundness, at least ``_ROUND_NEIGHBOUR``; every candidate when
+    not given) is within 1.3 times their summed radii plus 6 px (where it ends up decides a
+    neighbour's touching test), else once it does not move.
 
     ``patch`` and ``rho`` of the result are, per candidate, the (K,) pixels of its patch nearest
     the patch centre (a disc holding the final background annulus) and their distances from the
@@ -1011,12 +1058,21 @@ def _refine(
     # room for the background annulus when R grows to RADIUS_GROWTH r0
     half_of = np.ceil((1.4 + ANNULUS_WIDTH) * RADIUS_GROWTH * np.asarray(r0) + 3.0).astype(int)
     cls = np.ceil(half_of / _CLASS_STEP).astype(int) * _CLASS_STEP
+    # only a candidate with no round one near it may be frozen as elongated: where it ends up
+    # decides the neighbour's touching test (other pieces of the same wire do not count)
+    rr = np.asarray(r0, dtype=float)
+    dj = np.hypot(c0[:, None, 0] - c0[None, :, 0], c0[:, None, 1] - c0[None, :, 1])
+    np.fill_diagonal(dj, np.inf)
+    far = dj > 1.3 * (rr[:, None] + rr[None, :]) + 6.0
+    if round_ov is not None:
+        far |= (np.asarray(round_ov) < _ROUND_NEIGHBOUR)[None, :]
+    alone = np.all(far, axis=1)
     out: dict[str, np.ndarray] = {}
     for members in _batch_classes(*np.unique(cls, return_counts=True)):
         idx = np.nonzero(np.isin(cls, members))[0]
         part = _refine_group(
             sig, c0[idx], r0[idx], half=int(members[-1]), max_iter=max_iter, zero_level=zero_level,
-            inside=inside, classes=cls[idx],
+            inside=inside, classes=cls[idx], round_freeze=round_freeze, may_freeze=alone[idx],
         )
         for k, v in part.items():
             if k not in out:
@@ -1122,7 +1178,8 @@ def _patch_basis_cached(half: int, background_order: int):
 def _refine_group(
     sig: np.ndarray, c0: np.ndarray, r0: np.ndarray, *, half: int, max_iter: int,
     zero_level: float | None = None, background_order: int = 3,
-    inside: np.ndarray | None = None, classes: np.ndarray | None = None,
+    inside: np.ndarray | None = None, classes: np.ndarray | None = None, round_freeze: float | None = None,
+    may_freeze: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Iterated background-plane + weighted-centroid refinement, vectorised over candidates.
 
@@ -1132,12 +1189,15 @@ def _refine_group(
     covers the widest reach of the candidates it works on, and the background fit the run
     that covers their annuli.
 
-    The candidates of one class stop together (once each of them moved less than 0.02 px, or
-    could not be updated) and are re-centred together (at most twice: when one of them is
-    more than 2.5 px off its patch centre; their backgrounds are then fitted again). A
-    candidate that wandered off its start (farther than max(R, 3 px): not a BB) or whose
-    contrast-to-noise after the second background fit is below ``_NOISE_FREEZE_SNR`` (noise)
-    is not iterated further. Candidates leave the working arrays as they stop.
+    The round candidates of one class stop together (once each of them moved less than 0.02 px,
+    or could not be updated) and all of a class are re-centred together (at most twice: when
+    one of them is more than 2.5 px off its patch centre; their backgrounds are then fitted
+    again). A candidate whose roundness after the second background fit is below
+    ``round_freeze`` is elongated: it does not hold its class, and stops on its own once it does
+    not move, or there, when ``may_freeze`` allows it (no round candidate near it). A candidate
+    that wandered off its start (farther than max(R, 3 px): not a BB) or whose contrast-to-noise
+    after the second background fit is below ``_NOISE_FREEZE_SNR`` (noise) is not iterated
+    further. Candidates leave the working arrays as they stop.
 
     Parameters
     ----------
@@ -1157,6 +1217,10 @@ def _refine_group(
     classes : (N,) int ndarray, optional
         Each candidate's class, the patch half size it was sized for (<= ``half``; it caps
         the radius so that the annulus fits that patch). Default: all ``half``.
+    round_freeze : float, optional
+        Roundness (:func:`_roundness`) below which a candidate is elongated. Default: none is.
+    may_freeze : (N,) bool ndarray, optional
+        Which elongated candidates stop after the second background fit. Default: all.
     """
     h, w = sig.shape
     n = len(c0)
@@ -1320,8 +1384,10 @@ def _refine_group(
     # the candidates being iterated; patch: their pixels read so far, nearest the patch centre
     # first; res, coef, floor: their background-subtracted signal and its background
     W = _Rows(
-        row=np.arange(n), c=c.copy(), R=R.copy(), start=start, cap=r_cap, lab=lab, ix=ix, iy=iy,
-        ok=ok.copy(), conv=converged.copy(), snr=np.zeros(n), patch=np.empty((n, 0), F),
+        row=np.arange(n), c=c.copy(), R=R.copy(), start=start, cap=r_cap, ix=ix, iy=iy,
+        ok=ok.copy(), conv=converged.copy(), snr=np.zeros(n), lab=lab, again=np.zeros(n, bool),
+        alone=np.ones(n, bool) if may_freeze is None else np.asarray(may_freeze, bool), el=np.zeros(n, bool),
+        patch=np.empty((n, 0), F),
         in_f=None if flat_in is None else np.empty((n, 0), bool), res=None, coef=None, floor=None,
     )
 
@@ -1340,14 +1406,13 @@ def _refine_group(
         W.keep(~m)
 
     recentred = np.zeros(n_cls, int)
-    again = np.zeros(n_cls, bool)  # the class was re-centred: fit its backgrounds again
     w_reach = WINDOW_START + 0.2  # the window is 0 beyond this many R
     for it in range(max_iter):
         if len(W.row) == 0:
             break
         # the background hardly changes once the centre is within ~1 px: it is fitted on the
         # first two steps and after a re-centring
-        fresh = np.ones(len(W.row), bool) if it < 2 else again[W.lab]
+        fresh = np.ones(len(W.row), bool) if it < 2 else W.again
         if np.any(fresh):
             s = slice(None) if np.all(fresh) else np.flatnonzero(fresh)
             cs, xs, ys, Rs = W.c[s], W.ix[s], W.iy[s], W.R[s]
@@ -1376,6 +1441,10 @@ def _refine_group(
         if it == 1:
             # noise: far below the contrast a BB needs to be reported at all
             noise = W.snr < _NOISE_FREEZE_SNR
+            if round_freeze is not None:
+                # elongated (a wire's or a screw's piece): its window will not become round
+                W.el = _roundness(res, rho, W.R, quad[:rho.shape[1]]) < round_freeze
+                noise |= W.el & W.alone
             if np.any(noise):
                 leave(noise)
                 if len(W.row) == 0:
@@ -1405,9 +1474,10 @@ def _refine_group(
         # re-centre the patches of a class (at most twice) when one of its candidates is far off
         far = ~lost & (np.hypot(W.c[:, 0] - W.ix, W.c[:, 1] - W.iy) > 2.5)
         again = (np.bincount(W.lab[far], minlength=n_cls) > 0) & (recentred < 2)
+        W.again = again[W.lab]
         if np.any(again):
             recentred += again
-            sel = np.flatnonzero(again[W.lab])
+            sel = np.flatnonzero(W.again)
             nx, ny = rounded(W.c[sel])
             moved = (nx != W.ix[sel]) | (ny != W.iy[sel])
             W.ix[sel], W.iy[sel] = nx, ny
@@ -1419,9 +1489,12 @@ def _refine_group(
                     W.in_f[mv] = m
         W.conv = (shift < 0.02) & W.ok  # the forward-model fit takes it from here
         stop = lost | (it == max_iter - 1)
-        if it >= 2:  # a class stops when none of its candidates moved (or could move)
-            busy = np.bincount(W.lab[~(W.conv | ~W.ok)], minlength=n_cls) > 0
-            stop |= ~busy[W.lab]
+        if it >= 2:
+            # a class stops when none of its round candidates moved (or could move); an elongated
+            # one (its wander decides a neighbour's touching test) stops on its own
+            idle = W.conv | ~W.ok
+            busy = np.bincount(W.lab[~idle & ~W.el], minlength=n_cls) > 0
+            stop |= np.where(W.el, idle, ~busy[W.lab])
         if np.any(stop):
             leave(stop)
     if len(W.row):
@@ -1440,10 +1513,25 @@ def _refine_group(
     peak = _central_mean(res, rho, R)
     noise_rel = sd * np.where(peak_abs != 0, peak / np.where(peak_abs != 0, peak_abs, 1.0), 0.0)
     ok = ok & ((res * _window(rho, R)).sum(axis=1) > 0)
-    # roundness from second moments of the positive signal inside 0.9 R (excludes a touching
-    # neighbour, keeps a screw crossing the blob)
+    roundness = _roundness(res, rho, R, quad[:k])
+    fit_rms = _radial_misfit(res, rho, R)
+    return {
+        "centre": c, "start": start, "radius": R, "peak": peak, "peak_abs": peak_abs,
+        "noise_abs": sd, "noise": noise_rel, "ok": ok,
+        "converged": converged, "roundness": roundness, "fit_rms": fit_rms,
+        "patch": patch[:, :k], "rho": rho,
+    }
+
+
+def _roundness(res: np.ndarray, rho: np.ndarray, R: np.ndarray, quad: np.ndarray) -> np.ndarray:
+    """sqrt(minor / major) second moment of the positive signal inside 0.9 R, (N,) ndarray.
+
+    ``res`` (N, K) signal and ``rho`` (N, K) distances from the centres of the first K pixels of
+    the patches, ``quad`` (K, 6) their second-moment basis. The 0.9 R window excludes a touching
+    neighbour and keeps a screw crossing the blob.
+    """
     wp = np.where(rho <= 0.9 * R[:, None], np.clip(res, 0, None), 0.0)
-    mom = (wp @ quad[:k]).astype(np.float64)  # sums of w, w x, w y, w xx, w xy, w yy (patch-centred)
+    mom = (wp @ quad).astype(np.float64)  # sums of w, w x, w y, w xx, w xy, w yy (patch-centred)
     m0 = np.maximum(mom[:, 0], 1e-12)
     mx, my = mom[:, 1] / m0, mom[:, 2] / m0
     sxx = mom[:, 3] / m0 - mx**2
@@ -1453,14 +1541,7 @@ def _refine_group(
     det = sxx * syy - sxy**2
     disc = np.sqrt(np.maximum(tr**2 / 4 - det, 0.0))
     lmax, lmin = tr / 2 + disc, np.maximum(tr / 2 - disc, 0.0)
-    roundness = np.sqrt(lmin / np.maximum(lmax, 1e-12))
-    fit_rms = _radial_misfit(res, rho, R)
-    return {
-        "centre": c, "start": start, "radius": R, "peak": peak, "peak_abs": peak_abs,
-        "noise_abs": sd, "noise": noise_rel, "ok": ok,
-        "converged": converged, "roundness": roundness, "fit_rms": fit_rms,
-        "patch": patch[:, :k], "rho": rho,
-    }
+    return np.sqrt(lmin / np.maximum(lmax, 1e-12))
 
 
 def _rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
