@@ -49,6 +49,7 @@ from carmcheck.geometry import intrinsics  # noqa: E402
 from carmcheck.match import match_bbs  # noqa: E402
 from carmcheck.phantom import default_phantom  # noqa: E402
 from carmcheck.render import RenderSettings, render  # noqa: E402
+from carmcheck.detection import fit as fitmod
 
 FOUND_PX = 2.0
 
@@ -233,8 +234,6 @@ def crlb(drange: tuple[float, float], images: int = 4, tilt_deg: float = 0.0) ->
     blur). The gain (image units per photon) comes from a noisy and a noise-free render of the
     same scene. Also the bound with every nuisance parameter known (centre only).
     """
-    import carmcheck.detect as D
-
     g1 = np.exp(-np.arange(-3, 4) ** 2 / (2 * 0.6**2))
     g1 /= g1.sum()
     blur_var = float((g1**2).sum()) ** 2  # variance kept by the 0.6 px detector blur
@@ -255,13 +254,13 @@ def crlb(drange: tuple[float, float], images: int = 4, tilt_deg: float = 0.0) ->
         black = RenderSettings().black_level
         gain = float(np.var((noisy - clean)[cen]) / np.mean(clean[cen] - black)) / blur_var
         det = detect_bbs(clean.astype(np.float32), diameter_px_range=drange)
-        D._FIT_TRACE = {"deblur": RenderSettings().detector_blur_px}
+        fitmod._FIT_TRACE = {"deblur": RenderSettings().detector_blur_px}
         try:
-            D._fit_profile(-clean, det.points_px(), det.diameters_px() / 2, zero_level=0.0, inside=None,
+            fitmod._fit_profile(-clean, det.points_px(), det.diameters_px() / 2, zero_level=0.0, inside=None,
                            others_xy=det.points_px(), others_r=det.diameters_px() / 2)
-            fits = D._FIT_TRACE["fits"]
+            fits = fitmod._FIT_TRACE["fits"]
         finally:
-            D._FIT_TRACE = None
+            fitmod._FIT_TRACE = None
         for f in fits:
             var = gain * np.maximum(f["model"] - black, 1.0)
             H = np.einsum("nmi,nm,nmj->nij", f["J"], f["m"] / var, f["J"])

@@ -30,7 +30,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from carmcheck.detect import TOUCH_GAP_PX
+from carmcheck.detection.classify import TOUCH_GAP_PX
 from carmcheck.errors import AnalysisError
 from carmcheck.phantom import MIN_BBS, Phantom
 from carmcheck.threads import single_threaded
@@ -107,7 +107,7 @@ class MatchResult(BaseModel):
     #: phantom BB ids left unassigned because two detections (or two BBs) fell inside the gate
     conflicts: list[str] = Field(default_factory=list)
     #: phantom BB ids left unassigned because, under the pose, their shadow comes within
-    #: ``carmcheck.detect.TOUCH_GAP_PX`` of another BB's: a centre measured there is not trusted
+    #: ``carmcheck.detection.classify.TOUCH_GAP_PX`` of another BB's: a centre measured there is not trusted
     #: (the detector cannot always see it, e.g. a small BB's shadow inside a large one's)
     touching: list[str] = Field(default_factory=list)
     min_matched: int = 0

@@ -15,6 +15,8 @@ from carmcheck.detect import (
     find_field,
 )
 from carmcheck.errors import InputError
+from carmcheck.detection import classify as classifymod
+from carmcheck.detection import fit as fitmod
 
 
 def synth(shape, centres, radii, *, I0=4000.0, mu_per_px=0.15, blur=0.7, rng=None, field_radius=None,
@@ -207,7 +209,7 @@ def test_rendered_image_with_distractors():
 def test_profile_fit_recovers_centres_on_a_fluence_gradient():
     # noise-free spheres of two sizes on strong multiplicative shading plus an offset (scatter-
     # like): the forward-model fit is within 0.02 px from a start 0.3 px off (0.004-0.016 measured)
-    from carmcheck.detect import _fit_profile
+    from carmcheck.detection.fit import _fit_profile
 
     rng = np.random.default_rng(11)
     centres = grid(n=3, step=100, start=70, rng=rng)
@@ -225,23 +227,21 @@ def test_profile_fit_recovers_centres_on_a_fluence_gradient():
 def test_profile_fit_noise_matches_its_cramer_rao_scale():
     # Poisson noise: the fit's scatter over repeated noise draws stays within 1.5x of the spread
     # implied by its own Gauss-Newton covariance (weights ~ 1 / variance), i.e. no excess noise
-    import carmcheck.detect as D
-
     c = np.array([[60.37, 59.81]])
     errs = []
     for seed in range(12):
         img = synth((120, 120), c, [9.0], mu_per_px=0.25, blur=0.85, I0=2000.0, rng=np.random.default_rng(seed))
-        f = D._fit_profile(-img.astype(np.float64), c + 0.2, np.array([9.5]), zero_level=0.0, inside=None,
+        f = fitmod._fit_profile(-img.astype(np.float64), c + 0.2, np.array([9.5]), zero_level=0.0, inside=None,
                            others_xy=c, others_r=np.array([9.0]))
         errs.append(f["centre"][0] - c[0])
-    D._FIT_TRACE = {}
+    fitmod._FIT_TRACE = {}
     try:
         clean = synth((120, 120), c, [9.0], mu_per_px=0.25, blur=0.85, I0=2000.0)
-        D._fit_profile(-clean.astype(np.float64), c, np.array([9.0]), zero_level=0.0, inside=None,
+        fitmod._fit_profile(-clean.astype(np.float64), c, np.array([9.0]), zero_level=0.0, inside=None,
                        others_xy=c, others_r=np.array([9.0]))
-        t = D._FIT_TRACE["fits"][0]
+        t = fitmod._FIT_TRACE["fits"][0]
     finally:
-        D._FIT_TRACE = None
+        fitmod._FIT_TRACE = None
     # Poisson variance of the unblurred counts; the blur after the noise is left in the model,
     # so this bound is slightly loose (conservative)
     var = np.maximum(t["model"], 1.0)
@@ -270,7 +270,7 @@ def test_masked_median_equals_nanmedian():
     # the one-sort masked median against numpy's reference, empty rows included
     import warnings
 
-    from carmcheck.detect import _masked_median
+    from carmcheck.detection.refine import _masked_median
 
     g = np.random.default_rng(3)
     for _ in range(40):
@@ -286,8 +286,6 @@ def test_masked_median_equals_nanmedian():
 def test_fit_block_normal_equations_equal_the_dense_jacobian():
     # the fit builds J^T W J and J^T W r block by block; the reference forms the whole (N, M, 16)
     # Jacobian. Same system to rounding, and the same fitted centres
-    import carmcheck.detect as D
-
     rng = np.random.default_rng(12)
     centres = grid(n=3, step=100, start=70, rng=rng)
     radii = np.where(np.arange(len(centres)) % 2 == 0, 7.0, 15.0)
@@ -295,13 +293,13 @@ def test_fit_block_normal_equations_equal_the_dense_jacobian():
                 I0=3000.0, rng=rng)
     start = centres + rng.uniform(-0.3, 0.3, centres.shape)
     kw = dict(zero_level=0.0, inside=None, others_xy=start, others_r=radii)
-    fast = D._fit_profile(-img.astype(np.float64), start, radii * 1.05, **kw)
-    D._FIT_DENSE_NORMAL = []
+    fast = fitmod._fit_profile(-img.astype(np.float64), start, radii * 1.05, **kw)
+    fitmod._FIT_DENSE_NORMAL = []
     try:
-        ref = D._fit_profile(-img.astype(np.float64), start, radii * 1.05, **kw)
-        systems = D._FIT_DENSE_NORMAL
+        ref = fitmod._fit_profile(-img.astype(np.float64), start, radii * 1.05, **kw)
+        systems = fitmod._FIT_DENSE_NORMAL
     finally:
-        D._FIT_DENSE_NORMAL = None
+        fitmod._FIT_DENSE_NORMAL = None
     assert systems
     for H, g, H_ref, g_ref in systems:
         np.testing.assert_allclose(H, H_ref, rtol=1e-9, atol=1e-9 * np.abs(H_ref).max())
@@ -311,7 +309,7 @@ def test_fit_block_normal_equations_equal_the_dense_jacobian():
 
 def test_core_fraction_equals_the_per_blob_form():
     # saturation fraction of the core, stacked by patch size, against the per-blob expression
-    from carmcheck.detect import _core_fraction_at
+    from carmcheck.detection.refine import _core_fraction_at
 
     g = np.random.default_rng(4)
     for _ in range(20):
@@ -333,7 +331,7 @@ def test_radial_misfit_forward_fill_equals_the_bin_loop():
     # empty radial bins take the previous bin's value: vectorised fill against the bin-by-bin loop
     import math
 
-    from carmcheck.detect import _radial_misfit
+    from carmcheck.detection.refine import _radial_misfit
 
     def reference(res, rho, R):
         n, binw = len(res), 0.5
@@ -367,21 +365,19 @@ def test_radial_misfit_forward_fill_equals_the_bin_loop():
 
 def test_every_centre_says_how_it_was_found(rng, monkeypatch):
     """Centres come from the forward-model fit; a BB whose fit fails keeps its centroid, flagged."""
-    from carmcheck import detect as d
-
     centres = grid(n=3, rng=rng)
     img = synth((400, 400), centres, np.full(len(centres), 9.0), rng=rng)
     det = detect_bbs(img, diameter_px_range=(10, 30))
     assert det.bbs and {b.centre_method for b in det.bbs} == {"fit"}
 
-    real_fit = d._fit_profile
+    real_fit = classifymod._fit_profile
 
     def failing_fit(*args, **kw):
         out = real_fit(*args, **kw)
         out["ok"] = np.zeros_like(out["ok"])
         return out
 
-    monkeypatch.setattr(d, "_fit_profile", failing_fit)
+    monkeypatch.setattr(classifymod, "_fit_profile", failing_fit)
     fallback = detect_bbs(img, diameter_px_range=(10, 30))
     assert fallback.bbs and {b.centre_method for b in fallback.bbs} == {"centroid"}
 
@@ -389,7 +385,7 @@ def test_every_centre_says_how_it_was_found(rng, monkeypatch):
 def test_masked_median_selection_equals_the_sort_form():
     # wide rows take the per-row selection path: the same values as sorting the +inf-filled rows
     # (NaNs sort last), ties, infinities, NaNs and empty rows included
-    from carmcheck.detect import _masked_median
+    from carmcheck.detection.refine import _masked_median
 
     def reference(v, m):
         cnt = m.sum(axis=1)
@@ -420,7 +416,13 @@ def _reference_refine_group(sig, c0, r0, *, half, max_iter, zero_level=None, ins
     """The refinement on whole square patches (every pixel of every step), for comparison."""
     import math
 
-    from carmcheck.detect import ANNULUS_WIDTH, _central_mean, _masked_mad, _radial_misfit, _window
+    from carmcheck.detection.refine import (
+        ANNULUS_WIDTH,
+        _central_mean,
+        _masked_mad,
+        _radial_misfit,
+        _window,
+    )
 
     h, w = sig.shape
     n = len(c0)
@@ -524,7 +526,7 @@ def test_refinement_on_pixel_subsets_equals_whole_patches(multiplicative, field)
     # to be re-centred, and a field mask or a BB at the image border (edge-padded patches). A
     # BB whose annulus the field edge cuts to a sliver is left out: its cubic background is
     # ill-posed and moves with the rounding of any implementation
-    from carmcheck.detect import _refine_group
+    from carmcheck.detection.refine import _refine_group
 
     rng = np.random.default_rng(21)
     truth = np.array([[60.3, 70.6], [150.2, 160.7], [238.6, 92.4], [200.4, 250.1], [14.2, 150.5]])
@@ -550,7 +552,7 @@ def test_refinement_on_pixel_subsets_equals_whole_patches(multiplicative, field)
 def test_refinement_subsets_grow_and_floor_like_whole_patches():
     # a start radius well below the BB's (the residuals are extended as the radius grows), and a
     # background falling to ~0 beside the BB (the denominator's floor, over the whole square)
-    from carmcheck.detect import _refine_group
+    from carmcheck.detection.refine import _refine_group
 
     rng = np.random.default_rng(3)
     img = synth((200, 200), np.array([[100.3, 99.6]]), np.array([9.0]), shading=0.5, rng=rng)

@@ -13,6 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from carmcheck import detect as D
+from carmcheck.detection import candidates as candmod
+from carmcheck.detection import classify as classifymod
+from carmcheck.detection import fit as fitmod
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_detect import grid, nearest, synth  # noqa: E402
@@ -32,7 +35,7 @@ def _disc_overview(shape, centres_rc, radius, amp=30.0, rng=None):
 def test_duplicates_of_one_blob_merge_and_the_stronger_stays():
     blobs = np.array([[50.0, 50.0, 1.4], [50.6, 49.5, 3.0], [80.0, 20.0, 1.4], [50.0, 53.0, 1.4]])
     con = np.array([10.0, 12.0, 5.0, 9.0])
-    b, c = D._merge_duplicates(blobs, con)
+    b, c = candmod._merge_duplicates(blobs, con)
     # the first two are one blob (0.8 px apart, radius 4.2): the stronger (second) stays; the
     # fourth is 3 px away from the first, beyond 0.6 of both radii it is compared with... except
     # the second's (0.6 * 4.24 = 2.5 px): 2.97 px from it, so it stays too
@@ -42,9 +45,9 @@ def test_duplicates_of_one_blob_merge_and_the_stronger_stays():
 
 def test_merge_keeps_order_and_is_stable_under_ties():
     blobs = np.array([[10.0, 10.0, 2.0], [10.2, 10.0, 2.0], [40.0, 40.0, 2.0]])
-    b, c = D._merge_duplicates(blobs, np.array([7.0, 7.0, 1.0]))
+    b, c = candmod._merge_duplicates(blobs, np.array([7.0, 7.0, 1.0]))
     assert b.tolist() == [[10.0, 10.0, 2.0], [40.0, 40.0, 2.0]]
-    assert D._merge_duplicates(blobs[:1], np.array([1.0]))[0].shape == (1, 3)
+    assert candmod._merge_duplicates(blobs[:1], np.array([1.0]))[0].shape == (1, 3)
 
 
 def test_overview_start_recovers_sub_pixel_centres_from_the_smallest_scale():
@@ -54,7 +57,7 @@ def test_overview_start_recovers_sub_pixel_centres_from_the_smallest_scale():
     ov = _disc_overview((128, 128), truth, 1.9, rng=rng)
     # blob_log's answer: the nearest pixel, at the smallest scale searched (a one-pixel window)
     blobs = np.column_stack([np.rint(truth), np.full(len(truth), 0.8)])
-    centres, radius = D._overview_start(ov, blobs, 1.3)
+    centres, radius = candmod._overview_start(ov, blobs, 1.3)
     before = np.hypot(*(blobs[:, :2] - truth).T)
     after = np.hypot(*(centres - truth).T)
     assert np.sqrt(np.mean(after**2)) < 0.5 * np.sqrt(np.mean(before**2))
@@ -110,9 +113,9 @@ def test_a_bb_whose_window_holds_a_screw_edge_is_not_passed_on_biased(monkeypatc
                 reasons = [r.reason for r in det.rejected if math.hypot(r.x - centres[5][0], r.y - centres[5][1]) < 5]
                 assert reasons == ["irregular"]
             with monkeypatch.context() as mp:
-                mp.setattr(D, "MISFIT_RATIO", 1e9)
+                mp.setattr(classifymod, "MISFIT_RATIO", 1e9)
                 # (the screw's edge left in the window: the growth of its outliers takes it out)
-                mp.setattr(D, "_OBJECT_MIN_PX", 10**9)
+                mp.setattr(fitmod, "_OBJECT_MIN_PX", 10**9)
                 d0, j0 = nearest(D.detect_bbs(img, diameter_px_range=(10, 30)), centres)
                 if 5 in j0.tolist():
                     worst_without_gate = max(worst_without_gate, float(d0[j0 == 5][0]))
@@ -125,7 +128,7 @@ def test_a_bb_whose_fit_alone_fails_is_rejected_not_passed_on_as_centroid(monkey
     rng = np.random.default_rng(8)
     centres = grid(n=3, rng=rng)
     img = synth((400, 400), centres, np.full(len(centres), 9.0), rng=rng)
-    real_fit = D._fit_profile
+    real_fit = fitmod._fit_profile
 
     def fit_failing_for(k):
         def fit(sig, c0, *args, **kw):
@@ -135,12 +138,12 @@ def test_a_bb_whose_fit_alone_fails_is_rejected_not_passed_on_as_centroid(monkey
             return out
         return fit
 
-    monkeypatch.setattr(D, "_fit_profile", fit_failing_for(1))
+    monkeypatch.setattr(classifymod, "_fit_profile", fit_failing_for(1))
     det = D.detect_bbs(img, diameter_px_range=(10, 30))
     assert len(det.bbs) == len(centres) - 1 and {b.centre_method for b in det.bbs} == {"fit"}
     assert [r.reason for r in det.rejected] == ["did not converge"]
 
-    monkeypatch.setattr(D, "_fit_profile", fit_failing_for(len(centres)))
+    monkeypatch.setattr(classifymod, "_fit_profile", fit_failing_for(len(centres)))
     det = D.detect_bbs(img, diameter_px_range=(10, 30))
     assert len(det.bbs) == len(centres) and {b.centre_method for b in det.bbs} == {"centroid"}
 
@@ -156,36 +159,36 @@ def test_a_bb_a_few_px_from_a_screw_is_kept_and_accurate(monkeypatch):
             assert 5 in j.tolist(), (seed, gap)
             assert d[j == 5][0] < 0.05, (seed, gap, d[j == 5])
             with monkeypatch.context() as mp:
-                mp.setattr(D, "_OBJECT_MIN_PX", 10**9)
+                mp.setattr(fitmod, "_OBJECT_MIN_PX", 10**9)
                 d0, j0 = nearest(D.detect_bbs(img, diameter_px_range=(10, 30)), centres)
                 missed_without_growth += 5 not in j0.tolist() or d0[j0 == 5][0] >= 0.05
     assert missed_without_growth >= 3  # the case is real: without the growth it is lost or biased
 
 
 def _reference_grow(bad, ogx, ogy, half, ox, oy, R):
-    """:func:`D._grow_objects` one window at a time on its 2-D square (scipy labels and dilation)."""
+    """:func:`fitmod._grow_objects` one window at a time on its 2-D square (scipy labels and dilation)."""
     import cv2
     from scipy import ndimage as ndi
 
-    g = D._OBJECT_GROW_PX
+    g = fitmod._OBJECT_GROW_PX
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * g + 1, 2 * g + 1)).astype(bool)
     out = np.zeros_like(bad)
     for i in range(len(bad)):
         rho = np.hypot(ogx - ox[i], ogy - oy[i])
         sq = np.zeros((2 * half + 1, 2 * half + 1), bool)
-        sq[ogy + half, ogx + half] = bad[i] & (rho > R[i] + D._OBJECT_FAR_PX)
+        sq[ogy + half, ogx + half] = bad[i] & (rho > R[i] + fitmod._OBJECT_FAR_PX)
         lab, n = ndi.label(sq, structure=np.ones((3, 3)))
         sizes = np.bincount(lab.ravel(), minlength=n + 1)
-        big = (sizes >= D._OBJECT_MIN_PX) & (np.arange(n + 1) > 0)
+        big = (sizes >= fitmod._OBJECT_MIN_PX) & (np.arange(n + 1) > 0)
         grown = ndi.binary_dilation(big[lab], structure=kernel)
-        out[i] = grown[ogy + half, ogx + half] & (rho > R[i] + D._OBJECT_NEAR_PX)
+        out[i] = grown[ogy + half, ogx + half] & (rho > R[i] + fitmod._OBJECT_NEAR_PX)
     return out
 
 
 def test_object_growth_equals_the_per_window_reference():
     rng = np.random.default_rng(5)
     half = 24
-    dist, gx, gy, ogx, ogy = D._fit_basis(half)[:5]
+    dist, gx, gy, ogx, ogy = fitmod._fit_basis(half)[:5]
     M = int(np.searchsorted(dist, 22.0, side="right"))
     gx, gy, ogx, ogy = gx[:M], gy[:M], ogx[:M], ogy[:M]
     n = 6
@@ -198,13 +201,13 @@ def test_object_growth_equals_the_per_window_reference():
     bad[1] |= np.hypot(gx - R[1] - 4, gy) < 2.6
     bad[2] |= np.isin(gx * 100 + gy, [1500, 1501, 1600, 1601, 1502])
     bad[4] |= (np.abs(gx + 16) < 2) | (np.hypot(gx - 10, gy - 12) < 3)
-    got = D._grow_objects(bad, gx, gy, ogx, ogy, half, ox, oy, R)
+    got = fitmod._grow_objects(bad, gx, gy, ogx, ogy, half, ox, oy, R)
     ref = _reference_grow(bad, ogx, ogy, half, ox, oy, R)
     assert np.array_equal(got, ref)
     assert got[0].sum() > bad[0].sum() and got[4].sum() > 0
     assert not got[2].any() and not got[3].any()
     rho1 = np.hypot(gx - ox[1], gy - oy[1])
-    assert got[1].any() and not np.any(got[1] & (rho1 <= R[1] + D._OBJECT_NEAR_PX))
+    assert got[1].any() and not np.any(got[1] & (rho1 <= R[1] + fitmod._OBJECT_NEAR_PX))
 
 
 def test_a_very_clean_image_keeps_its_bbs():

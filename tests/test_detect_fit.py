@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-import carmcheck.detect as D
+from carmcheck.detection import fit as fitmod
+from carmcheck.detection import refine as refinemod
 
 
 def _rows(rng, n, m):
@@ -35,14 +36,14 @@ def test_run_medians_and_fit_noise_equal_masked_median_and_mad(m):
         if trial % 7 == 0:
             v[0 if n == 1 else n - 1, : m // 2] = np.nan  # a row mostly NaN
         cnt = np.count_nonzero(mask, axis=1)
-        got = D._run_medians(v.ravel()[np.flatnonzero(mask)], cnt, m)
-        np.testing.assert_array_equal(got, D._masked_median(v, mask))
+        got = fitmod._run_medians(v.ravel()[np.flatnonzero(mask)], cnt, m)
+        np.testing.assert_array_equal(got, refinemod._masked_median(v, mask))
         z = np.nan_to_num(v, nan=0.5)
         mod = np.abs(rng.standard_normal((n, m))) * 10.0 ** rng.uniform(-2, 8)
         for squared in (False, True):
-            sd, lvl = D._fit_noise(z, mod, mask, squared=squared)
-            np.testing.assert_array_equal(sd, D._masked_mad(z, mask))
-            ref = np.sqrt(np.abs(np.nan_to_num(D._masked_median(mod, mask))))
+            sd, lvl = fitmod._fit_noise(z, mod, mask, squared=squared)
+            np.testing.assert_array_equal(sd, refinemod._masked_mad(z, mask))
+            ref = np.sqrt(np.abs(np.nan_to_num(refinemod._masked_median(mod, mask))))
             if squared:
                 ref = ref**2
             # the level is only needed where it sets the outlier threshold
@@ -55,9 +56,9 @@ def test_fit_noise_takes_the_level_where_it_sets_the_threshold():
     z[1] = np.linspace(-1, 1, 300)
     mod = np.full((2, 300), 400.0)
     mask = np.ones((2, 300), bool)
-    sd, lvl = D._fit_noise(z, mod, mask, squared=False)
+    sd, lvl = fitmod._fit_noise(z, mod, mask, squared=False)
     assert sd[0] == 0.0 and lvl[0] == 20.0
-    sd, lvl = D._fit_noise(z, mod, mask, squared=True)
+    sd, lvl = fitmod._fit_noise(z, mod, mask, squared=True)
     assert lvl[0] == 400.0
 
 
@@ -69,7 +70,7 @@ def test_fft_size_is_the_smallest_even_5_smooth_length():
         return x == 1
 
     for n in range(1, 1200):
-        s = D._fft_size(n)
+        s = fitmod._fft_size(n)
         assert s >= n and s % 2 == 0 and smooth(s)
         assert not any(smooth(t) for t in range(max(n, 2) + (max(n, 2) & 1), s, 2))
 
@@ -78,7 +79,7 @@ def test_fft_size_is_the_smallest_even_5_smooth_length():
 def test_fit_basis_is_the_per_call_construction(half):
     # the cached grid: the widest window is a prefix of the distance-ordered square (the same
     # pixels in the same order as taking the disc first), the bases those of the pixels
-    dist, gx, gy, ogx, ogy, A, AA, tri_i, tri_j, pmap, L, au, fq = D._fit_basis(half)
+    dist, gx, gy, ogx, ogy, A, AA, tri_i, tri_j, pmap, L, au, fq = fitmod._fit_basis(half)
     off = np.arange(-half, half + 1)
     ry, rx = np.meshgrid(off.astype(float), off.astype(float), indexing="ij")
     for rad in (0.6 * half, half - 1.0, float(half), half * 1.5):
@@ -91,7 +92,7 @@ def test_fit_basis_is_the_per_call_construction(half):
         np.testing.assert_array_equal(gy[:M], y)
         np.testing.assert_array_equal(ogx[:M], x.astype(np.int64))
         u, v = x / half, y / half
-        ex = [(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2), (3, 0), (2, 1), (1, 2), (0, 3)][:D._FIT_BG_TERMS]
+        ex = [(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2), (3, 0), (2, 1), (1, 2), (0, 3)][:fitmod._FIT_BG_TERMS]
         ref = np.stack([u**i * v**j for i, j in ex], axis=1)
         np.testing.assert_allclose(A[:M], ref, rtol=1e-15, atol=1e-15)
         np.testing.assert_allclose(AA[:M][:, pmap], A[:M][:, tri_i] * A[:M][:, tri_j], rtol=1e-14, atol=1e-15)
@@ -115,8 +116,8 @@ def test_fit_grid_period_leaves_the_profile_free_of_wrap_around(half):
     # profile of a 4x longer period there to rounding. (At the narrowest blur, sigma 0.3, the
     # Gaussian's transform is cut at the grid's Nyquist frequency at e^-11: its ringing wraps
     # differently with the period, ~1e-10 of the profile, as it did at the former power-of-2 L.)
-    L = D._fit_basis(half)[10]
-    r0 = (half - 4.0) / D.FIT_WINDOW
+    L = fitmod._fit_basis(half)[10]
+    r0 = (half - 4.0) / fitmod.FIT_WINDOW
     need = int(math.ceil((r0 + 10.0) / 0.2))
     assert need <= L // 2 - 2
     for R, sg, tol in ((1.5 * r0, 4.0, 1e-14), (0.5 * r0, 4.0, 1e-14), (r0, 1.0, 1e-14), (1.5 * r0, 0.3, 1e-9)):
@@ -129,7 +130,7 @@ def test_fit_disc_samples_mirror_into_the_full_grid():
     # the profile is computed on its disc's first K samples and mirrored (sample L - j is j):
     # the same sequence as on the whole grid
     L, K = 450, 80
-    au = D._fit_basis(36)[11]
+    au = fitmod._fit_basis(36)[11]
     R = np.array([0.2 * (K - 1) - 0.01, 9.0, 3.3])
     qn = au[None, :] / R[:, None]
     full = np.where(qn < 1.0, 1.0 - np.exp(-2.0 * np.sqrt(np.clip(1.0 - qn * qn, 0.0, None))), 0.0)
@@ -152,7 +153,7 @@ def test_fit_of_small_bbs_whose_shadow_reach_exceeds_the_window():
         rho2 = (xx - cx) ** 2 + (yy - cy) ** 2
         att += 0.3 * 2.0 * np.sqrt(np.clip(r * r - rho2, 0.0, None))
     img = ndi.gaussian_filter(1000.0 * np.exp(-att), 0.7)
-    fit = D._fit_profile(-img, centres + 0.2, np.array([3.0, 4.0]), zero_level=0.0, inside=None,
+    fit = fitmod._fit_profile(-img, centres + 0.2, np.array([3.0, 4.0]), zero_level=0.0, inside=None,
                          others_xy=centres, others_r=np.array([3.0, 4.0]))
     assert fit["ok"].all()
     assert np.hypot(*(fit["centre"] - centres).T).max() < 0.1

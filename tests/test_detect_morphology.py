@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 from scipy import ndimage as ndi
 
-from carmcheck import detect as D
+from carmcheck.detection import candidates as candmod
+from carmcheck.detection import imageops as imgops
+from carmcheck.detection import models
 
 
 def _masks(seed: int, count: int = 40):
@@ -24,15 +26,15 @@ def _masks(seed: int, count: int = 40):
 @pytest.mark.parametrize("iterations", [1, 2, 5])
 def test_erode_and_dilate_equal_scipy(iterations):
     for _, m in _masks(iterations):
-        assert np.array_equal(D._erode(m, iterations), ndi.binary_erosion(m, iterations=iterations))
-        assert np.array_equal(D._dilate(m, iterations), ndi.binary_dilation(m, iterations=iterations))
+        assert np.array_equal(imgops._erode(m, iterations), ndi.binary_erosion(m, iterations=iterations))
+        assert np.array_equal(imgops._dilate(m, iterations), ndi.binary_dilation(m, iterations=iterations))
 
 
 def test_max_filter_equals_scipy():
     for rng, m in _masks(7):
         img = rng.normal(size=m.shape) + 3.0 * m
         for size in (3, 5, 7):
-            assert np.array_equal(D._max_filter(img, size), ndi.maximum_filter(img, size=size, mode="nearest"))
+            assert np.array_equal(imgops._max_filter(img, size), ndi.maximum_filter(img, size=size, mode="nearest"))
 
 
 def test_circle_mask_equals_distance_test():
@@ -40,7 +42,7 @@ def test_circle_mask_equals_distance_test():
     for _ in range(20):
         h, w = int(rng.integers(20, 300)), int(rng.integers(20, 300))
         cx, cy, r = rng.uniform(-20, w + 20), rng.uniform(-20, h + 20), rng.uniform(1, 200)
-        f = D.FieldMask(kind="circle", centre_xy=(cx, cy), radius_px=r)
+        f = models.FieldMask(kind="circle", centre_xy=(cx, cy), radius_px=r)
         yy, xx = np.mgrid[:h, :w]
         ref = np.hypot(xx - cx, yy - cy) <= r
         got = f.mask((h, w))
@@ -57,7 +59,7 @@ def test_gauss_single_precision_matches_double():
     for sigma in (1.0, 2.5, 8.8):
         k = 2 * int(np.ceil(4.0 * sigma)) + 1
         ref = cv2.GaussianBlur(img, (k, k), sigma, sigma, borderType=cv2.BORDER_REPLICATE)
-        got = D._gauss(img, sigma)
+        got = imgops._gauss(img, sigma)
         assert got.dtype == np.float64
         np.testing.assert_allclose(got, ref, rtol=1e-5, atol=0)
 
@@ -83,8 +85,8 @@ def test_overview_contrast_matches_dense_reference():
         rho = np.hypot(*np.meshgrid(off, off, indexing="ij")) / r
         return p[rho <= 0.7].mean(), p[(rho >= 1.5) & (rho <= 2.2)].mean()
 
-    got = D._overview_contrast(norm, blobs, centres=shifts)
-    ring = D._overview_contrast(norm, blobs, ring_only=True)
+    got = candmod._overview_contrast(norm, blobs, centres=shifts)
+    ring = candmod._overview_contrast(norm, blobs, ring_only=True)
     for k in range(len(shifts)):
         for i in range(len(blobs)):
             mi, mo = slow(shifts[k, i], blobs[i, 2])

@@ -6,13 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from carmcheck.detect import (
-    _batch_classes,
-    _patch_basis,
-    _refine,
-    _refine_group,
-    _rowdot,
-)
+from carmcheck.detection.refine import _batch_classes, _patch_basis, _refine, _refine_group, _rowdot
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_detect import synth  # noqa: E402

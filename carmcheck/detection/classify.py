@@ -1,0 +1,208 @@
+"""Which refined candidates are BBs and why the others are rejected; final centres from the forward-model fit."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from carmcheck.detection.fit import _fit_profile
+from carmcheck.detection.models import Detection, DetectionResult, Rejection
+from carmcheck.detection.refine import _core_fraction_at
+
+
+def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, inside) -> DetectionResult:
+    """Final centres of the accepted BBs from the forward-model fit (:func:`_fit_profile`).
+
+    BBs rejected as "touching another blob" by the conservative pre-fit test (radii from the
+    half-maximum, which run 5-10 % high) are fitted too, with the neighbour's shadow masked out,
+    and accepted when the fitted shadows leave at least 1 px of background between them
+    (``TOUCH_GAP_PX``) and the fit is as good as the accepted BBs' fits (``TOUCH_MISFIT_RATIO``).
+    Where the fit succeeds for at least 5 and half of the accepted BBs, an accepted BB whose fit
+    residual is more than ``MISFIT_RATIO`` times their median (and times ``MODEL_ERROR_FRACTION``
+    of its own contrast) is moved to the rejections as
+    "irregular", and one whose fit failed (moved > 1.5 px, non-finite) as "did not converge";
+    otherwise a BB whose fit failed keeps its centroid centre (``centre_method="centroid"``).
+    """
+    fin = np.all(np.isfinite(ref["centre"]), axis=1)
+    cand_c = ref["centre"][fin]
+    cand_r = ref["radius"][fin]
+    touching = [r for r in result.rejected if r.reason == "touching another blob"]
+    if not result.bbs and not touching:
+        return result
+    c0 = np.vstack([result.points_px(), np.array([[r.x, r.y] for r in touching]).reshape(-1, 2)])
+    r0 = np.concatenate([result.diameters_px() / 2.0, [r.diameter_px / 2.0 for r in touching]])
+    fit = _fit_profile(sig, c0, r0, zero_level=zero_level, inside=inside, others_xy=cand_c, others_r=cand_r)
+    nb = len(result.bbs)
+    ok_nb = fit["ok"][:nb]
+    chi_ref = float(np.median(fit["chi"][:nb][ok_nb])) if np.any(ok_nb) else math.nan
+    # where the BB model fits most of the image's BBs, a shadow it fits much worse, or not at all,
+    # has something else in its window (a screw's edge, a body edge): its centre is not trusted.
+    # Where it fits few, the image is unlike the model and every BB keeps its centroid (flagged).
+    n_ok = int(np.count_nonzero(ok_nb))
+    model_holds = n_ok >= 5 and n_ok >= 0.5 * nb
+    lim = MISFIT_RATIO * np.maximum(chi_ref, MODEL_ERROR_FRACTION * np.abs(fit["amp"][:nb]))
+    misfit = ok_nb & (fit["chi"][:nb] > lim) if model_holds else np.zeros(nb, bool)
+    failed = ~ok_nb if model_holds else np.zeros(nb, bool)
+    bbs = []
+    rejected = [r for r in result.rejected if r.reason != "touching another blob"]
+    for i, b in enumerate(result.bbs):
+        if misfit[i] or failed[i]:
+            x, y = (fit["centre"][i] if misfit[i] else (b.x, b.y))
+            rejected.append(Rejection(x=float(x), y=float(y), reason="irregular" if misfit[i] else "did not converge",
+                                      diameter_px=b.diameter_px, snr=b.snr))
+            continue
+        if fit["ok"][i]:
+            b = b.model_copy(update={"x": float(fit["centre"][i, 0]), "y": float(fit["centre"][i, 1]),
+                                     "centre_method": "fit"})
+        bbs.append(b)
+    if touching:
+        # every candidate's radius: the fitted one where there is a fit, else the half-maximum one
+        # scaled to the geometric radius (it runs up to 10 % high)
+        fc, fr = fit["centre"], np.where(fit["ok"], fit["radius"], r0)
+        for j, r in enumerate(touching):
+            i = nb + j
+            near_fit = np.hypot(*(fc - fc[i]).T)
+            near_cand = np.hypot(*(cand_c - c0[i]).T)
+            own = np.argmin(near_cand) if len(near_cand) else -1
+            gaps_fit = np.delete(near_fit - fr - fr[i], i)
+            # candidates that were not fitted (rejected for another reason, or weak)
+            unfitted = np.ones(len(cand_c), bool)
+            if own >= 0:
+                unfitted[own] = False
+            for k in range(len(fc)):
+                unfitted &= np.hypot(*(cand_c - fc[k]).T) > 0.5 * fr[k]
+            gaps_cand = (near_cand - cand_r / 1.1 - fr[i])[unfitted]
+            gap = min(gaps_fit.min(initial=math.inf), gaps_cand.min(initial=math.inf))
+            good = bool(fit["ok"][i]) and math.isfinite(chi_ref) and fit["chi"][i] <= TOUCH_MISFIT_RATIO * chi_ref
+            if good and gap >= TOUCH_GAP_PX:
+                k = own
+                peak = float(ref["peak"][fin][k])
+                bbs.append(Detection(
+                    x=float(fc[i, 0]), y=float(fc[i, 1]), diameter_px=float(r.diameter_px), contrast=peak,
+                    snr=float(r.snr), roundness=float(ref["roundness"][fin][k]),
+                    fit_residual=float(ref["fit_rms"][fin][k] / max(abs(peak), 1e-12)),
+                    shape_excess=0.0,
+                    field_distance_px=float(result.field.inside_distance_px(fc[i:i + 1], result.shape)[0]),
+                    centre_method="fit",
+                ))
+            else:
+                rejected.append(r)
+    bbs.sort(key=lambda b: (b.y, b.x))
+    rejected.sort(key=lambda r: (r.y, r.x))
+    return result.model_copy(update={"bbs": bbs, "rejected": rejected})
+
+
+def _classify(
+    ref, img, sig_img, field, shape, pol, pol_source, drange, s, noise_ov, *,
+    snr_min, roundness_min, shape_excess_max, edge_margin_px, min_fraction,
+) -> DetectionResult:
+    h, w = shape
+    dmin, dmax = drange
+    c = ref["centre"]
+    R = ref["radius"]
+    peak = ref["peak"]
+    sd = np.maximum(ref["noise"], 1e-6 * np.abs(peak) + 1e-12)
+    snr = ref["peak_abs"] / np.maximum(ref["noise_abs"], 1e-6 * np.abs(ref["peak_abs"]) + 1e-12)
+    diam = 2.0 * R
+    fdist = field.inside_distance_px(np.where(np.isfinite(c), c, ref["start"]), shape)
+    fit = ref["fit_rms"] / np.maximum(np.abs(peak), 1e-12)
+    excess = np.sqrt(np.maximum(ref["fit_rms"] ** 2 - sd**2, 0.0)) / np.maximum(np.abs(peak), 1e-12)
+    moved = np.hypot(*(c - ref["start"]).T)
+    # saturation: the BB's core sits at the image's extreme value (clipped)
+    vext = float(sig_img.max())
+    sat_frac = _core_fraction_at(ref["patch"], ref["rho"], R, vext)
+
+    n = len(c)
+    reason: list[str | None] = [None] * n
+    finite = np.all(np.isfinite(c), axis=1)
+    # candidates with less than half the contrast a BB needs are noise, not blobs: not reported
+    noise_only = ~(np.isfinite(snr) & (snr >= 0.5 * snr_min))
+    for i in range(n):
+        if noise_only[i]:
+            reason[i] = "noise"
+        elif fdist[i] < 0:
+            reason[i] = "outside field"
+        elif fdist[i] < R[i] + edge_margin_px:
+            reason[i] = "at field edge"
+        elif not finite[i] or not ref["ok"][i] or moved[i] > max(R[i], 3.0):
+            reason[i] = "did not converge"
+        elif sat_frac[i] > 0.25:
+            reason[i] = "saturated"
+        elif ref["roundness"][i] < roundness_min:  # before contrast: a screw crossing the
+            reason[i] = "elongated"  # background annulus loses contrast but stays elongated
+        elif snr[i] < snr_min or peak[i] < min_fraction:  # (a faint blob in a clean image)
+            reason[i] = "low contrast"
+        elif not (0.75 * dmin <= diam[i] <= 1.25 * dmax):
+            reason[i] = "wrong size"
+    # centre distances between all candidates (NaN for a lost centre: never close)
+    dmat = np.hypot(c[:, None, 0] - c[None, :, 0], c[:, None, 1] - c[None, :, 1])
+    # duplicates: two candidates that converged onto one blob
+    alive = [i for i in range(n) if reason[i] is None]
+    alive.sort(key=lambda i: (-snr[i], i))
+    kept: list[int] = []
+    dup: set[int] = set()
+    for i in alive:
+        if kept and np.any(dmat[i, kept] < 0.5 * np.maximum(R[i], R[kept])):
+            dup.add(i)
+        else:
+            kept.append(i)
+    # touching: any other blob of real contrast (accepted or not) closer than the radii allow
+    strong = finite & (snr >= snr_min) & ref["ok"] & (moved <= np.maximum(R, 3.0))
+    strong[list(dup)] = False
+    # R runs ~5-10 % above the geometric radius (half-maximum estimate); a neighbour's shadow
+    # closer than this reaches into the centroid window
+    near = dmat < 1.05 * (R[:, None] + R[None, :]) + 1.0
+    np.fill_diagonal(near, False)
+    touching = {a for a in kept if np.any(near[a] & strong)}
+    for i in kept:
+        if i in touching:
+            reason[i] = "touching another blob"
+        elif excess[i] > shape_excess_max:
+            reason[i] = "irregular"
+
+    bbs: list[Detection] = []
+    rejected: list[Rejection] = []
+    for i in range(n):
+        if i in dup or reason[i] == "noise":
+            continue
+        x, y = float(c[i, 0]), float(c[i, 1])
+        if reason[i] is None:
+            bbs.append(Detection(
+                x=x, y=y, diameter_px=float(diam[i]), contrast=float(peak[i]), snr=float(snr[i]),
+                roundness=float(ref["roundness"][i]), fit_residual=float(fit[i]),
+                shape_excess=float(excess[i]), field_distance_px=float(fdist[i]),
+            ))
+        else:
+            if not finite[i]:
+                x, y = float(ref["start"][i, 0]), float(ref["start"][i, 1])
+            rejected.append(Rejection(
+                x=x, y=y, reason=reason[i],
+                diameter_px=float(diam[i]) if math.isfinite(diam[i]) else None,
+                snr=float(snr[i]) if math.isfinite(snr[i]) else None,
+            ))
+    bbs.sort(key=lambda b: (b.y, b.x))
+    rejected.sort(key=lambda r: (r.y, r.x))
+    return DetectionResult(
+        shape=(h, w), polarity=pol, polarity_source=pol_source, field=field,
+        diameter_px_range=(float(dmin), float(dmax)), downsample=s, noise=float(noise_ov * s),
+        bbs=bbs, rejected=rejected,
+    )
+
+
+#: shadows closer than this (fitted radii) are touching: their blurred rims overlap
+TOUCH_GAP_PX = 1.0
+
+#: an accepted BB whose fit's weighted RMS residual exceeds this multiple of the median over the
+#: image's accepted BBs is rejected as "irregular" (its window holds something the BB model does
+#: not: a screw's or a body's edge). On the 72 tuning renders, 2.0 cost up to 1.6 % recall with
+#: distractors for no better RMS than 2.5; without the rule such BBs went out 0.1-0.2 px off
+MISFIT_RATIO = 2.5
+
+#: ... and over this fraction of its own contrast (in the fit's noise units) times the same
+#: ratio: the BB model's own misfit on a clean shadow (noise-free renders: 99th percentile 0.8 %),
+#: which would make every BB of a very clean image "irregular" against a median near zero
+MODEL_ERROR_FRACTION = 0.01
+
+#: a touching candidate is kept only when its fit is within this multiple of that median
+TOUCH_MISFIT_RATIO = 1.5
