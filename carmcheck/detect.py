@@ -9,9 +9,10 @@ Pure: arrays in, pydantic out. The pipeline (:func:`detect_bbs`):
    the rest is the field, described as a circle when a circle fits its edge, else as a polygon.
 3. **Polarity** (``auto``): the sign of the strongest blob-sized extrema of a difference of
    Gaussians inside the field (metal BBs are the most compact strong features of the image).
-4. **Candidates**: scikit-image ``blob_log`` on a block-mean downsampled, noise-normalised copy,
-   over the sigma range implied by ``diameter_px_range``, without its pruning (a large-scale
-   response around a small BB would swallow the BB's own blob). Each blob's scale and position
+4. **Candidates**: scikit-image ``blob_dog`` (scales ``DOG_RATIO`` apart) on a block-mean
+   downsampled, noise-normalised copy, over the sigma range implied by ``diameter_px_range``,
+   without its pruning (a large-scale response around a small BB would swallow the BB's own
+   blob). Each blob's scale and position
    are re-picked by contrast over smaller scales and one-step shifts; blobs the trials put on
    one spot are merged; weak ones (a tenth of the 5th strongest contrast, step edges, a small
    fraction of the local fluence) are dropped. Each start gets a sub-pixel overview centroid and
@@ -81,6 +82,10 @@ from carmcheck.detection.models import (
 from carmcheck.detection.refine import _ROUND_FREEZE, _refine
 from carmcheck.errors import InputError
 from carmcheck.threads import single_threaded
+
+#: scale step of the candidates' difference of Gaussians (scikit-image ``blob_dog``): 1.6 found
+#: the same BBs as ``blob_log`` with 1.5 steps on 264 tuning renders, in 0.88x the detection time
+DOG_RATIO = 1.6
 
 __all__ = [
     "FieldMask",
@@ -208,7 +213,7 @@ def detect_bbs(
         Blank or saturated image, or an impossible diameter range.
     """
     from scipy import ndimage as ndi
-    from skimage.feature import blob_log
+    from skimage.feature import blob_dog
 
     pixels = np.asarray(pixels)
     _check_image(pixels)
@@ -270,18 +275,20 @@ def detect_bbs(
         )
         idx = ndi.distance_transform_edt(~core, return_distances=False, return_indices=True)
         norm = np.where(core, norm, smooth[idx[0], idx[1]])
-    num_sigma = int(min(12, max(4, math.ceil(math.log(sig_hi / sig_lo) / math.log(1.5)) + 1)))
-    # threshold on the scale-normalised LoG, in noise units of its response at the smallest scale
-    # and never below 2 % of the field's grey range (noise-free or very clean images)
+    # threshold on the scale-normalised response, in noise units of the LoG's at the smallest
+    # scale and never below 2 % of the field's grey range (noise-free or very clean images)
     in_vals = norm[ov_inside]
     range_n = float(np.subtract(*np.percentile(in_vals, [99.5, 0.5]))) if in_vals.size else 0.0
     thr = max(_log_noise(sig_lo) * 5.0, 0.02 * range_n)
-    blobs = blob_log(
-        norm.astype(np.float32), min_sigma=sig_lo, max_sigma=sig_hi, num_sigma=num_sigma,
+    blobs = blob_dog(
+        norm.astype(np.float32), min_sigma=sig_lo, max_sigma=sig_hi, sigma_ratio=DOG_RATIO,
         # overlap=1.0: no pruning. The top scale answers background structure around a small BB
         # and its blob would swallow the BB's own; duplicates of one BB merge after refinement
         threshold=thr, overlap=1.0, exclude_border=False,
     )
+    if len(blobs):
+        # a difference of the Gaussians at sigma and DOG_RATIO sigma is the LoG between them
+        blobs[:, 2] *= math.sqrt(DOG_RATIO)
     zero_level = None
     if background == "multiplicative":
         z = field.unexposed_level
@@ -295,7 +302,7 @@ def detect_bbs(
         # metal BBs are among the strongest compact features of a phantom image: candidates with
         # a tenth of the contrast of the 5th strongest are anatomy or noise, not BBs (a tenth, not
         # more: screws and clips are denser than the BBs and may hold the top five places)
-        # blob_log can pick too large a scale for a small BB on a dark patch of anatomy: take the
+        # the blob filter can pick too large a scale for a small BB on a dark patch of anatomy: take the
         # scale (down to the smallest searched) at which the blob has most contrast
         # (a centre found at the wrong scale may be off by an overview pixel or two)
         best = _overview_contrast(norm, blobs)
