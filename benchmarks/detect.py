@@ -192,7 +192,7 @@ def main() -> None:
                     e = np.asarray(a["err"])
                     rms = float(np.sqrt(np.mean(e**2))) if e.size else float("nan")
                     p95 = float(np.percentile(e, 95)) if e.size else float("nan")
-                    row = [cond, name, f"{rms:.3f}", f"{p95:.3f}", f"{100 * a['found'] / max(a['usable'], 1):.1f}%",
+                    row = [cond, name, f"{rms:.4f}", f"{p95:.3f}", f"{100 * a['found'] / max(a['usable'], 1):.1f}%",
                            str(a["false"])]
                     if name == "carmcheck":
                         pooled.setdefault(dose, []).extend(a["err"])

@@ -9,8 +9,9 @@ Each render is a phantom of 24 BB pairs (2 + 2 mm and 2 + 4 mm steel, in the bun
 acrylic body, AP view of the fleet geometry, 1024 x 1024, default and quarter dose, no
 distractors), the two shadows of a pair placed at a chosen edge-to-edge gap (-0.3 to 8 px, the
 gap measured between the projected geometric shadows). Per gap band it prints how many BBs were
-kept (accepted within 2 px of the truth), their RMS and largest error, and the rejection reasons
-of the others. The renderer calls two shadows with a gap of 1 px or less "overlapped"; the
+kept (accepted within 2 px of the truth), their RMS and largest error, the rejection reasons of
+the others, and how many kept BBs the matcher gave an id (it leaves out BBs whose shadows touch
+under the matched pose). The renderer calls two shadows with a gap of 1 px or less "overlapped"; the
 detector rejects a pair whose fitted shadows leave less than ``TOUCH_GAP_PX`` between them.
 """
 
@@ -29,6 +30,7 @@ import numpy as np  # noqa: E402
 from carmcheck.detect import detect_bbs  # noqa: E402
 from carmcheck.fleet import NOMINAL_F_PX, Placement, view_pose  # noqa: E402
 from carmcheck.geometry import intrinsics  # noqa: E402
+from carmcheck.match import match_bbs  # noqa: E402
 from carmcheck.phantom import BB, Phantom, default_phantom  # noqa: E402
 from carmcheck.render import RenderSettings, render  # noqa: E402
 
@@ -60,12 +62,15 @@ def main() -> None:
     K = intrinsics(NOMINAL_F_PX["AP"], 511.5, 511.5)
     print(f"# {args.images} renders per dose, 24 pairs each")
     for dose in (3000.0, 750.0):
-        rows = []  # (gap px, error px or nan, reason)
+        rows = []  # (gap px, error px or nan, reason, given an id)
         for k in range(args.images):
             rng = np.random.default_rng(600 + k)
-            r = render(pair_phantom(rng, R, t), K, R, t, settings=RenderSettings(dose=dose), rng=rng)
+            ph = pair_phantom(rng, R, t)
+            r = render(ph, K, R, t, settings=RenderSettings(dose=dose), rng=rng)
             det = detect_bbs(r.image.astype(np.float32), diameter_px_range=(10.46, 39.96))
             P = det.points_px()
+            m = match_bbs(P, ph, K, diameters_px=det.diameters_px(), view_hint="AP", image_shape=r.image.shape)
+            ids = m.ids if m.ok else [None] * len(P)
             T = r.truth.points_px()
             D = np.array([b.diameter_px for b in r.truth.bbs])
             for q in range(0, len(T), 2):
@@ -75,10 +80,12 @@ def main() -> None:
                         continue
                     d = np.hypot(*(P - T[j]).T) if len(P) else np.array([np.inf])
                     why = [x.reason for x in det.rejected if np.hypot(x.x - T[j][0], x.y - T[j][1]) < 2]
-                    rows.append((gap, float(d.min()) if d.min() < 2 else np.nan, why[0] if why else "not reported"))
+                    kept = d.min() < 2
+                    rows.append((gap, float(d.min()) if kept else np.nan, why[0] if why else "not reported",
+                                 kept and ids[int(np.argmin(d))] == r.truth.bbs[j].id))
         print(f"\n## dose {int(dose)}\n")
-        print("| gap px | BBs | kept | RMS px | max px | rejected as |")
-        print("| --- | --- | --- | --- | --- | --- |")
+        print("| gap px | BBs | kept | RMS px | max px | rejected as | kept and given an id |")
+        print("| --- | --- | --- | --- | --- | --- | --- |")
         for lo, hi in BANDS:
             sel = [x for x in rows if lo <= x[0] < hi]
             if not sel:
@@ -86,7 +93,8 @@ def main() -> None:
             e = np.array([x[1] for x in sel if np.isfinite(x[1])])
             why = Counter(x[2] for x in sel if not np.isfinite(x[1]))
             print(f"| {lo:g} to {hi:g} | {len(sel)} | {len(e)} | " + (f"{np.sqrt(np.mean(e**2)):.3f} | {e.max():.3f}" if len(e) else "- | -")
-                  + " | " + ", ".join(f"{n} {w}" for w, n in why.most_common()) + " |", flush=True)
+                  + " | " + ", ".join(f"{n} {w}" for w, n in why.most_common())
+                  + f" | {sum(x[3] for x in sel)} |", flush=True)
 
 
 if __name__ == "__main__":
