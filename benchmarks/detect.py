@@ -111,6 +111,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--images", type=int, default=None)
     ap.add_argument("--crlb", action="store_true", help="also print the Cramer-Rao bound of the centres")
+    ap.add_argument("--seed-base", type=int, default=None,
+                    help="render another seed set (the tuning sets: 7000 with 3 images, 8000 with 6, 9700 and 9800 "
+                         "with 12) instead of the held-out one")
     ap.add_argument("--passes", type=int, default=3,
                     help="time detect + match this many times per image and keep the least (the shared "
                          "machine's speed drifts by ~10 %% within minutes); the first pass is reported too")
@@ -134,7 +137,8 @@ def main() -> None:
     for dose in (3000.0, 750.0):
         for distractors in (0, 6):
             for tilt in (0.0, 15.0):
-                rng = np.random.default_rng(int(dose) * 100 + distractors * 10 + int(tilt))
+                seed = int(dose) * 100 if args.seed_base is None else args.seed_base + int(dose) // 10
+                rng = np.random.default_rng(seed + distractors * 10 + int(tilt))
                 acc = {m: {"err": [], "found": 0, "usable": 0, "false": 0} for m in ("carmcheck", "blob_log", "SimpleBlobDetector")}
                 fm = matched = refused = 0
                 n_touch, n_touch_det, passed_err = 0, 0, []
