@@ -84,7 +84,8 @@ from carmcheck.errors import InputError
 from carmcheck.threads import single_threaded
 
 #: scale step of the candidates' difference of Gaussians (scikit-image ``blob_dog``): 1.6 found
-#: the same BBs as ``blob_log`` with 1.5 steps on 264 tuning renders, in 0.88x the detection time
+#: the same BBs as ``blob_log`` with 1.5 steps on 264 tuning renders (22 against 21 misses of
+#: 9 015), in 0.88x the detection time
 DOG_RATIO = 1.6
 
 __all__ = [

@@ -193,7 +193,8 @@ def _overview_start(norm: np.ndarray, blobs: np.ndarray, r_floor: float, *, roun
 
 
 def _log_noise(sigma: float) -> float:
-    """Std of sigma^2 * LoG of unit white noise at ``sigma`` (blob_log's response)."""
+    """Std of sigma^2 * LoG of unit white noise at ``sigma`` (the scale-normalised response that
+    ``blob_dog`` approximates)."""
     from scipy import ndimage as ndi
 
     n = int(math.ceil(4 * sigma)) * 2 + 1
