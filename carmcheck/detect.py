@@ -80,6 +80,7 @@ from carmcheck.detection.models import (
     Rejection,
 )
 from carmcheck.detection.refine import _ROUND_FREEZE, _refine
+from carmcheck.detection.response import estimate_response, linearise
 from carmcheck.errors import InputError
 from carmcheck.threads import single_threaded
 
@@ -165,6 +166,7 @@ def detect_bbs(
     max_iter: int = 12,
     background: Literal["multiplicative", "additive"] = "multiplicative",
     min_fraction: float = 0.12,
+    response: Literal["auto", "linear"] = "auto",
 ) -> DetectionResult:
     """Detect BBs and refine their centres to sub-pixel accuracy.
 
@@ -203,6 +205,10 @@ def detect_bbs(
         With the multiplicative model, candidates that remove less than this fraction of the
         local fluence on the overview (anatomy, tissue edges) are dropped before refinement and
         not reported. Steel BBs of 1.5-4 mm remove 30-80 %.
+    response : {"auto", "linear"}
+        ``auto`` (multiplicative model only): a white knee of the response is measured from the
+        image's noise (:func:`carmcheck.detection.response.estimate_response`) and undone before
+        refinement; the result's ``response`` says what was found. ``linear``: taken as linear.
 
     Returns
     -------
@@ -218,6 +224,8 @@ def detect_bbs(
 
     pixels = np.asarray(pixels)
     _check_image(pixels)
+    if response not in ("auto", "linear"):
+        raise InputError(f"response {response!r} is not one of auto, linear")
     dmin, dmax = (float(v) for v in diameter_px_range)
     if not (math.isfinite(dmin) and math.isfinite(dmax) and 2.0 <= dmin <= dmax):
         raise InputError(
@@ -365,6 +373,21 @@ def detect_bbs(
             shape=(h, w), polarity=pol, polarity_source=pol_source, field=field,
             diameter_px_range=(dmin, dmax), downsample=s, noise=float(noise_ov * s), bbs=[], rejected=[],
         )
+    # a white knee in the video chain flattens the BBs' rims on bright backgrounds unevenly: found
+    # in the noise and undone before refinement; clipped pixels take no part in the fits
+    curve, clipped = None, None
+    if zero_level is not None and response == "auto":
+        usable = field.shrunk_mask((h, w), 3.0) if field.kind != "full" else None
+        dlev = zero_level - sig_img
+        curve = estimate_response(dlev, usable)
+        if curve is not None:
+            dlev, clipped = linearise(dlev, curve)
+            sig_img = zero_level - dlev
+            # (grey level = sign (zero_level - level): the image's own units, for reports)
+            curve = curve.model_copy(update={
+                "knee_grey_level": float(sign * (zero_level - curve.knee_level)),
+                "clipped_grey_level": float(sign * (zero_level - curve.clipped_above)),
+            })
     order = np.lexsort((blobs[:, 1], blobs[:, 0]))
     blobs = blobs[order]
     # the blob scale is coarse (steps of 1.5) and its centre an overview pixel: start from the
@@ -388,6 +411,8 @@ def detect_bbs(
     inside_px = None
     if field.kind != "full":
         inside_px = field.shrunk_mask((h, w), 3.0)
+    if clipped is not None and clipped.any():
+        inside_px = ~clipped if inside_px is None else inside_px & ~clipped
     ref = _refine(
         sig_img, np.column_stack([cx0, cy0]), r0, max_iter=max_iter, zero_level=zero_level, inside=inside_px,
         round_freeze=min(_ROUND_FREEZE, 0.8 * roundness_min), round_ov=round_ov,
@@ -396,5 +421,7 @@ def detect_bbs(
         ref, img, sig_img, field, (h, w), pol, pol_source, (dmin, dmax), s, noise_ov,
         snr_min=snr_min, roundness_min=roundness_min, shape_excess_max=shape_excess_max,
         edge_margin_px=edge_margin_px, min_fraction=min_fraction if zero_level is not None else 0.0,
+        clipped=clipped,
     )
-    return _refit(result, ref, sig_img, zero_level=zero_level, inside=inside_px)
+    result = _refit(result, ref, sig_img, zero_level=zero_level, inside=inside_px)
+    return result.model_copy(update={"response": curve}) if curve is not None else result

@@ -250,10 +250,13 @@ def test_a_faint_blob_in_a_very_clean_image_is_low_contrast_not_a_bb():
                settings=RenderSettings(dose=300000.0))
     img = r.image.astype(np.float32)
     tree = cKDTree(r.truth.points_px())
-    det = D.detect_bbs(img, diameter_px_range=(10.46, 39.96))
+    # (response="linear": the case was found before the white knee was undone, which moves it)
+    det = D.detect_bbs(img, diameter_px_range=(10.46, 39.96), response="linear")
     assert np.all(tree.query(det.points_px())[0] < 2.0), "every accepted detection is a BB"
     assert all(b.contrast >= 0.12 for b in det.bbs)
-    loose = D.detect_bbs(img, diameter_px_range=(10.46, 39.96), min_fraction=0.0)
+    auto = D.detect_bbs(img, diameter_px_range=(10.46, 39.96))
+    assert np.all(tree.query(auto.points_px())[0] < 2.0)
+    loose = D.detect_bbs(img, diameter_px_range=(10.46, 39.96), min_fraction=0.0, response="linear")
     far = tree.query(loose.points_px())[0] >= 2.0
     assert far.sum() >= 1  # the case is real: without the floor the faint blob is passed on
     assert all(b.contrast < 0.12 for b, f in zip(loose.bbs, far) if f)

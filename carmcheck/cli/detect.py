@@ -166,6 +166,7 @@ def detect_command(
             for k, b in enumerate(det.bbs)
         ],
         rejected=[RejectedBlob(x=r.x, y=r.y, reason=r.reason) for r in det.rejected],
+        response=None if det.response is None else det.response.model_dump(mode="json"),
         match=match, notes=notes,
     )
     if json_out:
@@ -186,6 +187,10 @@ def detect_command(
     if match is not None:
         con.print(f"matched {match.matched} of {len(ph.bbs)} BBs of {ph.name!r}, RMS {match.rms_px:.2f} px"
                   + (f"; missing {', '.join(match.missing)}" if match.missing else ""))
+    if det.response is not None:
+        rc = det.response
+        con.print(f"response: white knee from grey level {rc.knee_grey_level:.0f}, undone (measured from the "
+                  f"image noise); pixels beyond {rc.clipped_grey_level:.0f} are clipped and not used")
     if det.rejected:
         counts: dict[str, int] = {}
         for r in det.rejected:

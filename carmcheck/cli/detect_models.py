@@ -55,5 +55,6 @@ class DetectOutput(BaseModel):
     f_guess_px: float
     bbs: list[DetectedBB]
     rejected: list[RejectedBlob]
+    response: dict | None = None
     match: MatchSummary | None
     notes: list[str]

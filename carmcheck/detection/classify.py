@@ -27,6 +27,13 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
     fin = np.all(np.isfinite(ref["centre"]), axis=1)
     cand_c = ref["centre"][fin]
     cand_r = ref["radius"][fin]
+    # the neighbours masked out of each fit: a candidate whose refinement ran away (a blob on a
+    # clipped or structured background) is masked where it was found, not where it ran to (it
+    # once ran onto a BB and masked the BB's own shadow: 1.1 px off)
+    if "r0" in ref:
+        ran = np.hypot(*(cand_c - ref["start"][fin]).T) > np.maximum(cand_r, 3.0)
+        cand_c = np.where(ran[:, None], ref["start"][fin], cand_c)
+        cand_r = np.where(ran, ref["r0"][fin], cand_r)
     touching = [r for r in result.rejected if r.reason == "touching another blob"]
     if not result.bbs and not touching:
         return result
@@ -44,9 +51,16 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
     lim = MISFIT_RATIO * np.maximum(chi_ref, MODEL_ERROR_FRACTION * np.abs(fit["amp"][:nb]))
     misfit = ok_nb & (fit["chi"][:nb] > lim) if model_holds else np.zeros(nb, bool)
     failed = ~ok_nb if model_holds else np.zeros(nb, bool)
+    # a neighbour's shadow over a good part of the BB's own disc: the two overlap, and what is
+    # left of the BB cannot place it
+    swallowed = fit["swallowed"][:nb] > SWALLOWED_MAX
     bbs = []
     rejected = [r for r in result.rejected if r.reason != "touching another blob"]
     for i, b in enumerate(result.bbs):
+        if swallowed[i]:
+            rejected.append(Rejection(x=b.x, y=b.y, reason="touching another blob", diameter_px=b.diameter_px,
+                                      snr=b.snr))
+            continue
         if misfit[i] or failed[i]:
             x, y = (fit["centre"][i] if misfit[i] else (b.x, b.y))
             rejected.append(Rejection(x=float(x), y=float(y), reason="irregular" if misfit[i] else "did not converge",
@@ -95,7 +109,7 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
 
 def _classify(
     ref, img, sig_img, field, shape, pol, pol_source, drange, s, noise_ov, *,
-    snr_min, roundness_min, shape_excess_max, edge_margin_px, min_fraction,
+    snr_min, roundness_min, shape_excess_max, edge_margin_px, min_fraction, clipped=None,
 ) -> DetectionResult:
     h, w = shape
     dmin, dmax = drange
@@ -118,8 +132,14 @@ def _classify(
     finite = np.all(np.isfinite(c), axis=1)
     # candidates with less than half the contrast a BB needs are noise, not blobs: not reported
     noise_only = ~(np.isfinite(snr) & (snr >= 0.5 * snr_min))
+    # a dark blob on a background the video chain clipped white (see detection.response): its
+    # background is unknown, so is its contrast; reported, never measured
+    on_clipped = _on_clipped(clipped, np.where(np.isfinite(c), c, ref["start"]),
+                             np.where(np.isfinite(R), R, 0.5 * dmin))
     for i in range(n):
-        if noise_only[i]:
+        if on_clipped[i]:
+            reason[i] = "saturated"
+        elif noise_only[i]:
             reason[i] = "noise"
         elif fdist[i] < 0:
             reason[i] = "outside field"
@@ -206,3 +226,33 @@ MODEL_ERROR_FRACTION = 0.01
 
 #: a touching candidate is kept only when its fit is within this multiple of that median
 TOUCH_MISFIT_RATIO = 1.5
+
+#: an accepted BB whose own disc a neighbour's mask covers over this fraction is "touching
+#: another blob" (a real touching pair covers a few % of the rim: the gap test decides those)
+SWALLOWED_MAX = 0.25
+
+
+def _on_clipped(clipped: np.ndarray | None, c: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Candidates whose ring (R + 1 to R + 4 px) is mostly clipped and whose centre is not, (N,) bool.
+
+    Parameters
+    ----------
+    clipped : (H, W) bool ndarray or None
+        Pixels too bright to linearise (None: none).
+    c : (N, 2) ndarray
+        Centres (x, y), px.
+    R : (N,) ndarray
+        Radii, px.
+    """
+    n = len(c)
+    if clipped is None or n == 0 or not clipped.any():
+        return np.zeros(n, bool)
+    h, w = clipped.shape
+    ang = np.linspace(0.0, 2.0 * math.pi, 32, endpoint=False)
+    rad = R[:, None, None] + np.array([1.0, 2.5, 4.0])[None, :, None]
+    xs = np.clip(np.rint(c[:, 0, None, None] + rad * np.cos(ang)), 0, w - 1).astype(np.int64)
+    ys = np.clip(np.rint(c[:, 1, None, None] + rad * np.sin(ang)), 0, h - 1).astype(np.int64)
+    ring = clipped[ys, xs].reshape(n, -1).mean(axis=1)
+    cx = np.clip(np.rint(c[:, 0]), 0, w - 1).astype(np.int64)
+    cy = np.clip(np.rint(c[:, 1]), 0, h - 1).astype(np.int64)
+    return (ring > 0.5) & ~clipped[cy, cx]

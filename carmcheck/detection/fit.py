@@ -97,15 +97,15 @@ def _fit_profile(
     Returns
     -------
     dict with centre (N, 2), radius, sigma, k, ok (finite, moved < 1.5 px, positive primary),
-    chi (weighted RMS residual) and amp (the primary the BB removes at its centre, in the units
-    of chi), all (N,).
+    chi (weighted RMS residual), amp (the primary the BB removes at its centre, in the units
+    of chi) and swallowed (the fraction of the BB's own disc a neighbour's mask covers), all (N,).
     """
     n = len(c0)
     half_of = np.ceil(FIT_WINDOW * np.asarray(r0) + 4.0).astype(int)
     cls = np.ceil(half_of / 4.0).astype(int) * 4
     out = {"centre": np.array(c0, dtype=float, copy=True), "radius": np.array(r0, dtype=float, copy=True),
            "sigma": np.full(n, np.nan), "k": np.full(n, np.nan), "ok": np.zeros(n, bool),
-           "chi": np.full(n, np.nan), "amp": np.full(n, np.nan)}
+           "chi": np.full(n, np.nan), "amp": np.full(n, np.nan), "swallowed": np.zeros(n)}
     # one group per window size, a size within 20 % of a larger group's joining it (a group's
     # fixed cost exceeds fitting a few BBs in a slightly larger window)
     groups = []
@@ -325,6 +325,10 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         hit = np.zeros_like(m)
         np.logical_or.at(hit, pi, covered)
         m &= ~hit
+        own = dx0 * dx0 + dy0 * dy0 <= (r0 * r0)[:, None]
+        swallowed = np.count_nonzero(hit & own, axis=1) / np.maximum(np.count_nonzero(own, axis=1), 1)
+    else:
+        swallowed = np.zeros(n)
     # background basis: cubic a(p), A (M, na); parameter order: x, y, R, sigma, k, the na
     # background terms, S; "V" rows: x, y, R, sigma, k, S
     na = A.shape[1]
@@ -592,4 +596,5 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     amp = lin[:, 0] - lin[:, na]
     if zero_level is not None:
         amp = amp / np.sqrt(np.maximum(lin[:, 0], 1e-12))
-    return {"centre": centre, "radius": R, "sigma": sg, "k": k, "ok": ok, "chi": chi, "amp": amp}
+    return {"centre": centre, "radius": R, "sigma": sg, "k": k, "ok": ok, "chi": chi, "amp": amp,
+            "swallowed": swallowed}

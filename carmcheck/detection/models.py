@@ -105,6 +105,29 @@ class FieldMask(BaseModel):
         return np.ones((h, w), bool)
 
 
+class ResponseCurve(BaseModel):
+    """The detector's white compression (a soft knee), measured from the image's noise.
+
+    Levels are fluence-like (more X-rays = higher: the image for dark-BB polarity, its mirror
+    about the zero-signal level for bright). Above ``knee_level`` the measured level is
+    ``knee + room tanh((v - knee) / room)`` of the linear level ``v``; below it the response is
+    linear and untouched.
+    """
+
+    model_config = ConfigDict(frozen=True)
+
+    knee_level: float = Field(description="level where the response starts to compress")
+    knee_room: float = Field(description="the knee's room: the measured level tends to knee + room")
+    clipped_above: float = Field(
+        description="level from which the response is too flat to linearise: such pixels are not used"
+    )
+    misfit: float = Field(description="RMS misfit of the knee to the measured noise ratios (0 = exact)")
+    noise_alpha: float = Field(description="slope of the linear range's noise variance against level (relative)")
+    noise_beta: float = Field(description="its intercept (relative)")
+    knee_grey_level: float | None = Field(None, description="knee_level as the image's grey level")
+    clipped_grey_level: float | None = Field(None, description="clipped_above as the image's grey level")
+
+
 class Detection(BaseModel):
     """One accepted BB: sub-pixel centre and quality figures."""
 
@@ -156,6 +179,9 @@ class DetectionResult(BaseModel):
     noise: float = Field(description="robust pixel noise inside the field, image units")
     bbs: list[Detection]
     rejected: list[Rejection]
+    response: ResponseCurve | None = Field(
+        None, description="white compression found in the noise and undone before refinement (None: linear)"
+    )
 
     def points_px(self) -> np.ndarray:
         """Accepted centres, (N, 2) ndarray (x, y)."""

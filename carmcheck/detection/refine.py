@@ -92,6 +92,7 @@ def _refine(
                     out[k][i] = v[j]
             else:
                 out[k][idx] = v
+    out["r0"] = np.asarray(r0, dtype=float).copy()
     return out
 
 
