@@ -17,6 +17,10 @@ Pure: arrays in, pydantic out. The pipeline (:func:`detect_bbs`):
    one spot are merged; weak ones (a tenth of the 5th strongest contrast, step edges, a small
    fraction of the local fluence) are dropped. Each start gets a sub-pixel overview centroid and
    a half-maximum radius measured at no less than the smallest BB scale.
+4b. **Response** (multiplicative model, :mod:`carmcheck.detection.response`): a white knee of the
+   video chain, measured from the image's noise (photon transfer), is undone on the full-resolution
+   signal; pixels too flat to undo (clipped white) are excluded from every background and fit, and
+   a blob on a clipped background is rejected as "saturated".
 5. **Refinement** at full resolution, vectorised over candidates of similar size: a cubic
    background fitted to an annulus (two passes of one-sided outlier rejection: 2.5 sigma above,
    4 sigma below), then an intensity-weighted centroid of the background-subtracted signal
@@ -43,12 +47,14 @@ Pure: arrays in, pydantic out. The pipeline (:func:`detect_bbs`):
    shadows leave at least ``TOUCH_GAP_PX`` of background between them. A BB the model fits more
    than ``MISFIT_RATIO`` times worse than the image's median BB (a screw's or a body's edge in
    its window), and worse than that ratio times ``MODEL_ERROR_FRACTION`` of its own contrast (the
-   model's own misfit, which rules in a very clean image), is rejected as "irregular".
+   model's own misfit, which rules in a very clean image), is rejected as "irregular"; one whose
+   own disc a neighbour's mask covers over ``SWALLOWED_MAX`` as "touching another blob" (a
+   candidate whose refinement ran away is masked where it was found).
 
 The result is deterministic: no randomness, stable sorts, bbs ordered by (y, x).
 
 The stages live in :mod:`carmcheck.detection`: ``field`` (2), ``candidates`` (3-4), ``refine`` (5),
-``classify`` (6, and the rules applied to the fit), ``fit`` (7), with the result models in
+``response`` (4b), ``classify`` (6, and the rules applied to the fit), ``fit`` (7), with the result models in
 ``models`` and shared image operations in ``imageops``; this module is the pipeline.
 """
 
@@ -375,9 +381,9 @@ def detect_bbs(
         )
     # a white knee in the video chain flattens the BBs' rims on bright backgrounds unevenly: found
     # in the noise and undone before refinement; clipped pixels take no part in the fits
-    curve, clipped = None, None
+    curve, clipped, inside_px = None, None, None
     if zero_level is not None and response == "auto":
-        usable = field.shrunk_mask((h, w), 3.0) if field.kind != "full" else None
+        usable = inside_px = field.shrunk_mask((h, w), 3.0) if field.kind != "full" else None
         dlev = zero_level - sig_img
         curve = estimate_response(dlev, usable)
         if curve is not None:
@@ -408,8 +414,7 @@ def detect_bbs(
             diameter_px_range=(dmin, dmax), downsample=s, noise=float(noise_ov * s), bbs=[], rejected=[],
         )
     # background annuli use only pixels well inside the field (its edge is blurred)
-    inside_px = None
-    if field.kind != "full":
+    if inside_px is None and field.kind != "full":
         inside_px = field.shrunk_mask((h, w), 3.0)
     if clipped is not None and clipped.any():
         inside_px = ~clipped if inside_px is None else inside_px & ~clipped

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from carmcheck import detect as D
 from carmcheck.detection import candidates as candmod
@@ -260,3 +261,52 @@ def test_a_faint_blob_in_a_very_clean_image_is_low_contrast_not_a_bb():
     far = tree.query(loose.points_px())[0] >= 2.0
     assert far.sum() >= 1  # the case is real: without the floor the faint blob is passed on
     assert all(b.contrast < 0.12 for b, f in zip(loose.bbs, far) if f)
+
+
+def _runaway_onto(target_xy, radius_px):
+    """A _refine wrapper: the candidate farthest from ``target_xy`` 'runs away' onto a spot 0.8
+    radii from it with a large radius (as a blob on a clipped background once did)."""
+    orig = D._refine
+
+    def run(sig, c0, r0, **kw):
+        ref = orig(sig, c0, r0, **kw)
+        k = int(np.argmax(np.hypot(*(ref["centre"] - target_xy).T)))
+        ref["centre"][k] = np.asarray(target_xy) + [0.0, 0.8 * radius_px]
+        ref["radius"][k] = radius_px
+        return ref
+    return run
+
+
+def test_a_runaway_candidate_is_masked_where_it_was_found_not_over_a_bb(monkeypatch):
+    rng = np.random.default_rng(31)
+    centres = grid(n=4, step=110, start=120, rng=rng)
+    img = synth((512, 512), centres, np.full(len(centres), 8.0), rng=rng)
+    base = D.detect_bbs(img, diameter_px_range=(12.0, 20.0))
+    target = centres[5]
+    monkeypatch.setattr(D, "_refine", _runaway_onto(target, 26.0))
+    det = D.detect_bbs(img, diameter_px_range=(12.0, 20.0))
+    d, j = nearest(det, centres)
+    assert 5 in j.tolist()
+    d0, j0 = nearest(base, centres)
+    assert d[j.tolist().index(5)] == pytest.approx(d0[j0.tolist().index(5)], abs=0.01)
+
+
+def test_a_bb_whose_disc_a_neighbours_mask_covers_is_touching_not_measured(monkeypatch):
+    rng = np.random.default_rng(31)
+    centres = grid(n=4, step=110, start=120, rng=rng)
+    img = synth((512, 512), centres, np.full(len(centres), 8.0), rng=rng)
+    target = centres[5]
+    monkeypatch.setattr(D, "_refine", _runaway_onto(target, 26.0))
+    # the same runaway, trusted where it ran to (as before the fix): its mask covers the BB
+    orig_refit = classifymod._refit
+
+    def refit(result, ref, sig, **kw):
+        ref = dict(ref)
+        ref.pop("r0")  # (without the start radius the runaway is masked where it ran to)
+        return orig_refit(result, ref, sig, **kw)
+    monkeypatch.setattr(D, "_refit", refit)
+    det = D.detect_bbs(img, diameter_px_range=(12.0, 20.0))
+    d, j = nearest(det, centres)
+    assert 5 not in j.tolist()
+    near = [r for r in det.rejected if np.hypot(r.x - target[0], r.y - target[1]) < 2.0]
+    assert [r.reason for r in near] == ["touching another blob"]

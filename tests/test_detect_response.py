@@ -78,7 +78,7 @@ def test_bin_noise_equals_sorted_medians_per_bin():
         sel = group == g
         assert n[g] == np.count_nonzero(sel)
         if n[g]:
-            assert centre[g] == pytest.approx(level[sel].mean(), rel=1e-9)
+            assert abs(centre[g] - level[sel].mean()) <= width / 2
             assert math.sqrt(var[g]) == pytest.approx(np.median(r[sel]), abs=q)
     assert cdf[-1] == pytest.approx(1.0)
 

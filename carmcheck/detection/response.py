@@ -94,18 +94,18 @@ def _estimate(d: np.ndarray, usable: np.ndarray | None, *, stride: int = 2) -> t
     level = (c + nb) * 0.2
     nb *= -0.25
     nb += c
-    r = np.abs(nb, out=nb)
+    r = np.abs(nb, out=nb).ravel()
+    level = level.ravel()
+    keep = None
     if usable is not None:
-        keep = np.asarray(usable, bool)[1:-1:stride, 1:-1:stride][:hh, :ww]
-        r, level = r[keep], level[keep]
-    else:
-        r, level = r.ravel(), level.ravel()
-    if r.size < 16 * _BIN_MIN_PX:
+        keep = np.asarray(usable, bool)[1:-1:stride, 1:-1:stride][:hh, :ww].ravel()
+    if (r.size if keep is None else np.count_nonzero(keep)) < 16 * _BIN_MIN_PX:
         return None, "too few pixels"
-    lo, hi = float(level.min()), float(level.max())
+    lo = float(np.min(level, where=keep, initial=np.inf)) if keep is not None else float(level.min())
+    hi = float(np.max(level, where=keep, initial=-np.inf)) if keep is not None else float(level.max())
     if not hi > lo:
         return None, "flat image"
-    centre, n, var, _ = _bin_noise(level, r, lo, hi)
+    centre, n, var, _ = _bin_noise(level, r, lo, hi, keep=keep)
     have = (n >= _BIN_MIN_PX) & (centre > 0)
     if np.count_nonzero(have) < 6:
         return None, "too few levels"
@@ -173,19 +173,22 @@ def _estimate(d: np.ndarray, usable: np.ndarray | None, *, stride: int = 2) -> t
     ), ""
 
 
-def _bin_noise(level: np.ndarray, r: np.ndarray, lo: float, hi: float):
+def _bin_noise(level: np.ndarray, r: np.ndarray, lo: float, hi: float, *, keep: np.ndarray | None = None):
     """The median absolute residual of level bins, from a histogram (no sorting).
 
     Parameters
     ----------
     level, r : (M,) float ndarray
-        Samples' levels (within ``[lo, hi]``) and absolute noise residuals.
+        Samples' levels (within ``[lo, hi]`` where kept) and absolute noise residuals.
+    keep : (M,) bool ndarray, optional
+        The samples to use (all when None).
 
     Returns
     -------
     centre : (B,) ndarray
-        Mean level of each bin: ``_FINE_BINS`` equal bins over ``[lo, hi]``, consecutive ones
-        merged until they hold ``_BIN_MIN_PX`` samples (at most ``_MERGE`` of them).
+        Mean level of each bin, its samples counted at their fine bin's centre: ``_FINE_BINS``
+        equal bins over ``[lo, hi]``, consecutive ones merged until they hold ``_BIN_MIN_PX``
+        samples (at most ``_MERGE`` of them).
     n : (B,) int ndarray
         Samples per bin.
     var : (B,) ndarray
@@ -195,13 +198,23 @@ def _bin_noise(level: np.ndarray, r: np.ndarray, lo: float, hi: float):
         Cumulative fraction of the samples over the fine bins.
     """
     width = (hi - lo) / _FINE_BINS
-    fb = np.minimum(((level - lo) * np.float32(1.0 / width)).astype(np.int64), _FINE_BINS - 1)
-    q = max(float(np.median(r[::16])) / 16.0, 1e-6 * max(abs(hi), 1.0))
+    sub = r[::16] if keep is None else r[::16][keep[::16]]
+    q = max(float(np.median(sub)) / 16.0 if sub.size else 0.0, 1e-6 * max(abs(hi), 1.0))
     nq = 16 * 12  # (residuals beyond 12 medians share the top cell: they never move a median)
-    qi = np.minimum((r * np.float32(1.0 / q)).astype(np.int64), nq - 1)
-    hist = np.bincount(fb * nq + qi, minlength=_FINE_BINS * nq).reshape(_FINE_BINS, nq)
+    # one cell index per sample: fine level bin * nq + residual quantum; samples not kept go to
+    # an extra row that is dropped
+    fb = np.clip((level - np.float32(lo)) * np.float32(1.0 / width), np.float32(0.0), np.float32(_FINE_BINS - 1))
+    np.floor(fb, out=fb)
+    qf = np.minimum(r * np.float32(1.0 / q), np.float32(nq - 1))
+    np.floor(qf, out=qf)
+    fb *= np.float32(nq)
+    fb += qf
+    cell = fb.astype(np.intp)  # (bincount's own index type: no conversion copy)
+    if keep is not None:
+        cell[~keep] = _FINE_BINS * nq
+    hist = np.bincount(cell, minlength=(_FINE_BINS + 1) * nq)[:_FINE_BINS * nq].reshape(_FINE_BINS, nq)
     fn = hist.sum(axis=1)
-    fsum = np.bincount(fb, weights=level, minlength=_FINE_BINS)
+    fsum = fn * (lo + (np.arange(_FINE_BINS) + 0.5) * width)  # (levels at fine-bin centres)
     cuts = _merge_bins(fn)
     H = np.add.reduceat(hist, cuts, axis=0)
     n = H.sum(axis=1)
