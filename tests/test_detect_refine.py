@@ -23,6 +23,23 @@ def test_gram_of_monomials_equals_pair_products():
         np.testing.assert_allclose(via, direct, rtol=2e-6, atol=1e-6)
 
 
+def test_patch_basis_powers_equal_the_elementwise_ones():
+    # the basis takes the powers of the 2 half + 1 coordinate values and gathers them: the same
+    # values (bit for bit) as the powers of every pixel's coordinates
+    for half in (6, 18, 24, 31, 48, 66, 72, 90):
+        for order in (1, 3):
+            _, ox, oy, gx, gy, _, _, bmodel, mono, _ = _patch_basis(half, order)
+            u, v = gx / half, gy / half
+            terms = [np.ones_like(u)]
+            for deg in range(1, order + 1):
+                terms += [u ** (deg - k) * v**k for k in range(deg + 1)]
+            expo = [(deg - k, k) for deg in range(2 * order + 1) for k in range(deg + 1)]
+            u64, v64 = u.astype(np.float64), v.astype(np.float64)
+            ref_mono = np.stack([u64**a * v64**b for a, b in expo], axis=1).astype(np.float32)
+            assert np.array_equal(bmodel, np.stack(terms, axis=1)) and bmodel.dtype == np.float32
+            assert np.array_equal(mono, ref_mono) and mono.dtype == np.float32
+
+
 def test_rowdot_equals_the_sum_of_products():
     rng = np.random.default_rng(1)
     a, b = rng.standard_normal((2, 7, 300)).astype(np.float32)

@@ -170,15 +170,18 @@ def _patch_basis_cached(half: int, background_order: int):
     gx, gy = ox.astype(F), oy.astype(F)
     basis = np.stack([np.ones_like(gx), gx, gy], axis=1)
     quad = np.stack([np.ones_like(gx), gx, gy, gx * gx, gx * gy, gy * gy], axis=1)
-    u, v = gx / half, gy / half
-    terms = [np.ones_like(u)]
+    # u = gx / half and v take only the P values of ou: their powers are taken there and
+    # gathered (the same values as elementwise over the P*P pixels, ~20x faster for a large patch)
+    ou = off_i.astype(F) / half
+    iu, iv = ox + half, oy + half
+    terms = [np.ones_like(gx)]
     for deg in range(1, background_order + 1):
-        terms += [u ** (deg - k) * v**k for k in range(deg + 1)]
+        terms += [(ou ** (deg - k))[iu] * (ou**k)[iv] for k in range(deg + 1)]
     bmodel = np.stack(terms, axis=1)
     expo = [(deg - k, k) for deg in range(background_order + 1) for k in range(deg + 1)]
     mono_expo = [(deg - k, k) for deg in range(2 * background_order + 1) for k in range(deg + 1)]
-    u64, v64 = u.astype(np.float64), v.astype(np.float64)
-    mono = np.stack([u64**a * v64**b for a, b in mono_expo], axis=1).astype(F)
+    ou64 = ou.astype(np.float64)
+    mono = np.stack([(ou64**a)[iu] * (ou64**b)[iv] for a, b in mono_expo], axis=1).astype(F)
     where = {e: i for i, e in enumerate(mono_expo)}
     gram = np.array([[where[(a + c, b + d)] for c, d in expo] for a, b in expo])
     for a in (dist, ox, oy, gx, gy, basis, quad, bmodel, mono, gram):
