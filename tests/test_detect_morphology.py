@@ -11,6 +11,7 @@ import pytest
 from scipy import ndimage as ndi
 
 from carmcheck.detection import candidates as candmod
+from carmcheck.detection import field as fieldmod
 from carmcheck.detection import imageops as imgops
 from carmcheck.detection import models
 
@@ -35,6 +36,17 @@ def test_max_filter_equals_scipy():
         img = rng.normal(size=m.shape) + 3.0 * m
         for size in (3, 5, 7):
             assert np.array_equal(imgops._max_filter(img, size), ndi.maximum_filter(img, size=size, mode="nearest"))
+
+
+def test_fill_holes_and_rim_gradient_equal_scipy_and_numpy():
+    for rng, m in _masks(11, 60):
+        holes = m & (rng.random(m.shape) > 0.1)  # pinholes, and masks with none
+        for mask in (m, holes, ~holes, np.zeros_like(m), np.ones_like(m)):
+            assert np.array_equal(fieldmod._fill_holes(mask), ndi.binary_fill_holes(mask))
+        img = ndi.gaussian_filter(rng.normal(size=m.shape), 1.5)
+        at = m & ~ndi.binary_erosion(m)
+        at[0, :] = at[-1, :] = at[:, 0] = at[:, -1] = False
+        assert np.array_equal(fieldmod._grad_at(img, at), np.hypot(*np.gradient(img)[::-1])[at])
 
 
 def test_circle_mask_equals_distance_test():

@@ -45,8 +45,6 @@ def _field_from_overview(ov: np.ndarray, s: int, shape: tuple[int, int]) -> Fiel
     if not rng > 0:
         return FieldMask.full((h, w))
     resid = np.abs(ov - sm)
-    gy, gx = np.gradient(sm)
-    grad = np.hypot(gx, gy)
     outside = np.zeros(ov.shape, bool)
     min_area = 0.01 * ov.size
     for cand in (sm >= hi - 0.15 * rng, sm <= lo + 0.15 * rng):
@@ -72,7 +70,7 @@ def _field_from_overview(ov: np.ndarray, s: int, shape: tuple[int, int]) -> Fiel
         noise_in = float(np.median(resid[rest]))
         rim = region & ~_erode(region)
         rim[0, :] = rim[-1, :] = rim[:, 0] = rim[:, -1] = False
-        steep = float(np.median(grad[rim])) >= 0.05 * rng if rim.any() else False
+        steep = float(np.median(_grad_at(sm, rim))) >= 0.05 * rng if rim.any() else False
         if noise_out <= 0.5 * noise_in + 1e-3 * rng and steep:
             outside |= region
     if not outside.any():
@@ -91,10 +89,33 @@ def _field_from_overview(ov: np.ndarray, s: int, shape: tuple[int, int]) -> Fiel
     if n == 0:
         return FieldMask.full((h, w))
     areas = np.bincount(lab.ravel(), minlength=n + 1)[1:]
-    inside = ndi.binary_fill_holes(lab == (1 + int(np.argmax(areas))))
+    inside = _fill_holes(lab == (1 + int(np.argmax(areas))))
     if inside.mean() < 0.2:  # scattered pieces, not a field: do not trust the outside region
         return FieldMask.full((h, w))
     return _describe_field(inside, s, (h, w)).model_copy(update={"unexposed_level": out_level})
+
+
+def _grad_at(img: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """``np.hypot(*np.gradient(img))[at]`` for pixels ``at`` (bool, same shape) off the image border,
+    computed there only (the same central differences), (K,) ndarray."""
+    yy, xx = np.nonzero(at)
+    gy = (img[yy + 1, xx] - img[yy - 1, xx]) / 2.0
+    gx = (img[yy, xx + 1] - img[yy, xx - 1]) / 2.0
+    return np.hypot(gx, gy)
+
+
+def _fill_holes(mask: np.ndarray) -> np.ndarray:
+    """``scipy.ndimage.binary_fill_holes(mask)``: the mask with every part of its complement that is
+    not 4-connected to the image border set, by OpenCV's labelling (the same pixels, ~4x faster)."""
+    import cv2
+
+    bg = ~mask
+    _, lab = cv2.connectedComponents(bg.astype(np.uint8), connectivity=4)
+    edge = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+    open_ = np.zeros(int(lab.max()) + 1, bool)
+    open_[edge] = True
+    open_[0] = False  # (the label of the mask's own pixels)
+    return ~open_[lab]
 
 
 def _describe_field(inside: np.ndarray, s: int, shape: tuple[int, int]) -> FieldMask:
