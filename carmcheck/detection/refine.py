@@ -644,8 +644,9 @@ def _radial_misfit(res: np.ndarray, rho: np.ndarray, R: np.ndarray) -> np.ndarra
     t = np.clip(rho / binw - 0.5, 0, nb - 1.000001)
     i0 = np.floor(t).astype(np.int64)
     fr = t - i0
-    rows = np.arange(n)[:, None]
-    model = prof[rows, i0] * (1 - fr) + prof[rows, np.minimum(i0 + 1, nb - 1)] * fr
+    base = np.arange(n)[:, None] * nb
+    pf = prof.ravel()  # (flat take() is several times faster than 2-D indexing)
+    model = pf.take(base + i0) * (1 - fr) + pf.take(base + np.minimum(i0 + 1, nb - 1)) * fr
     model = np.where(rho < binw, prof[:, :1], model)
     e = np.where(m, res - model, 0.0)
     return np.sqrt(np.sum(e**2, axis=1) / np.maximum(m.sum(axis=1), 1))
