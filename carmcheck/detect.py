@@ -289,7 +289,7 @@ def detect_bbs(
             _gauss(cm, wide), 1e-6
         )
         idx = ndi.distance_transform_edt(~core, return_distances=False, return_indices=True)
-        norm = np.where(core, norm, smooth[idx[0], idx[1]])
+        norm = np.where(core, norm, np.ravel(smooth).take(idx[0] * ow + idx[1]))  # (flat take: faster)
     # threshold on the scale-normalised response, in noise units of the LoG's at the smallest
     # scale and never below 2 % of the field's grey range (noise-free or very clean images)
     in_vals = norm[ov_inside]
