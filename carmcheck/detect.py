@@ -141,9 +141,10 @@ def expected_diameter_range_px(
 def _check_image(pixels: np.ndarray) -> None:
     if pixels.ndim != 2:
         raise InputError(f"expected a 2-D grey image, got an array of shape {pixels.shape}")
-    if not np.all(np.isfinite(pixels)):
-        raise InputError("the image has NaN or infinite pixel values", hint="export the image again")
     vmin, vmax = float(pixels.min()), float(pixels.max())
+    # (a NaN makes both NaN, an infinity one of them: no pass of its own over the pixels)
+    if not (math.isfinite(vmin) and math.isfinite(vmax)):
+        raise InputError("the image has NaN or infinite pixel values", hint="export the image again")
     if vmax == vmin:
         raise InputError(
             f"the image is blank (every pixel is {vmin:g})",
