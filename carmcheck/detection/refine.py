@@ -632,8 +632,9 @@ def _radial_misfit(res: np.ndarray, rho: np.ndarray, R: np.ndarray) -> np.ndarra
     nb = int(math.ceil(float((1.2 * R).max()) / binw)) + 2
     b = np.minimum((rho / binw).astype(np.int64), nb - 1)
     flat = np.arange(n)[:, None] * nb + b
-    cnt = np.bincount(flat[m], minlength=n * nb).reshape(n, nb)
-    tot = np.bincount(flat[m], weights=res[m], minlength=n * nb).reshape(n, nb)
+    fm = flat[m]
+    cnt = np.bincount(fm, minlength=n * nb).reshape(n, nb)
+    tot = np.bincount(fm, weights=res[m], minlength=n * nb).reshape(n, nb)
     prof = tot / np.maximum(cnt, 1)
     # empty bins take the previous bin's value (forward fill: the last non-empty bin at or
     # before each one, bin 0 keeping its own)
