@@ -385,15 +385,18 @@ def detect_bbs(
     curve, clipped, inside_px = None, None, None
     if zero_level is not None and response == "auto":
         usable = inside_px = field.shrunk_mask((h, w), 3.0) if field.kind != "full" else None
-        dlev = zero_level - sig_img
-        curve = estimate_response(dlev, usable)
+        # -sig is fluence-like (zero_level - sig, less the constant): the image itself for dark BBs
+        lev = img if sign < 0 else -img
+        curve = estimate_response(lev, usable)
         if curve is not None:
-            dlev, clipped = linearise(dlev, curve)
-            sig_img = zero_level - dlev
-            # (grey level = sign (zero_level - level): the image's own units, for reports)
+            lev, clipped = linearise(lev, curve)
+            sig_img = np.negative(lev, out=lev)
+            # reported as zero_level - sig (0 = no X-rays) and as the image's grey level
+            shift = float(zero_level)
             curve = curve.model_copy(update={
-                "knee_grey_level": float(sign * (zero_level - curve.knee_level)),
-                "clipped_grey_level": float(sign * (zero_level - curve.clipped_above)),
+                "knee_level": curve.knee_level + shift, "clipped_above": curve.clipped_above + shift,
+                "knee_grey_level": float(-sign * curve.knee_level),
+                "clipped_grey_level": float(-sign * curve.clipped_above),
             })
     order = np.lexsort((blobs[:, 1], blobs[:, 0]))
     blobs = blobs[order]

@@ -261,9 +261,10 @@ def linearise(d: np.ndarray, curve: ResponseCurve) -> tuple[np.ndarray, np.ndarr
     d = np.asarray(d, dtype=np.float32)
     K, m = curve.knee_level, curve.knee_room
     out = d.copy()
-    hi = d > K
+    hi = np.flatnonzero(d > K)  # (a minority of the pixels: only they are transformed)
     clipped = d >= curve.clipped_above
-    if np.any(hi):
-        tt = np.minimum((d[hi] - K) / m, (curve.clipped_above - K) / m)
-        out[hi] = (K + m * np.arctanh(tt)).astype(np.float32)
+    if hi.size:
+        tt = np.minimum((out.ravel().take(hi) - np.float32(K)) * np.float32(1.0 / m),
+                        np.float32((curve.clipped_above - K) / m))
+        out.ravel()[hi] = np.float32(K) + np.float32(m) * np.arctanh(tt)
     return out, clipped
