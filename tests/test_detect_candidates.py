@@ -263,9 +263,10 @@ def test_a_faint_blob_in_a_very_clean_image_is_low_contrast_not_a_bb():
     assert all(b.contrast < 0.12 for b, f in zip(loose.bbs, far) if f)
 
 
-def _runaway_onto(target_xy, radius_px):
-    """A _refine wrapper: the candidate farthest from ``target_xy`` 'runs away' onto a spot 0.8
-    radii from it with a large radius (as a blob on a clipped background once did)."""
+def _big_neighbour_onto(target_xy, radius_px, *, found_there):
+    """A _refine wrapper: the candidate farthest from ``target_xy`` ends 0.8 radii from it with a
+    large radius, having run there (``found_there=False``, as a blob on a clipped background once
+    did) or having been found there (True: a genuine large neighbour over the BB)."""
     orig = D._refine
 
     def run(sig, c0, r0, **kw):
@@ -273,6 +274,9 @@ def _runaway_onto(target_xy, radius_px):
         k = int(np.argmax(np.hypot(*(ref["centre"] - target_xy).T)))
         ref["centre"][k] = np.asarray(target_xy) + [0.0, 0.8 * radius_px]
         ref["radius"][k] = radius_px
+        if found_there:
+            ref["start"][k] = ref["centre"][k]
+            ref["r0"][k] = radius_px
         return ref
     return run
 
@@ -283,7 +287,7 @@ def test_a_runaway_candidate_is_masked_where_it_was_found_not_over_a_bb(monkeypa
     img = synth((512, 512), centres, np.full(len(centres), 8.0), rng=rng)
     base = D.detect_bbs(img, diameter_px_range=(12.0, 20.0))
     target = centres[5]
-    monkeypatch.setattr(D, "_refine", _runaway_onto(target, 26.0))
+    monkeypatch.setattr(D, "_refine", _big_neighbour_onto(target, 26.0, found_there=False))
     det = D.detect_bbs(img, diameter_px_range=(12.0, 20.0))
     d, j = nearest(det, centres)
     assert 5 in j.tolist()
@@ -296,15 +300,7 @@ def test_a_bb_whose_disc_a_neighbours_mask_covers_is_touching_not_measured(monke
     centres = grid(n=4, step=110, start=120, rng=rng)
     img = synth((512, 512), centres, np.full(len(centres), 8.0), rng=rng)
     target = centres[5]
-    monkeypatch.setattr(D, "_refine", _runaway_onto(target, 26.0))
-    # the same runaway, trusted where it ran to (as before the fix): its mask covers the BB
-    orig_refit = classifymod._refit
-
-    def refit(result, ref, sig, **kw):
-        ref = dict(ref)
-        ref.pop("r0")  # (without the start radius the runaway is masked where it ran to)
-        return orig_refit(result, ref, sig, **kw)
-    monkeypatch.setattr(D, "_refit", refit)
+    monkeypatch.setattr(D, "_refine", _big_neighbour_onto(target, 26.0, found_there=True))
     det = D.detect_bbs(img, diameter_px_range=(12.0, 20.0))
     d, j = nearest(det, centres)
     assert 5 not in j.tolist()

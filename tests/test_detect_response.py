@@ -67,7 +67,7 @@ def test_bin_noise_equals_sorted_medians_per_bin():
     level = rng.uniform(100.0, 4000.0, 60_000)
     r = np.abs(rng.normal(0.0, np.sqrt(level) * 0.5))
     lo, hi = float(level.min()), float(level.max())
-    centre, n, var, cdf = respmod._bin_noise(level, r, lo, hi)
+    centre, n, var = respmod._bin_noise(level, r, lo, hi)
     width = (hi - lo) / respmod._FINE_BINS
     fb = np.minimum(((level - lo) * np.float32(1.0 / width)).astype(np.int64), respmod._FINE_BINS - 1)
     cuts = respmod._merge_bins(np.bincount(fb, minlength=respmod._FINE_BINS))
@@ -80,7 +80,6 @@ def test_bin_noise_equals_sorted_medians_per_bin():
         if n[g]:
             assert abs(centre[g] - level[sel].mean()) <= width / 2
             assert math.sqrt(var[g]) == pytest.approx(np.median(r[sel]), abs=q)
-    assert cdf[-1] == pytest.approx(1.0)
 
 
 def _scene(seed, *, brightness, tilt=(15.0, -15.0, 30.0), dose=3000.0, knee=KNEE):

@@ -30,10 +30,9 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
     # the neighbours masked out of each fit: a candidate whose refinement ran away (a blob on a
     # clipped or structured background) is masked where it was found, not where it ran to (it
     # once ran onto a BB and masked the BB's own shadow: 1.1 px off)
-    if "r0" in ref:
-        ran = np.hypot(*(cand_c - ref["start"][fin]).T) > np.maximum(cand_r, 3.0)
-        cand_c = np.where(ran[:, None], ref["start"][fin], cand_c)
-        cand_r = np.where(ran, ref["r0"][fin], cand_r)
+    ran = np.hypot(*(cand_c - ref["start"][fin]).T) > np.maximum(cand_r, 3.0)
+    cand_c = np.where(ran[:, None], ref["start"][fin], cand_c)
+    cand_r = np.where(ran, ref["r0"][fin], cand_r)
     touching = [r for r in result.rejected if r.reason == "touching another blob"]
     if not result.bbs and not touching:
         return result

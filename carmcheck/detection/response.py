@@ -34,6 +34,9 @@ _MERGE = 6
 #: an analysis bin's noise needs this many sampled pixels
 _BIN_MIN_PX = 800
 
+#: a bin's weight counts its pixels up to this many (the clipped top is one huge bin at var ~ 0)
+_COUNT_CAP = 4 * _BIN_MIN_PX
+
 #: the width of the plateau of var / level (relative): the linear range's bins lie within twice
 #: this of its mode
 _PLATEAU_WIDTH = 0.1
@@ -105,7 +108,7 @@ def _estimate(d: np.ndarray, usable: np.ndarray | None, *, stride: int = 2) -> t
     hi = float(np.max(level, where=keep, initial=-np.inf)) if keep is not None else float(level.max())
     if not hi > lo:
         return None, "flat image"
-    centre, n, var, _ = _bin_noise(level, r, lo, hi, keep=keep)
+    centre, n, var = _bin_noise(level, r, lo, hi, keep=keep)
     have = (n >= _BIN_MIN_PX) & (centre > 0)
     if np.count_nonzero(have) < 6:
         return None, "too few levels"
@@ -115,7 +118,7 @@ def _estimate(d: np.ndarray, usable: np.ndarray | None, *, stride: int = 2) -> t
     rho = np.where(have, var / np.maximum(centre, 1e-300), 0.0)
     lr = np.log(np.maximum(rho[have], 1e-300))
     grid = np.linspace(lr.min(), lr.max(), 128)
-    cap = np.minimum(n[have], 4 * _BIN_MIN_PX)  # (the clipped top is one huge bin at var ~ 0)
+    cap = np.minimum(n[have], _COUNT_CAP)
     dens = np.sum(cap * np.exp(-0.5 * ((grid[:, None] - lr[None, :]) / _PLATEAU_WIDTH) ** 2), axis=1)
     plateau = math.exp(float(grid[int(np.argmax(dens))]))
     sel = have & (np.abs(rho / plateau - 1.0) < 2.0 * _PLATEAU_WIDTH)
@@ -135,13 +138,12 @@ def _estimate(d: np.ndarray, usable: np.ndarray | None, *, stride: int = 2) -> t
     ratio = var[up] / pred
     if np.count_nonzero(ratio < _COMPRESSED_RATIO) < 2:
         return None, "linear"
-    qhi = base
     # the knee (K, m) on a grid, by the squared misfit of the ratio (1 below K, (1 - t^2)^2 at
     # t = (v' - K) / m, 0 from t = 1) weighted by the counts (a median's relative variance is
     # ~(2.3 / sqrt(n))^2, more for correlated noise)
-    x, wn = centre[up], np.minimum(n[up], 4 * _BIN_MIN_PX).astype(float)  # (the clipped top: one bin)
+    x, wn = centre[up], np.minimum(n[up], _COUNT_CAP).astype(float)
     top = float(x.max())
-    span = max(top - qhi, 1e-9)
+    span = max(top - base, 1e-9)
 
     def search(Ks, ms):
         t = np.clip((x[None, None, :] - Ks[:, None, None]) / ms[None, :, None], 0.0, 1.0)
@@ -151,9 +153,9 @@ def _estimate(d: np.ndarray, usable: np.ndarray | None, *, stride: int = 2) -> t
         return float(Ks[i]), float(ms[j]), float(cost[i, j])
 
     # a coarse grid, then a finer one about its best (steps of ~1 % of the span in K, 3 % in m)
-    K, m, _ = search(np.linspace(qhi, top, 24), np.geomspace(0.02, 4.0, 24) * span)
-    dK, fm = (top - qhi) / 23.0, (4.0 / 0.02) ** (1.0 / 23.0)
-    K, m, cost = search(np.linspace(max(K - dK, qhi), min(K + dK, top), 9),
+    K, m, _ = search(np.linspace(base, top, 24), np.geomspace(0.02, 4.0, 24) * span)
+    dK, fm = (top - base) / 23.0, (4.0 / 0.02) ** (1.0 / 23.0)
+    K, m, cost = search(np.linspace(max(K - dK, base), min(K + dK, top), 9),
                         m * np.geomspace(1.0 / fm, fm, 9))
     misfit = math.sqrt(cost)
     # (bins of fewer pixels scatter more: the limit holds for 1000 and grows as 1 / sqrt(count))
@@ -162,13 +164,14 @@ def _estimate(d: np.ndarray, usable: np.ndarray | None, *, stride: int = 2) -> t
         return None, f"the knee does not fit the noise (misfit {misfit:.3f})"
     # the knee's shape must be seen, not bridged: levels across its bend (a bright exposure with
     # nothing between mid-grey and white fits any knee in the gap)
+    clip = K + m * math.sqrt(1.0 - CLIP_SLOPE)
     bend = (ratio > 0.1) & (ratio < 0.9)
-    inner = np.sort(np.concatenate([x[(x >= K) & (x <= K + m)], [K, K + m * math.sqrt(1.0 - CLIP_SLOPE)]]))
+    inner = np.sort(np.concatenate([x[(x >= K) & (x <= K + m)], [K, clip]]))
     gap = float(np.max(np.diff(inner))) if len(inner) > 1 else math.inf
     if np.count_nonzero(bend) < _BEND_BINS or gap > _BEND_GAP * m:
         return None, "the knee's bend is not measured (too few levels across it)"
     return ResponseCurve(
-        knee_level=K, knee_room=m, clipped_above=K + m * math.sqrt(1.0 - CLIP_SLOPE), misfit=misfit,
+        knee_level=K, knee_room=m, clipped_above=clip, misfit=misfit,
         noise_alpha=alpha, noise_beta=beta,
     ), ""
 
@@ -194,8 +197,6 @@ def _bin_noise(level: np.ndarray, r: np.ndarray, lo: float, hi: float, *, keep: 
     var : (B,) ndarray
         Squared median of ``r`` per bin (a fixed multiple of the noise variance), to within a
         quantum of 1/16 of the overall median (linear within the quantum's cell).
-    cdf : (_FINE_BINS,) ndarray
-        Cumulative fraction of the samples over the fine bins.
     """
     width = (hi - lo) / _FINE_BINS
     sub = r[::16] if keep is None else r[::16][keep[::16]]
@@ -226,8 +227,7 @@ def _bin_noise(level: np.ndarray, r: np.ndarray, lo: float, hi: float, *, keep: 
     below = np.where(k > 0, cum[rows, np.maximum(k - 1, 0)], 0)
     inc = np.maximum(H[rows, k], 1)
     var = (q * (k + np.clip((half - below) / inc, 0.0, 1.0))) ** 2
-    cdf = np.cumsum(fn) / max(int(fn.sum()), 1)
-    return centre, n, var, cdf
+    return centre, n, var
 
 
 def _merge_bins(fn: np.ndarray) -> np.ndarray:
