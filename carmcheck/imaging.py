@@ -27,6 +27,8 @@ import hashlib
 import io
 import math
 import re
+import unicodedata
+import warnings
 from datetime import datetime
 from pathlib import Path
 from typing import Literal
@@ -285,7 +287,18 @@ def load_image(path: str | Path, *, frame: int | None = None) -> LoadedImage:
             hint="pass a DICOM, PNG, TIFF or BMP file",
         )
     if kind.startswith("dicom"):
-        pixels, meta = _load_dicom(raw, p, digest, frame, force=kind == "dicom-nopreamble")
+        # pydicom warns on stderr about header quirks (an unknown character set, a malformed value):
+        # counted into the notes instead, never echoed (its messages may quote header values)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            pixels, meta = _load_dicom(raw, p, digest, frame, force=kind == "dicom-nopreamble")
+        ours = [w for w in caught if "pydicom" not in (w.filename or "")]
+        for w in ours:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+        if len(caught) > len(ours):
+            meta = meta.model_copy(update={"notes": [*meta.notes, (
+                f"pydicom reported {len(caught) - len(ours)} problem(s) decoding the header "
+                "(e.g. an unknown character set); its text tags may be wrong")]})
     else:
         pixels, meta = _load_raster(raw, p, digest, kind, frame)
     rows, cols = pixels.shape
@@ -384,11 +397,19 @@ def _num(ds, name: str) -> float | None:
     return f if math.isfinite(f) else None
 
 
-def _text(ds, name: str) -> str | None:
+def _text(ds, name: str, notes: list[str] | None = None) -> str | None:
+    """A string tag, its padding (spaces, NULs) stripped; None when empty, or when it holds
+    control characters (a terminal would act on them: an escape sequence in a serial number
+    could rewrite what a report shows), which ``notes`` then says."""
     v = ds.get(name)
     if v is None:
         return None
-    s = str(v).strip()
+    s = str(v).strip(" \x00\t\r\n")
+    if any(unicodedata.category(ch)[0] == "C" for ch in s):
+        if notes is not None:
+            notes.append(f"{name} holds control characters; left empty"
+                         + (" (pass --serial if a command needs it)" if name == "DeviceSerialNumber" else ""))
+        return None
     return s or None
 
 
@@ -589,9 +610,9 @@ def _decode_dicom(ds, raw: bytes, p: Path, digest: str, frame: int | None):
     )
     meta = ImageMeta(
         path=str(p), sha256=digest, format="dicom", shape=pixels.shape, bits=bits,  # type: ignore[arg-type]
-        photometric=photometric, frames=frames, frame=idx, modality=_text(ds, "Modality"),
-        serial=_text(ds, "DeviceSerialNumber"), manufacturer=_text(ds, "Manufacturer"),
-        model=_text(ds, "ManufacturerModelName"), pixel_spacing_mm=spacing, sid_mm=sid,
+        photometric=photometric, frames=frames, frame=idx, modality=_text(ds, "Modality", notes),
+        serial=_text(ds, "DeviceSerialNumber", notes), manufacturer=_text(ds, "Manufacturer", notes),
+        model=_text(ds, "ManufacturerModelName", notes), pixel_spacing_mm=spacing, sid_mm=sid,
         source_patient_mm=_num(ds, "DistanceSourceToPatient"), primary_angle_deg=prim,
         secondary_angle_deg=sec, view=view_from_angles(prim, sec), acquired_at=acquired,
         shutter=_shutter(ds, notes), notes=notes,

@@ -115,6 +115,21 @@ def test_missing_tags_are_empty_with_notes(tmp_path, ramp):
     assert any("--view" in n for n in m.notes) and any("--pixel-spacing" in n for n in m.notes)
 
 
+def test_a_serial_with_control_characters_is_left_empty_never_echoed(tmp_path, ramp):
+    # an escape sequence in a tag would act on the terminal that prints it
+    m = load_image(make_dicom(tmp_path / "a.dcm", ramp, DeviceSerialNumber="E02\x1b[2J84",
+                              Manufacturer="GE\x07")).meta
+    assert m.serial is None and m.manufacturer is None
+    assert "DeviceSerialNumber holds control characters; left empty (pass --serial if a command needs it)" in m.notes
+    assert "Manufacturer holds control characters; left empty" in m.notes
+    assert not any("\x1b" in n or "\x07" in n for n in m.notes)
+    # pydicom's own warning about the escape is a note, not a stderr line
+    assert any(n.startswith("pydicom reported 1 problem(s) decoding the header") for n in m.notes)
+    # DICOM's own padding is not a control character
+    m = load_image(make_dicom(tmp_path / "b.dcm", ramp, DeviceSerialNumber="E0284\x00")).meta
+    assert m.serial == "E0284"
+
+
 def test_monochrome1_is_mirrored_to_display_order(tmp_path, ramp):
     im = load_image(make_dicom(tmp_path / "m1.dcm", ramp, photometric="MONOCHROME1"))
     np.testing.assert_array_equal(im.pixels, 4095.0 - ramp.astype(np.float32))
