@@ -320,6 +320,30 @@ def _check_size(p: Path, rows: int, cols: int) -> None:
         )
 
 
+def _tiff_sizes(raw: bytes, *, max_pages: int = 4096) -> list[tuple[int, int]]:
+    """(rows, cols) of each page a TIFF's image file directories announce (a damaged chain ends
+    the list: the decoder then reports the damage)."""
+    if len(raw) < 8 or raw[:2] not in (b"II", b"MM"):
+        return []
+    bo = "little" if raw[:2] == b"II" else "big"
+    u = lambda a, n: int.from_bytes(raw[a:a + n], bo)  # noqa: E731
+    if u(2, 2) != 42:  # (BigTIFF, 43, is left to the decoder and its own pixel cap)
+        return []
+    out, off, seen = [], u(4, 4), set()
+    while off and off + 2 <= len(raw) and off not in seen and len(out) < max_pages:
+        seen.add(off)
+        n = u(off, 2)
+        dims = {}
+        for e in range(off + 2, min(off + 2 + 12 * n, len(raw) - 11), 12):
+            tag, typ = u(e, 2), u(e + 2, 2)
+            if tag in (256, 257):  # ImageWidth, ImageLength: SHORT or LONG
+                dims[tag] = u(e + 8, 2) if typ == 3 else u(e + 8, 4)
+        out.append((dims.get(257, 0), dims.get(256, 0)))
+        end = off + 2 + 12 * n
+        off = u(end, 4) if end + 4 <= len(raw) else 0
+    return out
+
+
 def _frame_index(frame: int | None, frames: int, p: Path) -> int:
     idx = 0 if frame is None else frame
     if idx >= frames:
@@ -348,11 +372,21 @@ def _to_grey(arr: np.ndarray, order: str) -> np.ndarray:
 def _load_raster(raw: bytes, p: Path, digest: str, kind: str, frame: int | None):
     import cv2
 
+    # a few kilobytes can announce gigapixels: the size is read from the header and refused first
     if kind == "png" and len(raw) >= 24:
         _check_size(p, int.from_bytes(raw[20:24], "big"), int.from_bytes(raw[16:20], "big"))
+    elif kind == "bmp" and len(raw) >= 26:
+        _check_size(p, abs(int.from_bytes(raw[22:26], "little", signed=True)),
+                    abs(int.from_bytes(raw[18:22], "little", signed=True)))
+    elif kind == "tiff":
+        for rows, cols in _tiff_sizes(raw):
+            _check_size(p, rows, cols)
     buf = np.frombuffer(raw, dtype=np.uint8)
     frames = 1
     img = None
+    # OpenCV's decoders log to stderr on a damaged file; the one-line InputError below says it
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     try:
         if kind == "tiff":
             ok, pages = cv2.imdecodemulti(buf, cv2.IMREAD_UNCHANGED)
@@ -364,6 +398,8 @@ def _load_raster(raw: bytes, p: Path, digest: str, kind: str, frame: int | None)
             img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
     except cv2.error:
         img = None
+    finally:
+        cv2.utils.logging.setLogLevel(level)
     if img is None or img.size == 0:
         raise InputError(
             f"{p} looks like a {kind.upper()} file but cannot be decoded (corrupt or truncated)",

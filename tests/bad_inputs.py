@@ -184,6 +184,23 @@ def phantom_dict() -> dict:
     return json.loads(default_phantom().model_dump_json())
 
 
+def tiff_header(w: int, h: int, *, big_endian: bool = False, pages: int = 1) -> bytes:
+    """A TIFF whose directories announce w x h 16-bit pages, with (almost) no pixel data."""
+    o = ">" if big_endian else "<"
+    out = bytearray((b"MM" if big_endian else b"II") + struct.pack(o + "HI", 42, 8))
+    for k in range(pages):
+        entries = [(256, 4, w), (257, 4, h), (258, 3, 16), (259, 3, 1), (262, 3, 1), (273, 4, 0),
+                   (277, 3, 1), (278, 4, h), (279, 4, w * h * 2)]
+        start = len(out)
+        nxt = start + 2 + 12 * len(entries) + 4 if k + 1 < pages else 0
+        out += struct.pack(o + "H", len(entries))
+        for tag, typ, val in entries:
+            out += struct.pack(o + "HHI", tag, typ, 1) + (struct.pack(o + "HH", val, 0) if typ == 3
+                                                         else struct.pack(o + "I", val))
+        out += struct.pack(o + "I", nxt)
+    return bytes(out) + b"\x00" * 64
+
+
 def build_bad_files(root: Path) -> dict[str, Path]:
     """Write every bad input file of docs/errors.md into ``root``; returns name -> path.
 
@@ -255,6 +272,12 @@ def build_bad_files(root: Path) -> dict[str, Path]:
     bomb.NumberOfFrames = 1000
     f["bomb_dcm"] = root / "bomb.dcm"
     bomb.save_as(f["bomb_dcm"], enforce_file_format=True)
+
+    # TIFFs: one announcing 40000 x 30000 pixels in a few hundred bytes, one whose strips are missing
+    f["bomb_tif"] = root / "bomb.tif"
+    f["bomb_tif"].write_bytes(tiff_header(40000, 30000))
+    f["cut_tif"] = root / "cut.tif"
+    f["cut_tif"].write_bytes(tiff_header(600, 600))
 
     # more frames announced than stored
     multi = pydicom.dcmread(good)

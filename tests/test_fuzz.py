@@ -223,6 +223,45 @@ def test_a_png_bomb_is_refused_before_decoding(tmp_path):
     assert "announces 60000 x 60000 pixels" in str(out)
 
 
+@pytest.mark.parametrize("big_endian,pages", [(False, 1), (True, 1), (False, 3)])
+def test_a_tiff_bomb_is_refused_before_decoding(tmp_path, big_endian, pages):
+    import struct
+
+    data = bytearray(bi.tiff_header(512, 512, big_endian=big_endian, pages=pages))
+    if pages > 1:  # the last page is the bomb
+        data = bytearray(bi.tiff_header(512, 512, big_endian=big_endian, pages=pages - 1)[:-64])
+        data[-4:] = struct.pack(">I" if big_endian else "<I", len(data))
+        data += bi.tiff_header(40000, 30000, big_endian=big_endian)[8:]
+    else:
+        data = bytearray(bi.tiff_header(40000, 30000, big_endian=big_endian))
+    p = tmp_path / "bomb.tif"
+    p.write_bytes(bytes(data))
+    out = _load_or_input_error(p)
+    assert isinstance(out, InputError)
+    assert "announces 40000 x 30000 pixels" in str(out)
+
+
+def test_a_bmp_bomb_is_refused_before_decoding(tmp_path):
+    import struct
+
+    p = tmp_path / "bomb.bmp"
+    p.write_bytes(b"BM" + struct.pack("<IHHI", 54, 0, 0, 54)
+                  + struct.pack("<IiiHHIIiiII", 40, 50000, -50000, 1, 8, 0, 0, 0, 0, 0, 0) + b"\x00" * 16)
+    out = _load_or_input_error(p)
+    assert isinstance(out, InputError)
+    assert "announces 50000 x 50000 pixels" in str(out)
+
+
+def test_a_damaged_tiff_is_one_error_and_no_decoder_log(tmp_path, capfd):
+    from carmcheck.imaging import load_image
+
+    p = tmp_path / "cut.tif"
+    p.write_bytes(bi.tiff_header(600, 600))  # strips announced, none there
+    with pytest.raises(InputError, match="cannot be decoded"):
+        load_image(p)
+    assert capfd.readouterr().err == ""
+
+
 # ---- phantom files --------------------------------------------------------------------------
 
 
