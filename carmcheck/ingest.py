@@ -17,6 +17,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
+from carmcheck.detection.models import ResponseCurve
 from carmcheck.errors import AnalysisError, InputError
 from carmcheck.imaging import ImageMeta
 from carmcheck.phantom import MIN_BBS, Phantom
@@ -80,6 +81,8 @@ class Acquisition(BaseModel):
     unmatched_detections: list[tuple[float, float]]
     #: the view the matched pose is closest to (a hint only: ``view`` never comes from it)
     match_view: Literal["AP", "LAT"] | None = None
+    #: the white knee the detector measured in the image's noise and undone (None: linear)
+    response: ResponseCurve | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -135,6 +138,7 @@ class Acquisition(BaseModel):
             "missing": self.missing,
             "match_rms_px": self.match_rms_px,
             "unmatched": [list(p) for p in self.unmatched_detections],
+            "response": None if self.response is None else self.response.model_dump(mode="json"),
         }
 
 
@@ -296,7 +300,7 @@ def _match(det, phantom: Phantom, K_guess: np.ndarray, view, shape, common: dict
         reasons[r.reason] = reasons.get(r.reason, 0) + 1
     common = dict(
         common, polarity=det.polarity, n_detected=len(det.bbs), n_rejected=len(det.rejected),
-        rejected_reasons=reasons,
+        rejected_reasons=reasons, response=det.response,
     )
     if len(pts) < MIN_BBS:
         return Acquisition(
