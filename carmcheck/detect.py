@@ -385,18 +385,21 @@ def detect_bbs(
     curve, clipped, inside_px = None, None, None
     if zero_level is not None and response == "auto":
         usable = inside_px = field.shrunk_mask((h, w), 3.0) if field.kind != "full" else None
-        # -sig is fluence-like (zero_level - sig, less the constant): the image itself for dark BBs
-        lev = img if sign < 0 else -img
+        # the fluence-like level zero_level - sig (0 = no X-rays): for dark BBs the image itself
+        # less the constant -zero_level (no copy), for bright ones its mirror
+        if sign < 0:
+            lev, offset = img, float(zero_level)
+        else:
+            lev, offset = np.subtract(np.float32(zero_level), img), 0.0
         curve = estimate_response(lev, usable)
         if curve is not None:
             lev, clipped = linearise(lev, curve)
-            sig_img = np.negative(lev, out=lev)
-            # reported as zero_level - sig (0 = no X-rays) and as the image's grey level
-            shift = float(zero_level)
+            sig_img = np.negative(lev, out=lev) if sign < 0 else np.subtract(np.float32(zero_level), lev, out=lev)
+            knee, clip = curve.knee_level, curve.clipped_above  # (levels of lev)
             curve = curve.model_copy(update={
-                "knee_level": curve.knee_level + shift, "clipped_above": curve.clipped_above + shift,
-                "knee_grey_level": float(-sign * curve.knee_level),
-                "clipped_grey_level": float(-sign * curve.clipped_above),
+                "knee_level": knee + offset, "clipped_above": clip + offset,
+                "knee_grey_level": float(knee if sign < 0 else zero_level - knee),
+                "clipped_grey_level": float(clip if sign < 0 else zero_level - clip),
             })
     order = np.lexsort((blobs[:, 1], blobs[:, 0]))
     blobs = blobs[order]

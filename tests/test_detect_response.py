@@ -123,6 +123,31 @@ def test_bbs_on_a_compressed_background_are_measured_once_the_knee_is_undone():
     assert rms_a < 0.75 * rms_l
 
 
+def test_the_knee_is_undone_for_bright_bbs_too():
+    # the inverted display (metal bright): the video chain's whites are the image's darks
+    from carmcheck.fleet import NOMINAL_F_PX, Placement, view_pose
+    from carmcheck.geometry import intrinsics
+    from carmcheck.phantom import default_phantom
+    from carmcheck.render import RenderSettings, render
+
+    R, t = view_pose("AP", placement=Placement(tilt_deg=(15.0, -15.0, 30.0)))
+    K = intrinsics(NOMINAL_F_PX["AP"], 511.5, 511.5)
+    found = {}
+    for pol in ("dark", "bright"):
+        r = render(default_phantom(), K, R, t, rng=np.random.default_rng(12),
+                   settings=RenderSettings(dose=3000.0, brightness_level=3100.0, polarity=pol))
+        det = D.detect_bbs(r.image.astype(np.float32), diameter_px_range=(10.46, 39.96))
+        assert det.polarity == pol and det.response is not None
+        e, j = _errors(det, r)
+        found[pol] = (det.response, sorted(j.tolist()), e)
+    (cd, jd, ed), (cb, jb, eb) = found["dark"], found["bright"]
+    # the same knee in the same fluence-like units, mirrored grey levels, the same BBs measured
+    assert cb.knee_level == pytest.approx(cd.knee_level, abs=1.0)
+    assert cb.knee_grey_level == pytest.approx(4095.0 - cd.knee_grey_level, abs=1.0)
+    assert jb == jd
+    assert np.allclose(eb, ed, atol=1e-3)
+
+
 def test_a_bb_on_a_clipped_background_is_reported_saturated_never_measured():
     # a very bright exposure: a good part of the field is clipped white
     r = _scene(12, brightness=3500.0)
