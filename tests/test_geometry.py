@@ -147,8 +147,11 @@ def test_kabsch_never_returns_a_reflection(gen, n):
     R_hat, _ = g.kabsch(P, Q)
     assert np.linalg.det(R_hat) == pytest.approx(1.0, abs=1e-9)
     np.testing.assert_allclose(R_hat @ R_hat.T, np.eye(3), atol=1e-9)
-    # a proper rotation cannot undo a reflection of a non-planar cloud: the residual stays > 0
-    assert g.rmse_mm(g.procrustes_align(P, Q), Q) > 1e-3
+    # a proper rotation cannot undo a reflection: the best one leaves the cloud's thinnest
+    # direction flipped, RMSE = 2 s3 / sqrt(n) (s3: the centred cloud's smallest singular value;
+    # a nearly planar cloud is nearly undone, so no fixed floor holds)
+    s3 = np.linalg.svd(P - P.mean(axis=0), compute_uv=False)[-1]
+    assert g.rmse_mm(g.procrustes_align(P, Q), Q) == pytest.approx(2.0 * s3 / np.sqrt(n), rel=1e-6, abs=1e-9)
 
 
 def test_kabsch_rejects_too_few_or_mismatched_points():
