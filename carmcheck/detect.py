@@ -49,7 +49,12 @@ Pure: arrays in, pydantic out. The pipeline (:func:`detect_bbs`):
    its window), and worse than that ratio times ``MODEL_ERROR_FRACTION`` of its own contrast (the
    model's own misfit, which rules in a very clean image), is rejected as "irregular"; one whose
    own disc a neighbour's mask covers over ``SWALLOWED_MAX`` as "touching another blob" (a
-   candidate whose refinement ran away is masked where it was found).
+   candidate whose refinement ran away is masked where it was found). A neighbour less round
+   than ``fit.ELLIPSE_ROUNDNESS`` (a piece of a screw or wire) is masked, and its gap measured,
+   as the ellipse of its second moments, not as its disc. A BB the fit calls irregular is
+   fitted once more in a window of ``RETRY_WINDOW`` radii (a dense object's edge in the outer
+   band of the first window can bend its background without standing out as outliers) and kept
+   when that fit passes the same test.
 
 The result is deterministic: no randomness, stable sorts, bbs ordered by (y, x).
 
@@ -94,6 +99,12 @@ from carmcheck.threads import single_threaded
 #: the same BBs as ``blob_log`` with 1.5 steps on 264 tuning renders (22 against 21 misses of
 #: 9 015), in 0.88x the detection time
 DOG_RATIO = 1.6
+
+#: the candidates' overview is block-mean downsampled so that the smallest BB stays at least this
+#: many overview pixels across. 2.0 (5 x 5 blocks for the fleet's 10.5 px BBs instead of 4 x 4)
+#: detects 9 % faster with the same RMS on 264 tuning renders, but finds 0.2-0.5 % fewer of the
+#: BBs beside screws (docs/benchmarks.md, "Fifth session")
+OVERVIEW_BB_PX = 2.5
 
 __all__ = [
     "FieldMask",
@@ -247,8 +258,8 @@ def detect_bbs(
         )
     img = pixels.astype(np.float32, copy=False)
 
-    # overview for candidates: a BB stays >= ~2.5 overview pixels across
-    s = int(max(1, min(8, math.floor(dmin / 2.5))))
+    # overview for candidates: a BB stays >= OVERVIEW_BB_PX overview pixels across
+    s = int(max(1, min(8, math.floor(dmin / OVERVIEW_BB_PX))))
     ov = _block_mean(img, s).astype(np.float64)
     if field is None:
         s_field = _field_downsample((h, w))
@@ -374,7 +385,6 @@ def detect_bbs(
         if len(blobs) > MAX_CANDIDATES:  # bound the work on pathological images
             top = np.sort(np.argsort(-con, kind="stable")[:MAX_CANDIDATES])
             blobs = blobs[top]
-    sig_img = sign * img  # BB-positive full-resolution signal
     if len(blobs) == 0:
         return DetectionResult(
             shape=(h, w), polarity=pol, polarity_source=pol_source, field=field,
@@ -401,6 +411,8 @@ def detect_bbs(
                 "knee_grey_level": float(knee if sign < 0 else zero_level - knee),
                 "clipped_grey_level": float(clip if sign < 0 else zero_level - clip),
             })
+    if curve is None:
+        sig_img = sign * img  # BB-positive full-resolution signal (with a knee: from its undoing)
     order = np.lexsort((blobs[:, 1], blobs[:, 0]))
     blobs = blobs[order]
     # the blob scale is coarse (steps of 1.5) and its centre an overview pixel: start from the

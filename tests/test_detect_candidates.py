@@ -166,6 +166,98 @@ def test_a_bb_a_few_px_from_a_screw_is_kept_and_accurate(monkeypatch):
     assert missed_without_growth >= 3  # the case is real: without the growth it is lost or biased
 
 
+def test_a_bb_with_a_screw_edge_in_the_outer_band_of_its_fit_window_is_refitted_not_lost(monkeypatch):
+    # 6.5 px beyond the rim, the screw's edge lies in the outer band of the 1.8 R window: the
+    # cubic background bends to it and the fit is "irregular" (chi ~3-6); in the 1.4 R window of
+    # the second fit it is outside, and the BB is measured
+    for seed in (9, 10, 11):
+        img, centres = _bb_beside_a_screw(6.5, seed)
+        d, j = nearest(D.detect_bbs(img, diameter_px_range=(10, 30)), centres)
+        assert 5 in j.tolist(), seed
+        assert d[j == 5][0] < 0.03, (seed, d[j == 5])
+        with monkeypatch.context() as mp:
+            mp.setattr(classifymod, "RETRY_WINDOW", None)
+            det = D.detect_bbs(img, diameter_px_range=(10, 30))
+            _, j0 = nearest(det, centres)
+            assert 5 not in j0.tolist()  # the case is real: without the second fit it is lost
+            reasons = [r.reason for r in det.rejected if math.hypot(r.x - centres[5][0], r.y - centres[5][1]) < 5]
+            assert reasons == ["irregular"]
+
+
+def _bb_beside_a_short_screw(gap_px, seed):
+    rng = np.random.default_rng(3)
+    centres = grid(n=4, step=80, start=60, jitter=4, rng=rng)
+    cx, cy = centres[5]
+    # a dense vertical screw 12 x 40 px whose near edge is gap_px beyond BB 5's rim (radius 7.5)
+    screw = [(cx + 7.5 + gap_px + 6.0, cy, 10.0, 0.6, 2.0, 0.0)]
+    img = synth((340, 340), centres, np.full(len(centres), 7.5), rng=np.random.default_rng(seed),
+                mu_per_px=0.25, elongated=screw)
+    return img, centres
+
+
+def test_a_bb_beside_a_screw_across_its_axis_is_kept_the_screw_masked_as_an_ellipse(monkeypatch):
+    # the screw's candidate (rejected as elongated) has a half-maximum radius of ~13 px: as a disc
+    # its mask reaches over the BB 4 px away ("touching another blob"); as the ellipse of its
+    # second moments it does not
+    for seed in (10, 11):
+        img, centres = _bb_beside_a_short_screw(4.0, seed)
+        det = D.detect_bbs(img, diameter_px_range=(10, 30))
+        d, j = nearest(det, centres)
+        assert 5 in j.tolist(), seed
+        assert d[j == 5][0] < 0.03, (seed, d[j == 5])
+        assert {r.reason for r in det.rejected} == {"elongated"}  # (the screw: one or two pieces)
+        with monkeypatch.context() as mp:
+            mp.setattr(fitmod, "ELLIPSE_ROUNDNESS", 0.0)  # every neighbour a disc
+            det0 = D.detect_bbs(img, diameter_px_range=(10, 30))
+            _, j0 = nearest(det0, centres)
+            assert 5 not in j0.tolist()  # the case is real
+            reasons = [r.reason for r in det0.rejected if math.hypot(r.x - centres[5][0], r.y - centres[5][1]) < 5]
+            assert reasons == ["touching another blob"]
+
+
+def test_directional_radius_is_the_ellipse_boundary_along_the_direction():
+    rng = np.random.default_rng(41)
+    n = 200
+    r = rng.uniform(3.0, 30.0, n)
+    rnd = rng.uniform(0.2, 1.0, n)
+    th = rng.uniform(-math.pi, math.pi, n)
+    axis = np.column_stack([np.cos(th), np.sin(th)])
+    towards = rng.normal(size=(n, 2)) * rng.uniform(0.1, 50.0, (n, 1))
+    got = fitmod.directional_radius(r, rnd, axis, towards)
+    a, b = fitmod._ellipse_axes(r, rnd)
+    for k in range(n):
+        e = towards[k] / np.hypot(*towards[k])
+        if rnd[k] >= fitmod.ELLIPSE_ROUNDNESS:
+            assert got[k] == r[k]
+            continue
+        assert a[k] * b[k] == pytest.approx(r[k] ** 2)  # the disc's area
+
+        def inside(t):  # the point t e in the ellipse's own frame
+            pu = t * (e[0] * axis[k, 0] + e[1] * axis[k, 1])
+            pv = t * (e[1] * axis[k, 0] - e[0] * axis[k, 1])
+            return (pu / a[k]) ** 2 + (pv / b[k]) ** 2 <= 1.0
+
+        lo, hi = 0.0, 2.0 * a[k]
+        for _ in range(60):  # bisection on the boundary
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if inside(mid) else (lo, mid)
+        assert got[k] == pytest.approx(lo, rel=1e-9)
+
+
+def test_the_refined_major_axis_of_an_elongated_blob_is_its_direction():
+    from carmcheck.detection.refine import _refine
+
+    for ang in (0.0, 0.5, 1.2, -0.8):
+        img = synth((120, 120), [], [], rng=np.random.default_rng(5), mu_per_px=0.25,
+                    elongated=[(60.0, 60.0, 9.0, 0.6, 1.8, ang)])
+        ref = _refine(-img.astype(np.float32), np.array([[60.0, 60.0]]), np.array([10.0]), max_iter=12,
+                      zero_level=0.0)
+        u = ref["axis"][0]
+        assert ref["roundness"][0] < 0.8
+        # (the synth's angle turns x toward y: its long axis b is along (-sin, cos))
+        assert abs(u[0] * -math.sin(ang) + u[1] * math.cos(ang)) > math.cos(math.radians(3.0)), ang
+
+
 def _reference_grow(bad, ogx, ogy, half, ox, oy, R):
     """:func:`fitmod._grow_objects` one window at a time on its 2-D square (scipy labels and dilation)."""
     import cv2

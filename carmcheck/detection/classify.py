@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from carmcheck.detection.fit import _fit_profile
+from carmcheck.detection.fit import _fit_profile, directional_radius
 from carmcheck.detection.models import Detection, DetectionResult, Rejection
 from carmcheck.detection.refine import _core_fraction_at
 
@@ -23,6 +23,9 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
     of its own contrast) is moved to the rejections as
     "irregular", and one whose fit failed (moved > 1.5 px, non-finite) as "did not converge";
     otherwise a BB whose fit failed keeps its centroid centre (``centre_method="centroid"``).
+    An irregular BB is fitted once more in a ``RETRY_WINDOW`` window first, and kept when that fit
+    passes. Elongated candidates are masked, and their gaps measured, as the ellipses of their
+    second moments (:func:`carmcheck.detection.fit.directional_radius`).
     """
     fin = np.all(np.isfinite(ref["centre"]), axis=1)
     cand_c = ref["centre"][fin]
@@ -33,12 +36,15 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
     ran = np.hypot(*(cand_c - ref["start"][fin]).T) > np.maximum(cand_r, 3.0)
     cand_c = np.where(ran[:, None], ref["start"][fin], cand_c)
     cand_r = np.where(ran, ref["r0"][fin], cand_r)
+    # (a runaway's shape is not known where it was found: a disc there)
+    cand_shape = (np.where(ran, 1.0, ref["roundness"][fin]), ref["axis"][fin])
     touching = [r for r in result.rejected if r.reason == "touching another blob"]
     if not result.bbs and not touching:
         return result
     c0 = np.vstack([result.points_px(), np.array([[r.x, r.y] for r in touching]).reshape(-1, 2)])
     r0 = np.concatenate([result.diameters_px() / 2.0, [r.diameter_px / 2.0 for r in touching]])
-    fit = _fit_profile(sig, c0, r0, zero_level=zero_level, inside=inside, others_xy=cand_c, others_r=cand_r)
+    fit = _fit_profile(sig, c0, r0, zero_level=zero_level, inside=inside, others_xy=cand_c, others_r=cand_r,
+                       others_shape=cand_shape)
     nb = len(result.bbs)
     ok_nb = fit["ok"][:nb]
     chi_ref = float(np.median(fit["chi"][:nb][ok_nb])) if np.any(ok_nb) else math.nan
@@ -49,6 +55,18 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
     model_holds = n_ok >= 5 and n_ok >= 0.5 * nb
     lim = MISFIT_RATIO * np.maximum(chi_ref, MODEL_ERROR_FRACTION * np.abs(fit["amp"][:nb]))
     misfit = ok_nb & (fit["chi"][:nb] > lim) if model_holds else np.zeros(nb, bool)
+    if np.any(misfit) and RETRY_WINDOW is not None:
+        # a dense object's edge in the outer band of the window bends the background, and the
+        # fit may not find it as outliers; in a smaller window that band lies elsewhere (a
+        # screw 6 px beyond the rim: chi 1.1-6 in the 1.8 R window by 0.1 px of its radius,
+        # 1.0-1.3 in 1.4 R). The refit is kept only where it passes the same test
+        redo = np.flatnonzero(misfit)
+        alt = _fit_profile(sig, c0[redo], r0[redo], zero_level=zero_level, inside=inside, others_xy=cand_c,
+                           others_r=cand_r, others_shape=cand_shape, window=RETRY_WINDOW)
+        good = alt["ok"] & (alt["chi"] <= lim[redo])
+        for key in fit:
+            fit[key][redo[good]] = alt[key][good]
+        misfit[redo[good]] = False
     failed = ~ok_nb if model_holds else np.zeros(nb, bool)
     # a neighbour's shadow over a good part of the BB's own disc: the two overlap, and what is
     # left of the BB cannot place it
@@ -85,7 +103,9 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
                 unfitted[own] = False
             for k in range(len(fc)):
                 unfitted &= np.hypot(*(cand_c - fc[k]).T) > 0.5 * fr[k]
-            gaps_cand = (near_cand - cand_r / 1.1 - fr[i])[unfitted]
+            # (an elongated candidate's extent toward this one, not its disc: see fit.directional_radius)
+            r_dir = directional_radius(cand_r, cand_shape[0], cand_shape[1], c0[i] - cand_c)
+            gaps_cand = (near_cand - r_dir / 1.1 - fr[i])[unfitted]
             gap = min(gaps_fit.min(initial=math.inf), gaps_cand.min(initial=math.inf))
             good = bool(fit["ok"][i]) and math.isfinite(chi_ref) and fit["chi"][i] <= TOUCH_MISFIT_RATIO * chi_ref
             if good and gap >= TOUCH_GAP_PX:
@@ -222,6 +242,10 @@ MISFIT_RATIO = 2.5
 #: ratio: the BB model's own misfit on a clean shadow (noise-free renders: 99th percentile 0.8 %),
 #: which would make every BB of a very clean image "irregular" against a median near zero
 MODEL_ERROR_FRACTION = 0.01
+
+#: the fit window (multiples of the BB radius, plus 2 px) of the second fit of a BB the first
+#: calls irregular (``fit.FIT_WINDOW`` is the first's)
+RETRY_WINDOW = 1.4
 
 #: a touching candidate is kept only when its fit is within this multiple of that median
 TOUCH_MISFIT_RATIO = 1.5

@@ -56,6 +56,7 @@ _OBJECT_NEAR_PX = 0.5
 def _fit_profile(
     sig: np.ndarray, c0: np.ndarray, r0: np.ndarray, *, zero_level: float | None,
     inside: np.ndarray | None, others_xy: np.ndarray, others_r: np.ndarray, iters: int = 6,
+    window: float = FIT_WINDOW, others_shape: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> dict[str, np.ndarray]:
     """Least-squares fit of a BB shadow forward model, vectorised over BBs (Levenberg-Marquardt).
 
@@ -92,7 +93,16 @@ def _fit_profile(
     inside : (H, W) bool ndarray, optional
         Pixels usable as background (inside the field).
     others_xy, others_r : (K, 2), (K,) ndarray
-        Every candidate's centre and radius; those near a BB (not itself) are masked out.
+        Every candidate's centre and radius; those near a BB (not itself) are masked out (a disc
+        of ``1.05 r + 3`` px).
+    iters : int
+        Largest number of iterations.
+    window : float
+        Fit window radius, multiples of the BB's radius (plus 2 px).
+    others_shape : ((K,) ndarray, (K, 2) ndarray), optional
+        The candidates' roundness (sqrt(minor / major) second moment) and unit major axis
+        (x, y): those less round than ``ELLIPSE_ROUNDNESS`` are masked as the ellipse of
+        :func:`_ellipse_axes` (its semi-axes ``1.05 a + 3``, ``1.05 b + 3`` px) instead.
 
     Returns
     -------
@@ -117,9 +127,45 @@ def _fit_profile(
     for hs, members in groups:
         idx = np.nonzero(np.isin(cls, members))[0]
         part = _fit_group(sig, c0[idx], r0[idx], idx, half=int(hs), zero_level=zero_level, inside=inside,
-                          others_xy=others_xy, others_r=others_r, iters=iters)
+                          others_xy=others_xy, others_r=others_r, iters=iters, window=window,
+                          others_shape=others_shape)
         for key, v in part.items():
             out[key][idx] = v
+    return out
+
+
+#: neighbours less round than this (sqrt(minor / major) second moment) are masked out of a BB's fit
+#: as the ellipse of their moments (:func:`_ellipse_axes`), rounder ones as a disc
+ELLIPSE_ROUNDNESS = 0.9
+
+
+def _ellipse_axes(r: np.ndarray, roundness: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Semi-axes (a, b) of the ellipse of a blob's second moments with the area of its disc.
+
+    ``r`` (N,) the half-maximum radius, ``roundness`` (N,) sqrt(minor / major) second moment
+    (the axes' ratio b / a), clipped at 0.3.
+    """
+    q = np.sqrt(np.clip(roundness, 0.3, 1.0))
+    return r / q, r * q
+
+
+def directional_radius(r: np.ndarray, roundness: np.ndarray, axis: np.ndarray, towards: np.ndarray) -> np.ndarray:
+    """A blob's extent from its centre along ``towards`` (N, 2), (N,) ndarray.
+
+    The disc's ``r`` for blobs at least ``ELLIPSE_ROUNDNESS`` round, else the radius of the
+    ellipse of :func:`_ellipse_axes` (major axis ``axis`` (N, 2), unit (x, y)) in that direction.
+    """
+    r = np.asarray(r, dtype=float)
+    out = r.copy()
+    ell = np.asarray(roundness) < ELLIPSE_ROUNDNESS
+    if np.any(ell):
+        a, b = _ellipse_axes(r[ell], np.asarray(roundness)[ell])
+        t = np.asarray(towards, dtype=float)[ell]
+        n = np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-12)
+        u = np.asarray(axis, dtype=float)[ell]
+        cu = (t[:, 0] * u[:, 0] + t[:, 1] * u[:, 1]) / n
+        cv = (t[:, 1] * u[:, 0] - t[:, 0] * u[:, 1]) / n
+        out[ell] = a * b / np.sqrt((b * cu) ** 2 + (a * cv) ** 2)
     return out
 
 
@@ -288,14 +334,15 @@ def _fit_basis_cached(half: int):
     return dist, gx, gy, ogx, ogy, A, AA, tri_i, tri_j, pmap, L, au, fq
 
 
-def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_r, iters):
+def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_r, iters, window=FIT_WINDOW,
+               others_shape=None):
     h, w = sig.shape
     n = len(c0)
     dist, gx, gy, ogx, ogy, A, AA, tri_i, tri_j, pmap, L, au, fq = _fit_basis(half)
     # pixels by distance from the centre: the widest window (+ a centre move) is a prefix of
     # them; the shadow (Q > 0) is within the first Mi, beyond them (6 blur sigmas and a centre
     # move out) the model is the background alone
-    M = int(np.searchsorted(dist, float(np.max(FIT_WINDOW * r0 + 2.0)) + 1.5, side="right"))
+    M = int(np.searchsorted(dist, float(np.max(window * r0 + 2.0)) + 1.5, side="right"))
     Mi = min(int(np.searchsorted(dist, float(np.max(r0)) + 8.0, side="right")), M)  # (of the window's pixels)
     gx, gy, ogx, ogy, A, AA = gx[:M], gy[:M], ogx[:M], ogy[:M], A[:M], AA[:M]
     gxi, gyi = gx[:Mi], gy[:Mi]
@@ -309,19 +356,35 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     ox0 = c0[:, 0] - ix
     oy0 = c0[:, 1] - iy
     dx0, dy0 = gx[None] - ox0[:, None], gy[None] - oy0[:, None]
-    m = dx0 * dx0 + dy0 * dy0 <= ((FIT_WINDOW * r0 + 2.0) ** 2)[:, None]
+    m = dx0 * dx0 + dy0 * dy0 <= ((window * r0 + 2.0) ** 2)[:, None]
     if inside is not None:
         m &= inside.take(fi) if inside.flags.c_contiguous else inside[rows, cols]
     # neighbouring candidates' shadows (and their blur) are no part of this BB's background
     oxy = np.asarray(others_xy, dtype=float).reshape(-1, 2)
     orr = np.asarray(others_r, dtype=float)
     dj = np.hypot(oxy[:, 0, None] - c0[None, :, 0], oxy[:, 1, None] - c0[None, :, 1])  # (K, N)
-    near = (dj > 0.5 * r0[None, :]) & (dj < half + orr[:, None] + 4.0)
+    ell = None
+    if others_shape is not None:
+        rnd, axis = (np.asarray(v, dtype=float) for v in others_shape)
+        ell = rnd < ELLIPSE_ROUNDNESS
+    reach = orr if ell is None or not ell.any() else np.where(ell, orr / np.sqrt(np.clip(rnd, 0.3, 1.0)), orr)
+    near = (dj > 0.5 * r0[None, :]) & (dj < half + reach[:, None] + 4.0)
     pj, pi = np.nonzero(near)  # (neighbour, BB) pairs
     if len(pi):
         px = (ix[pi, None] + gx[None, :]) - oxy[pj, 0, None]
         py = (iy[pi, None] + gy[None, :]) - oxy[pj, 1, None]
         covered = np.hypot(px, py) <= (1.05 * orr[pj] + 3.0)[:, None]
+        if ell is not None and ell[pj].any():
+            # an elongated neighbour (a piece of a screw or wire) as the ellipse of its second
+            # moments with its half-maximum area: its disc would reach far across its axis
+            e = np.flatnonzero(ell[pj])
+            k = pj[e]
+            a, b = _ellipse_axes(orr[k], rnd[k])
+            u = axis[k]
+            pu = px[e] * u[:, 0, None] + py[e] * u[:, 1, None]
+            pv = py[e] * u[:, 0, None] - px[e] * u[:, 1, None]
+            A_, B_ = (1.05 * a + 3.0)[:, None], (1.05 * b + 3.0)[:, None]
+            covered[e] = (pu / A_) ** 2 + (pv / B_) ** 2 <= 1.0
         hit = np.zeros_like(m)
         np.logical_or.at(hit, pi, covered)
         m &= ~hit

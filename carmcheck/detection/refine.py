@@ -44,6 +44,9 @@ _ROUND_FREEZE = 0.75
 #: neighbours that keep an elongated candidate near them from stopping early
 _ROUND_NEIGHBOUR = 0.6
 
+#: a centre that moved less than this (pixels) has converged: the forward-model fit takes it from there
+_CONV_PX = 0.02
+
 
 def _refine(
     sig: np.ndarray, c0: np.ndarray, r0: np.ndarray, *, max_iter: int, zero_level: float | None = None,
@@ -501,7 +504,7 @@ def _refine_group(
                 W.patch[mv] = p
                 if m is not None:
                     W.in_f[mv] = m
-        W.conv = (shift < 0.02) & W.ok  # the forward-model fit takes it from here
+        W.conv = (shift < _CONV_PX) & W.ok  # the forward-model fit takes it from here
         stop = lost | (it == max_iter - 1)
         if it >= 2:
             # a class stops when none of its round candidates moved (or could move); an elongated
@@ -527,22 +530,23 @@ def _refine_group(
     peak = _central_mean(res, rho, R)
     noise_rel = sd * np.where(peak_abs != 0, peak / np.where(peak_abs != 0, peak_abs, 1.0), 0.0)
     ok = ok & ((res * _window(rho, R)).sum(axis=1) > 0)
-    roundness = _roundness(res, rho, R, quad[:k])
+    roundness, axis = _roundness(res, rho, R, quad[:k], axis=True)
     fit_rms = _radial_misfit(res, rho, R)
     return {
         "centre": c, "start": start, "radius": R, "peak": peak, "peak_abs": peak_abs,
         "noise_abs": sd, "noise": noise_rel, "ok": ok,
-        "converged": converged, "roundness": roundness, "fit_rms": fit_rms,
+        "converged": converged, "roundness": roundness, "axis": axis, "fit_rms": fit_rms,
         "patch": patch[:, :k], "rho": rho,
     }
 
 
-def _roundness(res: np.ndarray, rho: np.ndarray, R: np.ndarray, quad: np.ndarray) -> np.ndarray:
+def _roundness(res: np.ndarray, rho: np.ndarray, R: np.ndarray, quad: np.ndarray, *, axis: bool = False):
     """sqrt(minor / major) second moment of the positive signal inside 0.9 R, (N,) ndarray.
 
     ``res`` (N, K) signal and ``rho`` (N, K) distances from the centres of the first K pixels of
     the patches, ``quad`` (K, 6) their second-moment basis. The 0.9 R window excludes a touching
-    neighbour and keeps a screw crossing the blob.
+    neighbour and keeps a screw crossing the blob. With ``axis``, also the major axis (N, 2),
+    unit (x, y) vectors.
     """
     wp = np.where(rho <= 0.9 * R[:, None], np.clip(res, 0, None), 0.0)
     mom = (wp @ quad).astype(np.float64)  # sums of w, w x, w y, w xx, w xy, w yy (patch-centred)
@@ -555,7 +559,11 @@ def _roundness(res: np.ndarray, rho: np.ndarray, R: np.ndarray, quad: np.ndarray
     det = sxx * syy - sxy**2
     disc = np.sqrt(np.maximum(tr**2 / 4 - det, 0.0))
     lmax, lmin = tr / 2 + disc, np.maximum(tr / 2 - disc, 0.0)
-    return np.sqrt(lmin / np.maximum(lmax, 1e-12))
+    roundness = np.sqrt(lmin / np.maximum(lmax, 1e-12))
+    if not axis:
+        return roundness
+    theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    return roundness, np.column_stack([np.cos(theta), np.sin(theta)])
 
 
 def _rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
