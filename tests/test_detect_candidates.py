@@ -161,6 +161,9 @@ def test_a_bb_a_few_px_from_a_screw_is_kept_and_accurate(monkeypatch):
             assert d[j == 5][0] < 0.05, (seed, gap, d[j == 5])
             with monkeypatch.context() as mp:
                 mp.setattr(fitmod, "_OBJECT_MIN_PX", 10**9)
+                # (and the screw's pieces masked as discs, which leave more of it in the window
+                # than their ellipses: the growth is what takes out what no mask covers)
+                mp.setattr(fitmod, "ELLIPSE_ROUNDNESS", 0.0)
                 d0, j0 = nearest(D.detect_bbs(img, diameter_px_range=(10, 30)), centres)
                 missed_without_growth += 5 not in j0.tolist() or d0[j0 == 5][0] >= 0.05
     assert missed_without_growth >= 3  # the case is real: without the growth it is lost or biased

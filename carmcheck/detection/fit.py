@@ -140,12 +140,16 @@ ELLIPSE_ROUNDNESS = 0.9
 
 
 def _ellipse_axes(r: np.ndarray, roundness: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Semi-axes (a, b) of the ellipse of a blob's second moments with the area of its disc.
+    """Semi-axes (a, b) = (r / q, q r) of an elongated blob with the area of its disc.
 
-    ``r`` (N,) the half-maximum radius, ``roundness`` (N,) sqrt(minor / major) second moment
-    (the axes' ratio b / a), clipped at 0.3.
+    ``r`` (N,) the half-maximum radius, ``q`` (N,) its roundness (sqrt(minor / major) second
+    moment inside 0.9 r), clipped at 0.3. A band (a screw) crossing that window has a roundness
+    of 0.9-1.04 times its half-width over r (uniform to elliptical cross-section), so b is about
+    its half-width; the square root of q (the ellipse whose own axes' ratio is q) kept b 20-40 %
+    wider than the screws and called the BBs beside them touching (264 tuning renders: no worse
+    RMS, recall 99.6 -> 99.7 % at a quarter dose with distractors, tilted).
     """
-    q = np.sqrt(np.clip(roundness, 0.3, 1.0))
+    q = np.clip(roundness, 0.3, 1.0)
     return r / q, r * q
 
 
@@ -367,7 +371,7 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     if others_shape is not None:
         rnd, axis = (np.asarray(v, dtype=float) for v in others_shape)
         ell = rnd < ELLIPSE_ROUNDNESS
-    reach = orr if ell is None or not ell.any() else np.where(ell, orr / np.sqrt(np.clip(rnd, 0.3, 1.0)), orr)
+    reach = orr if ell is None or not ell.any() else np.where(ell, _ellipse_axes(orr, rnd)[0], orr)
     near = (dj > 0.5 * r0[None, :]) & (dj < half + reach[:, None] + 4.0)
     pj, pi = np.nonzero(near)  # (neighbour, BB) pairs
     if len(pi):
