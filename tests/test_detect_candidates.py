@@ -198,10 +198,10 @@ def _bb_beside_a_short_screw(gap_px, seed):
     return img, centres
 
 
-def test_a_bb_beside_a_screw_across_its_axis_is_kept_the_screw_masked_as_an_ellipse(monkeypatch):
+def test_a_bb_beside_a_screw_across_its_axis_is_kept_the_screw_masked_as_a_narrowed_disc(monkeypatch):
     # the screw's candidate (rejected as elongated) has a half-maximum radius of ~13 px: as a disc
-    # its mask reaches over the BB 4 px away ("touching another blob"); as the ellipse of its
-    # second moments it does not
+    # its mask reaches over the BB 4 px away ("touching another blob"); narrowed across its axis
+    # to about its half-width (from its second moments) it does not
     for seed in (10, 11):
         img, centres = _bb_beside_a_short_screw(4.0, seed)
         det = D.detect_bbs(img, diameter_px_range=(10, 30))
@@ -233,7 +233,8 @@ def test_directional_radius_is_the_ellipse_boundary_along_the_direction():
         if rnd[k] >= fitmod.ELLIPSE_ROUNDNESS:
             assert got[k] == r[k]
             continue
-        assert a[k] * b[k] == pytest.approx(r[k] ** 2)  # the disc's area
+        assert a[k] == r[k] and b[k] == pytest.approx(max(rnd[k], 0.3) * r[k])  # the disc, narrowed
+        assert got[k] <= r[k]
 
         def inside(t):  # the point t e in the ellipse's own frame
             pu = t * (e[0] * axis[k, 0] + e[1] * axis[k, 1])

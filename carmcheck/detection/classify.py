@@ -24,8 +24,8 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
     "irregular", and one whose fit failed (moved > 1.5 px, non-finite) as "did not converge";
     otherwise a BB whose fit failed keeps its centroid centre (``centre_method="centroid"``).
     An irregular BB is fitted once more in a ``RETRY_WINDOW`` window first, and kept when that fit
-    passes. Elongated candidates are masked, and their gaps measured, as the ellipses of their
-    second moments (:func:`carmcheck.detection.fit.directional_radius`).
+    passes. Elongated candidates are masked, and their gaps measured, as ellipses along their
+    major axes (:func:`carmcheck.detection.fit.directional_radius`).
     """
     fin = np.all(np.isfinite(ref["centre"]), axis=1)
     cand_c = ref["centre"][fin]

@@ -135,22 +135,22 @@ def _fit_profile(
 
 
 #: neighbours less round than this (sqrt(minor / major) second moment) are masked out of a BB's fit
-#: as the ellipse of their moments (:func:`_ellipse_axes`), rounder ones as a disc
+#: as an ellipse along their major axis (:func:`_ellipse_axes`), rounder ones as a disc
 ELLIPSE_ROUNDNESS = 0.9
 
 
 def _ellipse_axes(r: np.ndarray, roundness: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Semi-axes (a, b) = (r / q, q r) of an elongated blob with the area of its disc.
+    """Semi-axes (a, b) = (r, q r) of an elongated blob: its disc narrowed across its major axis.
 
     ``r`` (N,) the half-maximum radius, ``q`` (N,) its roundness (sqrt(minor / major) second
-    moment inside 0.9 r), clipped at 0.3. A band (a screw) crossing that window has a roundness
-    of 0.9-1.04 times its half-width over r (uniform to elliptical cross-section), so b is about
-    its half-width; the square root of q (the ellipse whose own axes' ratio is q) kept b 20-40 %
-    wider than the screws and called the BBs beside them touching (264 tuning renders: no worse
-    RMS, recall 99.6 -> 99.7 % at a quarter dose with distractors, tilted).
+    moment inside 0.9 r), clipped at 0.3. A band (a piece of a screw) crossing that window has a
+    roundness of 0.9-1.04 times its half-width over r (uniform to elliptical cross-section), so
+    b is about its half-width. Along the axis nothing is known beyond the blob's windows: the disc's
+    r, as before. (Measured on 264 tuning renders and the held-out ones, with distractors: the
+    ellipse of the moments' own axes ratio, b = sqrt(q) r, was 20-40 % wider than the screws; the
+    one with the disc's area, a = r / q, reached past a screw's end onto 2 held-out BBs.)
     """
-    q = np.clip(roundness, 0.3, 1.0)
-    return r / q, r * q
+    return np.asarray(r, dtype=float), r * np.clip(roundness, 0.3, 1.0)
 
 
 def directional_radius(r: np.ndarray, roundness: np.ndarray, axis: np.ndarray, towards: np.ndarray) -> np.ndarray:
@@ -158,6 +158,7 @@ def directional_radius(r: np.ndarray, roundness: np.ndarray, axis: np.ndarray, t
 
     The disc's ``r`` for blobs at least ``ELLIPSE_ROUNDNESS`` round, else the radius of the
     ellipse of :func:`_ellipse_axes` (major axis ``axis`` (N, 2), unit (x, y)) in that direction.
+    Never more than ``r``.
     """
     r = np.asarray(r, dtype=float)
     out = r.copy()
@@ -371,16 +372,15 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     if others_shape is not None:
         rnd, axis = (np.asarray(v, dtype=float) for v in others_shape)
         ell = rnd < ELLIPSE_ROUNDNESS
-    reach = orr if ell is None or not ell.any() else np.where(ell, _ellipse_axes(orr, rnd)[0], orr)
-    near = (dj > 0.5 * r0[None, :]) & (dj < half + reach[:, None] + 4.0)
+    near = (dj > 0.5 * r0[None, :]) & (dj < half + orr[:, None] + 4.0)
     pj, pi = np.nonzero(near)  # (neighbour, BB) pairs
     if len(pi):
         px = (ix[pi, None] + gx[None, :]) - oxy[pj, 0, None]
         py = (iy[pi, None] + gy[None, :]) - oxy[pj, 1, None]
         covered = np.hypot(px, py) <= (1.05 * orr[pj] + 3.0)[:, None]
         if ell is not None and ell[pj].any():
-            # an elongated neighbour (a piece of a screw or wire) as the ellipse of its second
-            # moments with its half-maximum area: its disc would reach far across its axis
+            # an elongated neighbour (a piece of a screw or wire) as its disc narrowed across its
+            # axis to about its half-width (_ellipse_axes): the disc reached far beside it
             e = np.flatnonzero(ell[pj])
             k = pj[e]
             a, b = _ellipse_axes(orr[k], rnd[k])
