@@ -2,8 +2,17 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
+from hypothesis import settings
+
+# the property tests draw the same examples on every run (CI, a user's check of an install): a
+# failure is reproducible, not a new random draw. HYPOTHESIS_PROFILE=explore draws new ones.
+settings.register_profile("carmcheck", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "carmcheck"))
 
 
 @pytest.fixture
