@@ -85,12 +85,14 @@ def test_small_bb_beside_a_large_dark_region_is_found():
     assert math.isfinite(det.noise)
 
 
-def _bb_beside_a_screw(gap_px, seed):
+def _bb_beside_a_screw(gap_px, seed, *, width_px=6.0, length_px=80.0):
+    """16 BBs (radius 7.5 px), a dense vertical screw whose near edge is gap_px beyond BB 5's rim."""
     rng = np.random.default_rng(3)
     centres = grid(n=4, step=80, start=60, jitter=4, rng=rng)
     cx, cy = centres[5]
-    # a dense vertical screw 6 px wide whose near edge is gap_px beyond BB 5's rim (radius 7.5)
-    screw = [(cx + 7.5 + gap_px + 3.0, cy, 5.0, 0.6, 8.0, 0.0)]
+    # (synth's elongated blobs: an ellipsoid of semi-axes r a, r b; here r = 5 or 10)
+    r = 5.0 if width_px <= 6.0 else 10.0
+    screw = [(cx + 7.5 + gap_px + width_px / 2, cy, r, width_px / 2 / r, length_px / 2 / r, 0.0)]
     img = synth((340, 340), centres, np.full(len(centres), 7.5), rng=np.random.default_rng(seed),
                 mu_per_px=0.25, elongated=screw)
     return img, centres
@@ -187,23 +189,12 @@ def test_a_bb_with_a_screw_edge_in_the_outer_band_of_its_fit_window_is_refitted_
             assert reasons == ["irregular"]
 
 
-def _bb_beside_a_short_screw(gap_px, seed):
-    rng = np.random.default_rng(3)
-    centres = grid(n=4, step=80, start=60, jitter=4, rng=rng)
-    cx, cy = centres[5]
-    # a dense vertical screw 12 x 40 px whose near edge is gap_px beyond BB 5's rim (radius 7.5)
-    screw = [(cx + 7.5 + gap_px + 6.0, cy, 10.0, 0.6, 2.0, 0.0)]
-    img = synth((340, 340), centres, np.full(len(centres), 7.5), rng=np.random.default_rng(seed),
-                mu_per_px=0.25, elongated=screw)
-    return img, centres
-
-
 def test_a_bb_beside_a_screw_across_its_axis_is_kept_the_screw_masked_as_a_narrowed_disc(monkeypatch):
     # the screw's candidate (rejected as elongated) has a half-maximum radius of ~13 px: as a disc
     # its mask reaches over the BB 4 px away ("touching another blob"); narrowed across its axis
     # to about its half-width (from its second moments) it does not
     for seed in (10, 11):
-        img, centres = _bb_beside_a_short_screw(4.0, seed)
+        img, centres = _bb_beside_a_screw(4.0, seed, width_px=12.0, length_px=40.0)  # a short, thick one
         det = D.detect_bbs(img, diameter_px_range=(10, 30))
         d, j = nearest(det, centres)
         assert 5 in j.tolist(), seed
