@@ -51,10 +51,10 @@ Pure: arrays in, pydantic out. The pipeline (:func:`detect_bbs`):
    own disc a neighbour's mask covers over ``SWALLOWED_MAX`` as "touching another blob" (a
    candidate whose refinement ran away is masked where it was found). A neighbour less round
    than ``fit.ELLIPSE_ROUNDNESS`` (a piece of a screw or wire) is masked, and its gap measured,
-   as its disc narrowed across its major axis to about its half-width (from its second moments). A BB the fit calls irregular is
-   fitted once more in a window of ``RETRY_WINDOW`` radii (a dense object's edge in the outer
-   band of the first window can bend its background without standing out as outliers) and kept
-   when that fit passes the same test.
+   as its disc narrowed across its major axis to about its half-width (from its second
+   moments). A BB the fit calls irregular is fitted once more in a window of ``RETRY_WINDOW``
+   radii (a dense object's edge in the outer band of the first window can bend its background
+   without standing out as outliers) and kept when that fit passes the same test.
 
 The result is deterministic: no randomness, stable sorts, bbs ordered by (y, x).
 
