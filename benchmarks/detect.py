@@ -115,8 +115,9 @@ def main() -> None:
                     help="render another seed set (the tuning sets: 7000 with 3 images, 8000 with 6, 9700 and 9800 "
                          "with 12) instead of the held-out one")
     ap.add_argument("--passes", type=int, default=3,
-                    help="time detect + match this many times per image and keep the least (the shared "
-                         "machine's speed drifts by ~10 %% within minutes); the first pass is reported too")
+                    help="time detect + match this many times per image, in passes over each condition's images, "
+                         "and keep the least (the shared machine's speed drifts by ~10 %% within minutes); "
+                         "the first pass is reported too")
     args = ap.parse_args()
     n = args.images or (2 if args.quick else 6)
     ph = default_phantom()
@@ -144,24 +145,32 @@ def main() -> None:
                 n_touch, n_touch_det, passed_err = 0, 0, []
                 t_det: list[float] = []
                 t_match: list[float] = []
-                for k in range(n):
-                    view, K, r = scene(k, dose, distractors, tilt, rng)
-                    img = r.image.astype(np.float32)
-                    truth = np.array([[np.nan, np.nan] if b.x is None else [b.x, b.y] for b in r.truth.bbs])
-                    usable = np.array([b.inside_field and not b.overlapped and not b.occluded and b.x is not None
-                                       for b in r.truth.bbs])
-                    touch = np.array([b.inside_field and (b.overlapped or b.occluded) and b.x is not None
-                                      for b in r.truth.bbs])
-                    truth = np.where(np.isfinite(truth), truth, -1e6)
-                    runs = []  # (detect ms, match ms) of each pass over the same image
-                    for _ in range(args.passes):
+                scenes = [scene(k, dose, distractors, tilt, rng) for k in range(n)]
+                # the passes go over all the condition's images in turn: the shared VM slows down for
+                # seconds at a time, and back-to-back passes of one image would all fall in one such spell
+                runs_of: list[list[tuple[float, float]]] = [[] for _ in scenes]
+                outs: list = [None] * n
+                for _ in range(args.passes):
+                    for k, (view, K, r) in enumerate(scenes):
+                        img = r.image.astype(np.float32)
                         c0 = time.process_time()
                         det = detect_bbs(img, diameter_px_range=drange)
                         c1 = time.process_time()
                         m = match_bbs(det.points_px(), ph, K, diameters_px=det.diameters_px(), view_hint=view,
                                       image_shape=img.shape) if len(det.bbs) >= 6 else None
                         c2 = time.process_time()
-                        runs.append(((c1 - c0) * 1e3, (c2 - c1) * 1e3))
+                        runs_of[k].append(((c1 - c0) * 1e3, (c2 - c1) * 1e3))
+                        outs[k] = (det, m)
+                for k, (view, K, r) in enumerate(scenes):
+                    img = r.image.astype(np.float32)
+                    det, m = outs[k]
+                    truth = np.array([[np.nan, np.nan] if b.x is None else [b.x, b.y] for b in r.truth.bbs])
+                    usable = np.array([b.inside_field and not b.overlapped and not b.occluded and b.x is not None
+                                       for b in r.truth.bbs])
+                    touch = np.array([b.inside_field and (b.overlapped or b.occluded) and b.x is not None
+                                      for b in r.truth.bbs])
+                    truth = np.where(np.isfinite(truth), truth, -1e6)
+                    runs = runs_of[k]  # (detect ms, match ms) of each pass over this image
                     first_both.append(sum(runs[0]))
                     best = min(runs, key=sum)
                     t_det.append(best[0])

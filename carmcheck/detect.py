@@ -81,7 +81,7 @@ from carmcheck.detection.candidates import (
 )
 from carmcheck.detection.classify import _classify, _refit
 from carmcheck.detection.field import _field_downsample, _field_from_overview, find_field
-from carmcheck.detection.imageops import _block_mean, _ds_to_full, _erode, _gauss, _robust_noise
+from carmcheck.detection.imageops import _block_mean, _ds_to_full, _erode, _gauss, _nearest_index, _robust_noise
 from carmcheck.detection.models import (
     REJECTION_REASONS,
     Detection,
@@ -237,7 +237,6 @@ def detect_bbs(
     InputError
         Blank or saturated image, or an impossible diameter range.
     """
-    from scipy import ndimage as ndi
     from skimage.feature import blob_dog
 
     pixels = np.asarray(pixels)
@@ -300,8 +299,7 @@ def detect_bbs(
         smooth = _gauss(norm * cm, wide) / np.maximum(
             _gauss(cm, wide), 1e-6
         )
-        idx = ndi.distance_transform_edt(~core, return_distances=False, return_indices=True)
-        norm = np.where(core, norm, np.ravel(smooth).take(idx[0] * ow + idx[1]))  # (flat take: faster)
+        norm = np.where(core, norm, np.ravel(smooth).take(_nearest_index(core)))
     # threshold on the scale-normalised response, in noise units of the LoG's at the smallest
     # scale and never below 2 % of the field's grey range (noise-free or very clean images)
     in_vals = norm[ov_inside]

@@ -1,7 +1,8 @@
 """The OpenCV morphology, blur and mask helpers of carmcheck.detect against their slow references.
 
 Each fast helper must give exactly what the scipy / plain numpy form gives (the detector was tuned
-with those), on random masks and images of random sizes, including masks touching the border.
+with those), on random masks and images of random sizes, including masks touching the border;
+the nearest-pixel index is the one approximation, bounded against scipy's exact transform.
 """
 
 from __future__ import annotations
@@ -105,3 +106,19 @@ def test_overview_contrast_matches_dense_reference():
             assert got[k, i] == pytest.approx(mi - mo, rel=1e-5, abs=1e-5)
             if k == 0:
                 assert ring[i] == pytest.approx(mo, rel=1e-5, abs=1e-5)
+
+
+def test_nearest_index_points_at_a_near_mask_pixel():
+    # not exact like the helpers above (a chamfer distance): every pixel gets a mask pixel within
+    # 3 % + 1 px of the exactly nearest one's distance (scipy's EDT), mask pixels themselves
+    for _, m in _masks(13, 60):
+        if not m.any():
+            continue
+        idx = imgops._nearest_index(m)
+        assert idx.shape == m.shape and idx.dtype == np.int64
+        assert m.ravel()[idx].all()
+        assert np.array_equal(idx[m], np.flatnonzero(m))
+        rows, cols = np.indices(m.shape)
+        exact = ndi.distance_transform_edt(~m)
+        found = np.hypot(idx // m.shape[1] - rows, idx % m.shape[1] - cols)
+        assert np.all(found <= 1.03 * exact + 1.0 + 1e-9), float(np.max(found - exact))

@@ -453,18 +453,18 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     def jacobian(st, bq, ox, oy, R, sg, out):
         # the 5 shape columns -bq dQ/dp (p = x, y, R, sigma, k) into out (N, 5, Mi)
         F0 = st["F0"]
-        Tr = np.fft.irfft(F0 * (2j * math.pi * fq[None, :]), n=L, axis=1)
-        Ts = np.fft.irfft(F0 * (-4.0 * math.pi**2 * sg[:, None] * fq[None, :] ** 2), n=L, axis=1)
+        nr = len(R)
         G = np.exp(-2.0 * math.pi**2 * (sg[:, None] * fq[None, :]) ** 2)
-        Tk = np.fft.irfft(np.fft.rfft(even(st["ke"]), axis=1) * G, n=L, axis=1)
-        flat = st["i0"] + rows_l[:len(R), None]
-        fr = st["fr"]
-
-        def at2(tab):  # linear interpolation of (N, L) tables at the pixels' radii
-            v = table(tab).take(flat)
-            return v.real + v.imag * fr
-
-        Qr, Qs = at2(Tr), at2(Ts)
+        # the radial, blur and k derivatives' spectra, (3 N, L // 2 + 1): one inverse FFT, one
+        # table and one take() for the three (per-call overhead dominates at these sizes)
+        spec = np.empty((3 * nr, F0.shape[1]), complex)
+        np.multiply(F0, 2j * math.pi * fq[None, :], out=spec[:nr])
+        np.multiply(F0, -4.0 * math.pi**2 * sg[:, None] * fq[None, :] ** 2, out=spec[nr:2 * nr])
+        np.multiply(np.fft.rfft(even(st["ke"]), axis=1), G, out=spec[2 * nr:])
+        tabs = table(np.fft.irfft(spec, n=L, axis=1))
+        flat = st["i0"] + rows_l[:nr, None]
+        v = tabs.take(np.stack([flat, flat + nr * Lh, flat + 2 * nr * Lh]))
+        Qr, Qs, Qk = v.real + v.imag * st["fr"][None]
         rho = st["rho"]
         c = bq * Qr / np.maximum(rho, 1e-9)
         np.multiply(c, np.subtract(gxi[None], ox[:, None], out=out[:, 0]), out=out[:, 0])
@@ -475,7 +475,7 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         o2 /= R[:, None]
         nbq = -bq
         np.multiply(nbq, Qs, out=out[:, 3])
-        np.multiply(nbq, at2(Tk), out=out[:, 4])
+        np.multiply(nbq, Qk, out=out[:, 4])
         return out
 
     def evaluate(d_, lin, Q, Wt_):

@@ -65,6 +65,20 @@ def _max_filter(img: np.ndarray, size: int) -> np.ndarray:
     return cv2.dilate(np.asarray(img), np.ones((size, size), np.uint8), borderType=cv2.BORDER_REPLICATE)
 
 
+def _nearest_index(mask: np.ndarray) -> np.ndarray:
+    """For every pixel, the flat index of a nearest True pixel of ``mask`` (H, W), (H, W) int64.
+
+    OpenCV's 5 x 5 chamfer distance with pixel labels (labels number the True pixels in raster
+    order): ~4x faster than ``scipy.ndimage.distance_transform_edt(..., return_indices=True)``;
+    the pixel found is within ~2 px of the exactly nearest one, True pixels map to themselves.
+    """
+    import cv2
+
+    _, lab = cv2.distanceTransformWithLabels((~mask).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5,
+                                             labelType=cv2.DIST_LABEL_PIXEL)
+    return np.flatnonzero(mask).take(lab.astype(np.int64) - 1)
+
+
 def _robust_noise(img: np.ndarray, mask: np.ndarray | None = None) -> float:
     """Pixel noise from neighbour differences (insensitive to smooth structure), image units."""
     d = np.diff(img.astype(np.float64), axis=1)
