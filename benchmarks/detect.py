@@ -146,13 +146,14 @@ def main() -> None:
                 t_det: list[float] = []
                 t_match: list[float] = []
                 scenes = [scene(k, dose, distractors, tilt, rng) for k in range(n)]
+                images = [r.image.astype(np.float32) for _, _, r in scenes]
                 # the passes go over all the condition's images in turn: the shared VM slows down for
                 # seconds at a time, and back-to-back passes of one image would all fall in one such spell
                 runs_of: list[list[tuple[float, float]]] = [[] for _ in scenes]
                 outs: list = [None] * n
                 for _ in range(args.passes):
-                    for k, (view, K, r) in enumerate(scenes):
-                        img = r.image.astype(np.float32)
+                    for k, (view, K, _) in enumerate(scenes):
+                        img = images[k]
                         c0 = time.process_time()
                         det = detect_bbs(img, diameter_px_range=drange)
                         c1 = time.process_time()
@@ -162,7 +163,7 @@ def main() -> None:
                         runs_of[k].append(((c1 - c0) * 1e3, (c2 - c1) * 1e3))
                         outs[k] = (det, m)
                 for k, (view, K, r) in enumerate(scenes):
-                    img = r.image.astype(np.float32)
+                    img = images[k]
                     det, m = outs[k]
                     truth = np.array([[np.nan, np.nan] if b.x is None else [b.x, b.y] for b in r.truth.bbs])
                     usable = np.array([b.inside_field and not b.overlapped and not b.occluded and b.x is not None

@@ -264,7 +264,6 @@ def detect_bbs(
         s_field = _field_downsample((h, w))
         ov_field = ov if s_field == s else _block_mean(img, s_field).astype(np.float64)
         field = _field_from_overview(ov_field, s_field, (h, w))
-    oh, ow = ov.shape
     ov_inside = field.overview_mask((h, w), s)
     if ov_inside.sum() < 16:
         ov_inside = np.ones_like(ov_inside)
