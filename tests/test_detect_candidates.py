@@ -318,7 +318,7 @@ def test_a_very_clean_image_keeps_its_bbs():
     assert "irregular" not in [x.reason for x in det.rejected]
 
 
-def test_a_faint_blob_in_a_very_clean_image_is_low_contrast_not_a_bb():
+def test_a_faint_blob_in_a_very_clean_image_is_low_contrast_not_a_bb(monkeypatch):
     # a render at 100x the default dose: a broad anatomy blob that removes 4 % of the fluence
     # passes the SNR test when the noise is tiny, but no metal BB is that faint (min_fraction,
     # as on the overview)
@@ -344,6 +344,8 @@ def test_a_faint_blob_in_a_very_clean_image_is_low_contrast_not_a_bb():
     assert all(b.contrast >= 0.12 for b in det.bbs)
     auto = D.detect_bbs(img, diameter_px_range=(10.46, 39.96))
     assert np.all(tree.query(auto.points_px())[0] < 2.0)
+    # (the rim test, classify.RIM_MAX, rejects the blob too: its broad shadow reaches past its rim)
+    monkeypatch.setattr(classifymod, "RIM_MAX", math.inf)
     loose = D.detect_bbs(img, diameter_px_range=(10.46, 39.96), min_fraction=0.0, response="linear")
     far = tree.query(loose.points_px())[0] >= 2.0
     assert far.sum() >= 1  # the case is real: without the floor the faint blob is passed on
@@ -393,3 +395,51 @@ def test_a_bb_whose_disc_a_neighbours_mask_covers_is_touching_not_measured(monke
     assert 5 not in j.tolist()
     near = [r for r in det.rejected if np.hypot(r.x - target[0], r.y - target[1]) < 2.0]
     assert [r.reason for r in near] == ["touching another blob"]
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_rim_excess_sees_a_dense_object_at_the_rim_that_no_candidate_stands_for(seed):
+    # a dense blob (radius 20 px) whose edge is gap px beyond a BB's rim: unknown to the fit (not
+    # among its neighbours) its shadow fills the ring just outside the rim; as a known neighbour
+    # it is masked out and the touching test's; beyond ~3 px it is outside the ring
+    c = np.array([[100.3, 99.6]])
+
+    def rim(gap, *, known=False):
+        el = () if gap is None else [(c[0, 0] + 7.5 + gap + 20.0, c[0, 1], 10.0, 2.0, 2.0, 0.0)]
+        img = synth((200, 200), c, [7.5], rng=np.random.default_rng(seed), mu_per_px=0.25, elongated=el)
+        others, others_r = c, np.array([7.5])
+        if known:
+            others, others_r = np.vstack([c, [[c[0, 0] + 7.5 + gap + 20.0, c[0, 1]]]]), np.array([7.5, 20.0])
+        fit = fitmod._fit_profile(-img.astype(np.float64), c, np.array([7.5 * 1.05]), zero_level=0.0, inside=None,
+                                  others_xy=others, others_r=others_r)
+        return float(fit["rim"][0])
+
+    assert rim(None) < 0.1
+    for gap in (0.5, 1.0):
+        assert rim(gap) > 1.5 * classifymod.RIM_MAX, gap
+        assert rim(gap, known=True) < 0.1, gap
+    assert rim(4.0) < 0.1
+
+
+def test_rim_excess_equals_a_per_bb_reference():
+    # the vectorised form reads only the runs of pixels its rings can reach: the same as each BB's
+    # rings taken from its whole window (np.median, np.percentile "lower")
+    rng = np.random.default_rng(5)
+    half = 28
+    dist, gx, gy = fitmod._fit_basis(half)[:3]
+    n = 12
+    r0 = rng.uniform(4.0, 12.0, n)
+    ox, oy = rng.uniform(-1.5, 1.5, n), rng.uniform(-1.5, 1.5, n)
+    rho = np.hypot(gx[None] - ox[:, None], gy[None] - oy[:, None])
+    d = 1000.0 - 600.0 * (rho < r0[:, None]) + rng.normal(0, 20.0, rho.shape)
+    mask = rng.random(rho.shape) > 0.2
+    got = fitmod._rim_excess(d, mask, gx, gy, dist, ox, oy, r0)
+    lo, hi = fitmod.RIM_RING_PX
+    blo, bhi = fitmod._RIM_BACKGROUND_PX
+    for i in range(n):
+        ring = mask[i] & (rho[i] > r0[i] + lo) & (rho[i] < r0[i] + hi)
+        bgm = mask[i] & (rho[i] > r0[i] + blo) & (rho[i] < r0[i] + bhi)
+        bg = np.median(d[i][bgm])
+        contrast = bg - np.mean(d[i][rho[i] <= max(0.35 * r0[i], 1.0)])
+        want = np.percentile((bg - d[i][ring]) / contrast, 90, method="lower")
+        assert got[i] == pytest.approx(want, rel=1e-12, abs=1e-12), i

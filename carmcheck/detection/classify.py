@@ -71,10 +71,13 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
     # a neighbour's shadow over a good part of the BB's own disc: the two overlap, and what is
     # left of the BB cannot place it
     swallowed = fit["swallowed"][:nb] > SWALLOWED_MAX
+    # a dense object that no candidate stands for (a screw's end, a wire) touching the rim
+    snr_all = np.array([b.snr for b in result.bbs] + [r.snr for r in touching], dtype=float)
+    rim_hit = fit["rim"] > np.maximum(RIM_MAX, RIM_EDGE + RIM_NOISE / np.maximum(snr_all, 1e-9))
     bbs = []
     rejected = [r for r in result.rejected if r.reason != "touching another blob"]
     for i, b in enumerate(result.bbs):
-        if swallowed[i]:
+        if swallowed[i] or rim_hit[i]:
             rejected.append(Rejection(x=b.x, y=b.y, reason="touching another blob", diameter_px=b.diameter_px,
                                       snr=b.snr))
             continue
@@ -108,7 +111,7 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
             gaps_cand = (near_cand - r_dir / 1.1 - fr[i])[unfitted]
             gap = min(gaps_fit.min(initial=math.inf), gaps_cand.min(initial=math.inf))
             good = bool(fit["ok"][i]) and math.isfinite(chi_ref) and fit["chi"][i] <= TOUCH_MISFIT_RATIO * chi_ref
-            if good and gap >= TOUCH_GAP_PX:
+            if good and gap >= TOUCH_GAP_PX and not rim_hit[i]:
                 k = own
                 peak = float(ref["peak"][fin][k])
                 bbs.append(Detection(
@@ -253,6 +256,18 @@ TOUCH_MISFIT_RATIO = 1.5
 #: an accepted BB whose own disc a neighbour's mask covers over this fraction is "touching
 #: another blob" (a real touching pair covers a few % of the rim: the gap test decides those)
 SWALLOWED_MAX = 0.25
+
+#: a BB with more than this of its own contrast just outside its rim (fit._rim_excess), and more
+#: than RIM_EDGE + RIM_NOISE / SNR (its own blurred edge, and the ring's 90th percentile of noise
+#: with a margin), has a dense object touching it that no candidate stands for (a screw's end, a
+#: wire) and is rejected as "touching another blob". On the tuning renders BBs clear of objects
+#: reach 0.32 and those touching one 0.6-0.95 (0.26-0.88 px off, with ids); 1 of ~9 000 usable
+#: BBs was lost (next to a screw, 0.84); held out: the 3 BBs with ids 0.48-0.74 px off, 0.42-0.84
+RIM_MAX = 0.4
+
+RIM_EDGE = 0.1
+
+RIM_NOISE = 2.5
 
 
 def _on_clipped(clipped: np.ndarray | None, c: np.ndarray, R: np.ndarray) -> np.ndarray:

@@ -115,7 +115,8 @@ def _fit_profile(
     cls = np.ceil(half_of / 4.0).astype(int) * 4
     out = {"centre": np.array(c0, dtype=float, copy=True), "radius": np.array(r0, dtype=float, copy=True),
            "sigma": np.full(n, np.nan), "k": np.full(n, np.nan), "ok": np.zeros(n, bool),
-           "chi": np.full(n, np.nan), "amp": np.full(n, np.nan), "swallowed": np.zeros(n)}
+           "chi": np.full(n, np.nan), "amp": np.full(n, np.nan), "swallowed": np.zeros(n),
+           "rim": np.full(n, np.nan)}
     # one group per window size, a size within 20 % of a larger group's joining it (a group's
     # fixed cost exceeds fitting a few BBs in a slightly larger window)
     groups = []
@@ -339,6 +340,61 @@ def _fit_basis_cached(half: int):
     return dist, gx, gy, ogx, ogy, A, AA, tri_i, tri_j, pmap, L, au, fq
 
 
+#: the ring just outside a BB's rim that :func:`_rim_excess` reads, px beyond its half-maximum
+#: radius, and the ring of its local background
+RIM_RING_PX = (1.5, 2.5)
+
+_RIM_BACKGROUND_PX = (5.0, 10.0)
+
+
+def _rim_excess(d, mask, gx, gy, dist, ox, oy, r0) -> np.ndarray:
+    """How much of a BB's own contrast lies just outside its rim: a dense object touching it.
+
+    The 90th percentile, over the pixels of ``mask`` in the ring ``RIM_RING_PX`` beyond ``r0``
+    (the half-maximum radius) about the centre ``(ox, oy)``, of the signal above the local
+    background (the median of the ring ``_RIM_BACKGROUND_PX``) in units of the BB's contrast
+    (the background minus the mean inside 0.35 ``r0``). A BB's own blurred edge gives up to ~0.3
+    there (tuning renders); a screw's end or a wire touching the rim, 0.4-0.9, while the fit's
+    cubic background may absorb it without any outlier. Pixels on a known neighbour are not in
+    ``mask``: that case is the touching test's. NaN where the rings hold too few pixels.
+
+    Parameters
+    ----------
+    d : (N, M) ndarray
+        Fluence-like signal of each BB's window (a BB lowers it), pixels in ``gx, gy`` (M,) order,
+        at distances ``dist`` (M,) (ascending) from the window's centre pixel.
+    mask : (N, M) bool ndarray
+    ox, oy, r0 : (N,) ndarray
+        Centres relative to the window's centre pixel, and half-maximum radii, px.
+    """
+    off = float(np.max(np.hypot(ox, oy), initial=0.0)) + 0.01
+
+    def cols(lo, hi):  # the run of pixels that can lie between lo and hi (N,) from the centres
+        k0 = int(np.searchsorted(dist, float(np.min(lo)) - off, side="left"))
+        return k0, max(int(np.searchsorted(dist, float(np.max(hi)) + off, side="right")), k0)
+
+    def rho(k0, k1):
+        return np.hypot(gx[None, k0:k1] - ox[:, None], gy[None, k0:k1] - oy[:, None])
+
+    k0, k1 = cols(r0 + RIM_RING_PX[0], r0 + RIM_RING_PX[1])
+    b0, b1 = cols(r0 + _RIM_BACKGROUND_PX[0], r0 + _RIM_BACKGROUND_PX[1])
+    c1 = cols(0.0, np.maximum(0.35 * r0, 1.0))[1]
+    rr = rho(k0, k1)
+    ring = mask[:, k0:k1] & (rr > (r0 + RIM_RING_PX[0])[:, None]) & (rr < (r0 + RIM_RING_PX[1])[:, None])
+    rb = rho(b0, b1)
+    bgm = mask[:, b0:b1] & (rb > (r0 + _RIM_BACKGROUND_PX[0])[:, None]) & (rb < (r0 + _RIM_BACKGROUND_PX[1])[:, None])
+    core = rho(0, c1) <= np.maximum(0.35 * r0, 1.0)[:, None]
+    bg = _masked_median(d[:, b0:b1], bgm)
+    contrast = bg - np.sum(d[:, :c1] * core, axis=1) / np.maximum(np.count_nonzero(core, axis=1), 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = np.where(ring, (bg[:, None] - d[:, k0:k1]) / contrast[:, None], -np.inf)
+    cnt = np.count_nonzero(ring, axis=1)
+    srt = np.sort(v, axis=1)  # each row's ring values last
+    k = srt.shape[1] - cnt + np.floor(0.9 * np.maximum(cnt - 1, 0)).astype(int)
+    out = srt[np.arange(len(srt)), np.clip(k, 0, max(srt.shape[1] - 1, 0))] if srt.shape[1] else np.full(len(srt), np.nan)
+    return np.where((cnt >= 8) & (np.count_nonzero(bgm, axis=1) >= 8) & (contrast > 0), out, np.nan)
+
+
 def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_r, iters, window=FIT_WINDOW,
                others_shape=None):
     h, w = sig.shape
@@ -396,6 +452,7 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
         swallowed = np.count_nonzero(hit & own, axis=1) / np.maximum(np.count_nonzero(own, axis=1), 1)
     else:
         swallowed = np.zeros(n)
+    m_free = m.copy()  # the window's pixels in the field and off the neighbours (for _rim_excess)
     # background basis: cubic a(p), A (M, na); parameter order: x, y, R, sigma, k, the na
     # background terms, S; "V" rows: x, y, R, sigma, k, S
     na = A.shape[1]
@@ -663,5 +720,6 @@ def _fit_group(sig, c0, r0, idx, *, half, zero_level, inside, others_xy, others_
     amp = lin[:, 0] - lin[:, na]
     if zero_level is not None:
         amp = amp / np.sqrt(np.maximum(lin[:, 0], 1e-12))
+    rim = _rim_excess(d, m_free, gx, gy, dist[:M], centre[:, 0] - ix, centre[:, 1] - iy, np.asarray(r0, dtype=float))
     return {"centre": centre, "radius": R, "sigma": sg, "k": k, "ok": ok, "chi": chi, "amp": amp,
-            "swallowed": swallowed}
+            "swallowed": swallowed, "rim": rim}
