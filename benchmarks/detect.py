@@ -115,9 +115,9 @@ def main() -> None:
                     help="render another seed set (the tuning sets: 7000 with 3 images, 8000 with 6, 9700 and 9800 "
                          "with 12) instead of the held-out one")
     ap.add_argument("--passes", type=int, default=3,
-                    help="time detect + match this many times per image, in passes over each condition's images, "
-                         "and keep the least (the shared machine's speed drifts by ~10 %% within minutes); "
-                         "the first pass is reported too")
+                    help="time detect + match this many times per image, in passes over all the images, and keep "
+                         "the least (the shared machine's speed drifts by ~10 %% within minutes and stalls for "
+                         "seconds); the first pass is reported too")
     args = ap.parse_args()
     n = args.images or (2 if args.quick else 6)
     ph = default_phantom()
@@ -135,95 +135,100 @@ def main() -> None:
     touch_all = [0, 0, []]  # touching BBs, accepted by the detector, errors of those given an id
     all_both: list[float] = []
     first_both: list[float] = []  # each image's first pass (the first image pays the imports)
-    for dose in (3000.0, 750.0):
-        for distractors in (0, 6):
-            for tilt in (0.0, 15.0):
-                seed = int(dose) * 100 if args.seed_base is None else args.seed_base + int(dose) // 10
-                rng = np.random.default_rng(seed + distractors * 10 + int(tilt))
-                acc = {m: {"err": [], "found": 0, "usable": 0, "false": 0} for m in ("carmcheck", "blob_log", "SimpleBlobDetector")}
-                fm = matched = refused = 0
-                n_touch, n_touch_det, passed_err = 0, 0, []
-                t_det: list[float] = []
-                t_match: list[float] = []
-                scenes = [scene(k, dose, distractors, tilt, rng) for k in range(n)]
-                images = [r.image.astype(np.float32) for _, _, r in scenes]
-                # the passes go over all the condition's images in turn: the shared VM slows down for
-                # seconds at a time, and back-to-back passes of one image would all fall in one such spell
-                runs_of: list[list[tuple[float, float]]] = [[] for _ in scenes]
-                outs: list = [None] * n
-                for _ in range(args.passes):
-                    for k, (view, K, _) in enumerate(scenes):
-                        img = images[k]
-                        c0 = time.process_time()
-                        det = detect_bbs(img, diameter_px_range=drange)
-                        c1 = time.process_time()
-                        m = match_bbs(det.points_px(), ph, K, diameters_px=det.diameters_px(), view_hint=view,
-                                      image_shape=img.shape) if len(det.bbs) >= 6 else None
-                        c2 = time.process_time()
-                        runs_of[k].append(((c1 - c0) * 1e3, (c2 - c1) * 1e3))
-                        outs[k] = (det, m)
-                for k, (view, K, r) in enumerate(scenes):
-                    img = images[k]
-                    det, m = outs[k]
-                    truth = np.array([[np.nan, np.nan] if b.x is None else [b.x, b.y] for b in r.truth.bbs])
-                    usable = np.array([b.inside_field and not b.overlapped and not b.occluded and b.x is not None
-                                       for b in r.truth.bbs])
-                    touch = np.array([b.inside_field and (b.overlapped or b.occluded) and b.x is not None
-                                      for b in r.truth.bbs])
-                    truth = np.where(np.isfinite(truth), truth, -1e6)
-                    runs = runs_of[k]  # (detect ms, match ms) of each pass over this image
-                    first_both.append(sum(runs[0]))
-                    best = min(runs, key=sum)
-                    t_det.append(best[0])
-                    t_match.append(best[1])
-                    sc = score(det.points_px(), truth, usable)
-                    n_touch += int(touch.sum())
-                    if len(sc["j"]):
-                        hit = (sc["d"] < FOUND_PX) & touch[sc["j"]]
-                        n_touch_det += int(hit.sum())
-                        if m is not None and m.ok:
-                            with_id = hit & np.array([bid is not None for bid in m.ids])
-                            passed_err.extend(sc["d"][with_id].tolist())
-                    if m is None or not m.ok:
-                        refused += 1
-                    else:
-                        for bid, jj, dd in zip(m.ids, sc["j"], sc["d"]):
-                            if bid is None:
-                                continue
-                            matched += 1
-                            if dd >= FOUND_PX or r.truth.bbs[jj].id != bid:
-                                fm += 1
-                    for name, pts in (("carmcheck", det.points_px()), ("blob_log", blob_log_centres(img, drange)),
-                                      ("SimpleBlobDetector", simple_blob_centres(img, drange))):
-                        s = sc if name == "carmcheck" else score(pts, truth, usable)
-                        a = acc[name]
-                        a["err"].extend(s["err"].tolist())
-                        a["found"] += s["found"]
-                        a["usable"] += s["usable"]
-                        a["false"] += s["false"]
-                cond = f"dose {int(dose)}, {distractors} distr, tilt {int(tilt)}"
-                for name, a in acc.items():
-                    e = np.asarray(a["err"])
-                    rms = float(np.sqrt(np.mean(e**2))) if e.size else float("nan")
-                    p95 = float(np.percentile(e, 95)) if e.size else float("nan")
-                    row = [cond, name, f"{rms:.4f}", f"{p95:.3f}", f"{100 * a['found'] / max(a['usable'], 1):.1f}%",
-                           str(a["false"])]
-                    if name == "carmcheck":
-                        pooled.setdefault(dose, []).extend(a["err"])
-                        touch_all[0] += n_touch
-                        touch_all[1] += n_touch_det
-                        touch_all[2] += passed_err
-                        row += [f"{n_touch_det}/{len(passed_err)} of {n_touch}" + (f" (max {max(passed_err):.2f} px)" if passed_err else "")]
-                        t_both = np.add(t_det, t_match)
-                        row += [str(fm), str(matched), f"{refused}/{n}",
-                                f"{np.median(t_det):.0f} (max {max(t_det):.0f})",
-                                f"{np.median(t_match):.0f} (max {max(t_match):.0f})",
-                                f"{np.median(t_both):.0f} (max {t_both.max():.0f})"]
-                        all_both.extend(t_both.tolist())
-                    else:
-                        row += ["", "", "", "", "", "", ""]
-                    rows.append(row)
-                    print(" | ".join(row), flush=True)
+    conds = [(dose, distractors, tilt) for dose in (3000.0, 750.0) for distractors in (0, 6) for tilt in (0.0, 15.0)]
+    scenes_of, images_of = {}, {}
+    for c in conds:
+        dose, distractors, tilt = c
+        seed = int(dose) * 100 if args.seed_base is None else args.seed_base + int(dose) // 10
+        rng = np.random.default_rng(seed + distractors * 10 + int(tilt))
+        scenes_of[c] = [scene(k, dose, distractors, tilt, rng) for k in range(n)]
+        images_of[c] = [r.image.astype(np.float32) for _, _, r in scenes_of[c]]
+    # each pass goes over all the images in turn (~10 s between an image's passes): the shared VM
+    # slows down for seconds at a time (once for ~15 s, by 1.7x), and passes close together can
+    # all fall in one such spell
+    runs_of = {c: [[] for _ in range(n)] for c in conds}
+    outs_of: dict = {c: [None] * n for c in conds}
+    for _ in range(args.passes):
+        for c in conds:
+            for k, (view, K, _) in enumerate(scenes_of[c]):
+                img = images_of[c][k]
+                c0 = time.process_time()
+                det = detect_bbs(img, diameter_px_range=drange)
+                c1 = time.process_time()
+                m = match_bbs(det.points_px(), ph, K, diameters_px=det.diameters_px(), view_hint=view,
+                              image_shape=img.shape) if len(det.bbs) >= 6 else None
+                c2 = time.process_time()
+                runs_of[c][k].append(((c1 - c0) * 1e3, (c2 - c1) * 1e3))
+                outs_of[c][k] = (det, m)
+    for c in conds:
+        dose, distractors, tilt = c
+        acc = {m: {"err": [], "found": 0, "usable": 0, "false": 0} for m in ("carmcheck", "blob_log", "SimpleBlobDetector")}
+        fm = matched = refused = 0
+        n_touch, n_touch_det, passed_err = 0, 0, []
+        t_det: list[float] = []
+        t_match: list[float] = []
+        for k, (view, K, r) in enumerate(scenes_of[c]):
+            img = images_of[c][k]
+            det, m = outs_of[c][k]
+            truth = np.array([[np.nan, np.nan] if b.x is None else [b.x, b.y] for b in r.truth.bbs])
+            usable = np.array([b.inside_field and not b.overlapped and not b.occluded and b.x is not None
+                               for b in r.truth.bbs])
+            touch = np.array([b.inside_field and (b.overlapped or b.occluded) and b.x is not None
+                              for b in r.truth.bbs])
+            truth = np.where(np.isfinite(truth), truth, -1e6)
+            runs = runs_of[c][k]  # (detect ms, match ms) of each pass over this image
+            first_both.append(sum(runs[0]))
+            best = min(runs, key=sum)
+            t_det.append(best[0])
+            t_match.append(best[1])
+            sc = score(det.points_px(), truth, usable)
+            n_touch += int(touch.sum())
+            if len(sc["j"]):
+                hit = (sc["d"] < FOUND_PX) & touch[sc["j"]]
+                n_touch_det += int(hit.sum())
+                if m is not None and m.ok:
+                    with_id = hit & np.array([bid is not None for bid in m.ids])
+                    passed_err.extend(sc["d"][with_id].tolist())
+            if m is None or not m.ok:
+                refused += 1
+            else:
+                for bid, jj, dd in zip(m.ids, sc["j"], sc["d"]):
+                    if bid is None:
+                        continue
+                    matched += 1
+                    if dd >= FOUND_PX or r.truth.bbs[jj].id != bid:
+                        fm += 1
+            for name, pts in (("carmcheck", det.points_px()), ("blob_log", blob_log_centres(img, drange)),
+                              ("SimpleBlobDetector", simple_blob_centres(img, drange))):
+                s = sc if name == "carmcheck" else score(pts, truth, usable)
+                a = acc[name]
+                a["err"].extend(s["err"].tolist())
+                a["found"] += s["found"]
+                a["usable"] += s["usable"]
+                a["false"] += s["false"]
+        cond = f"dose {int(dose)}, {distractors} distr, tilt {int(tilt)}"
+        for name, a in acc.items():
+            e = np.asarray(a["err"])
+            rms = float(np.sqrt(np.mean(e**2))) if e.size else float("nan")
+            p95 = float(np.percentile(e, 95)) if e.size else float("nan")
+            row = [cond, name, f"{rms:.4f}", f"{p95:.3f}", f"{100 * a['found'] / max(a['usable'], 1):.1f}%",
+                   str(a["false"])]
+            if name == "carmcheck":
+                pooled.setdefault(dose, []).extend(a["err"])
+                touch_all[0] += n_touch
+                touch_all[1] += n_touch_det
+                touch_all[2] += passed_err
+                row += [f"{n_touch_det}/{len(passed_err)} of {n_touch}" + (f" (max {max(passed_err):.2f} px)" if passed_err else "")]
+                t_both = np.add(t_det, t_match)
+                row += [str(fm), str(matched), f"{refused}/{n}",
+                        f"{np.median(t_det):.0f} (max {max(t_det):.0f})",
+                        f"{np.median(t_match):.0f} (max {max(t_match):.0f})",
+                        f"{np.median(t_both):.0f} (max {t_both.max():.0f})"]
+                all_both.extend(t_both.tolist())
+            else:
+                row += ["", "", "", "", "", "", ""]
+            rows.append(row)
+            print(" | ".join(row), flush=True)
 
     for dose, e in pooled.items():
         print(f"# carmcheck, dose {int(dose)}, all conditions: RMS {np.sqrt(np.mean(np.square(e))):.4f} px over {len(e)} BBs")
