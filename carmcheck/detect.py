@@ -54,7 +54,10 @@ Pure: arrays in, pydantic out. The pipeline (:func:`detect_bbs`):
    as its disc narrowed across its major axis to about its half-width (from its second
    moments). A BB the fit calls irregular is fitted once more in a window of ``RETRY_WINDOW``
    radii (a dense object's edge in the outer band of the first window can bend its background
-   without standing out as outliers) and kept when that fit passes the same test.
+   without standing out as outliers) and kept when that fit passes the same test. A BB with more
+   than ``RIM_MAX`` of its own contrast in the ring just outside its rim, off the known
+   neighbours (``fit._rim_excess``: a screw's end or a wire that no candidate stands for), is
+   rejected as "touching another blob".
 
 The result is deterministic: no randomness, stable sorts, bbs ordered by (y, x).
 
