@@ -391,7 +391,9 @@ def _rim_excess(d, mask, gx, gy, dist, ox, oy, r0) -> np.ndarray:
     cnt = np.count_nonzero(ring, axis=1)
     srt = np.sort(v, axis=1)  # each row's ring values last
     k = srt.shape[1] - cnt + np.floor(0.9 * np.maximum(cnt - 1, 0)).astype(int)
-    out = srt[np.arange(len(srt)), np.clip(k, 0, max(srt.shape[1] - 1, 0))] if srt.shape[1] else np.full(len(srt), np.nan)
+    if srt.shape[1] == 0:
+        return np.full(len(srt), np.nan)
+    out = srt[np.arange(len(srt)), np.clip(k, 0, srt.shape[1] - 1)]
     return np.where((cnt >= 8) & (np.count_nonzero(bgm, axis=1) >= 8) & (contrast > 0), out, np.nan)
 
 
