@@ -1,9 +1,9 @@
 """Accuracy of the per-view calibration on rendered images with known intrinsics.
 
 Two parts, both through the real detector, matcher and calibration (images rendered in memory by
-carmcheck.render, handed to carmcheck.ingest.ingest_loaded, then carmcheck.calibrate):
+carmcheck.synth.render, handed to carmcheck.qa.ingest.ingest_loaded, then carmcheck.geometry.calibrate):
 
-A. **Fleet**: every unit of the sample fleet (carmcheck.fleet: five units, four AP/LAT pairs
+A. **Fleet**: every unit of the sample fleet (carmcheck.synth.fleet: five units, four AP/LAT pairs
    each, its own true f, cx, cy per view), four images per view, one calibration per unit and
    view. Targets: |f - f_true| <= 0.3 % and |pp - pp_true| <= 5 px.
 B. **Repeated renders**: one unit's four placements per view rendered again and again with new
@@ -33,8 +33,8 @@ import numpy as np
 
 
 def _meta(pixels: np.ndarray, name: str, serial: str, view: str):
-    from carmcheck.fleet import NOMINAL_SID_MM, PIXEL_SPACING_MM, SOURCE_ISO_MM
-    from carmcheck.imaging import ImageMeta
+    from carmcheck.synth.fleet import NOMINAL_SID_MM, PIXEL_SPACING_MM, SOURCE_ISO_MM
+    from carmcheck.image.load import ImageMeta
 
     return ImageMeta(
         path=name, sha256=hashlib.sha256(pixels.tobytes()).hexdigest(), format="dicom",
@@ -45,10 +45,10 @@ def _meta(pixels: np.ndarray, name: str, serial: str, view: str):
 
 
 def _calibrate(images: list[tuple[np.ndarray, str]], view: str, serial: str, phantom):
-    from carmcheck.calibrate import calibrate_view
-    from carmcheck.fleet import PIXEL_SPACING_MM
-    from carmcheck.imaging import LoadedImage
-    from carmcheck.ingest import ingest_loaded
+    from carmcheck.geometry.calibrate import calibrate_view
+    from carmcheck.synth.fleet import PIXEL_SPACING_MM
+    from carmcheck.image.load import LoadedImage
+    from carmcheck.qa.ingest import ingest_loaded
 
     obs = []
     for pixels, name in images:
@@ -73,8 +73,8 @@ def _row(cal, truth) -> dict:
 
 
 def _settings(unit, pair):
-    from carmcheck.fleet import PIXEL_SPACING_MM
-    from carmcheck.render import RenderSettings
+    from carmcheck.synth.fleet import PIXEL_SPACING_MM
+    from carmcheck.synth.render import RenderSettings
 
     return RenderSettings(
         dose=pair.dose, pixel_spacing_mm=PIXEL_SPACING_MM, field_radius_px=unit.field_radius_px,
@@ -83,7 +83,7 @@ def _settings(unit, pair):
 
 
 def fleet_part(phantom, spec, out: dict, save) -> None:
-    from carmcheck.fleet import render_pair
+    from carmcheck.synth.fleet import render_pair
 
     out["fleet"] = []
     for unit in spec.units:
@@ -104,8 +104,8 @@ def fleet_part(phantom, spec, out: dict, save) -> None:
 
 
 def repeat_part(phantom, unit, runs: int, out: dict, save) -> None:
-    from carmcheck.fleet import IMAGE_SHAPE, view_pose
-    from carmcheck.render import render
+    from carmcheck.synth.fleet import IMAGE_SHAPE, view_pose
+    from carmcheck.synth.render import render
 
     out["repeat"] = []
     for run in range(runs):
@@ -174,8 +174,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip-repeat", action="store_true")
     a = ap.parse_args(argv)
 
-    from carmcheck.fleet import fleet_spec
-    from carmcheck.phantom import default_phantom
+    from carmcheck.synth.fleet import fleet_spec
+    from carmcheck.match.phantom import default_phantom
 
     phantom = default_phantom()
     spec = fleet_spec(phantom)

@@ -8,7 +8,7 @@ Run from the repository root::
 
 The seeds here are the held-out set: the detector was tuned on other seeds (7000-series renders).
 
-Images are rendered with truth (``carmcheck.render``) in the fleet geometry (1024 x 1024, f = 4800 /
+Images are rendered with truth (``carmcheck.synth.render``) in the fleet geometry (1024 x 1024, f = 4800 /
 4850 px, source-to-isocentre 650 mm, the bundled 36-BB phantom with 2 and 4 mm BBs, II field radius
 490 px, anatomy-like background, scatter, vignetting, focal-spot + II blur, Poisson noise), AP and
 LAT alternating, each phantom placement shifted up to +-10 mm and rotated in-plane at random. The
@@ -43,13 +43,13 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
-from carmcheck.detect import detect_bbs, expected_diameter_range_px  # noqa: E402
-from carmcheck.fleet import NOMINAL_F_PX, SOURCE_ISO_MM, Placement, view_pose  # noqa: E402
-from carmcheck.geometry import intrinsics  # noqa: E402
-from carmcheck.match import match_bbs  # noqa: E402
-from carmcheck.phantom import default_phantom  # noqa: E402
-from carmcheck.render import RenderSettings, render  # noqa: E402
-from carmcheck.detection import fit as fitmod
+from carmcheck.image.detect import detect_bbs, expected_diameter_range_px  # noqa: E402
+from carmcheck.synth.fleet import NOMINAL_F_PX, SOURCE_ISO_MM, Placement, view_pose  # noqa: E402
+from carmcheck.geometry.projection import intrinsics  # noqa: E402
+from carmcheck.match.matcher import match_bbs  # noqa: E402
+from carmcheck.match.phantom import default_phantom  # noqa: E402
+from carmcheck.synth.render import RenderSettings, render  # noqa: E402
+from carmcheck.image.detection import fit as fitmod
 
 FOUND_PX = 2.0
 

@@ -4,7 +4,7 @@ Source of the real-data table in docs/results.md. For each serial of sample_data
 AP/LAT pairs are loaded, detected and matched (``--detections images``, the real pipeline) or
 their BB centres are taken from the truth sidecars plus Gaussian noise of ``--noise-px``
 (``--detections truth``: what a detector of that accuracy would give); each view is calibrated
-from its four images (carmcheck.calibrate); then the tolerance study (carmcheck.tolerance) with
+from its four images (carmcheck.geometry.calibrate); then the tolerance study (carmcheck.qa.tolerance) with
 ``perturb --focal 500`` levels. Prints one row per serial and the paper's figures beside them.
 
     python benchmarks/fleet_tolerance.py [--detections images|truth] [--trials 1000]
@@ -24,12 +24,12 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from carmcheck.calibrate import ViewObservation as CalObs  # noqa: E402
-from carmcheck.calibrate import calibrate_view  # noqa: E402
-from carmcheck.check import BaselineView, ViewObservation  # noqa: E402
-from carmcheck.fleet import FleetSpec  # noqa: E402
-from carmcheck.phantom import default_phantom  # noqa: E402
-from carmcheck.tolerance import (  # noqa: E402
+from carmcheck.geometry.calibrate import ViewObservation as CalObs  # noqa: E402
+from carmcheck.geometry.calibrate import calibrate_view  # noqa: E402
+from carmcheck.qa.check import BaselineView, ViewObservation  # noqa: E402
+from carmcheck.synth.fleet import FleetSpec  # noqa: E402
+from carmcheck.match.phantom import default_phantom  # noqa: E402
+from carmcheck.qa.tolerance import (  # noqa: E402
     PerturbCriteria,
     StudyPair,
     default_focal_levels,
@@ -53,7 +53,7 @@ def observations(folder: Path, phantom, mode: str, noise_px: float, rng) -> dict
             ids = [b["id"] for b in bbs]
             pts = np.array([[b["x"], b["y"]] for b in bbs]) + rng.normal(0, noise_px, (len(bbs), 2))
         else:
-            from carmcheck.ingest import ingest_image
+            from carmcheck.qa.ingest import ingest_image
 
             acq = ingest_image(img, phantom=phantom).require_matched()
             ids, pts = acq.ids, acq.points_px()

@@ -35,8 +35,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from test_match import IMAGE, make_case, random_phantom, wrong_ids  # noqa: E402
 
-from carmcheck.match import match_bbs  # noqa: E402
-from carmcheck.phantom import default_phantom  # noqa: E402
+from carmcheck.match.matcher import match_bbs  # noqa: E402
+from carmcheck.match.phantom import default_phantom  # noqa: E402
 
 
 def scenario(name, phantom, n, seed, *, reference=None, **case_kw):
@@ -80,12 +80,12 @@ def scenario(name, phantom, n, seed, *, reference=None, **case_kw):
 
 
 def fleet(n_images: int) -> None:
-    """Rendered sample-fleet images -> carmcheck.detect -> match, ids checked against the truth."""
+    """Rendered sample-fleet images -> carmcheck.image.detect -> match, ids checked against the truth."""
     import itertools
 
-    from carmcheck.detect import detect_bbs, expected_diameter_range_px
-    from carmcheck.fleet import render_fleet
-    from carmcheck.geometry import intrinsics
+    from carmcheck.image.detect import detect_bbs, expected_diameter_range_px
+    from carmcheck.synth.fleet import render_fleet
+    from carmcheck.geometry.projection import intrinsics
 
     ph = default_phantom()
     K_guess = intrinsics(4800.0, 511.5, 511.5)  # nominal, not the unit's true K
@@ -117,12 +117,12 @@ def fleet(n_images: int) -> None:
 
 def rendered(n_images: int, seed: int = 8) -> None:
     """Renders at full difficulty (in-plane 0-360 deg, tilts +-20 deg, shift, 600-700 mm, pincushion
-    up to ~5 px at the corner, 0-5 screws/clips) -> carmcheck.detect -> match, no view hint."""
+    up to ~5 px at the corner, 0-5 screws/clips) -> carmcheck.image.detect -> match, no view hint."""
     import math
 
-    from carmcheck.detect import detect_bbs, expected_diameter_range_px
-    from carmcheck.geometry import intrinsics, rotation_x, rotation_y, rotation_z
-    from carmcheck.render import RenderSettings, render
+    from carmcheck.image.detect import detect_bbs, expected_diameter_range_px
+    from carmcheck.geometry.projection import intrinsics, rotation_x, rotation_y, rotation_z
+    from carmcheck.synth.render import RenderSettings, render
 
     ph = default_phantom()
     rng = np.random.default_rng(seed)

@@ -36,8 +36,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from carmcheck.geometry import intrinsics, project, rotation_x, rotation_y, rotation_z  # noqa: E402
-from carmcheck.montecarlo import (  # noqa: E402
+from carmcheck.geometry.projection import intrinsics, project, rotation_x, rotation_y, rotation_z  # noqa: E402
+from carmcheck.study.montecarlo import (  # noqa: E402
     PairData,
     ViewData,
     draw_perturbations,
@@ -45,7 +45,7 @@ from carmcheck.montecarlo import (  # noqa: E402
     run_levels,
     study_rngs,
 )
-from carmcheck.simulation import SimulationParams, build_scene  # noqa: E402
+from carmcheck.study.simulation import SimulationParams, build_scene  # noqa: E402
 
 FOCAL_LEVELS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0)
 PP_LEVELS = (20.0, 50.0, 100.0, 200.0)
@@ -58,7 +58,7 @@ def real_like_pair(seed: int, n_bbs: int = 32, noise_px: float = 0.15) -> PairDa
     source ~600 mm from the isocentre, observations = exact projections + Gaussian noise; the
     baseline pose is the PnP solution with the baseline intrinsics (what ``perturb`` starts from).
     """
-    from carmcheck.pnp import solve_pnp
+    from carmcheck.geometry.pnp import solve_pnp
 
     rng = np.random.default_rng(seed)
     X = rng.uniform(-40.0, 40.0, size=(n_bbs, 3))

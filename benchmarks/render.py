@@ -29,10 +29,10 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from carmcheck.fleet import NOMINAL_F_PX, view_pose  # noqa: E402
-from carmcheck.geometry import intrinsics, project  # noqa: E402
-from carmcheck.phantom import default_phantom  # noqa: E402
-from carmcheck.render import RenderSettings, _Rays, _sphere_chord, render  # noqa: E402
+from carmcheck.synth.fleet import NOMINAL_F_PX, view_pose  # noqa: E402
+from carmcheck.geometry.projection import intrinsics, project  # noqa: E402
+from carmcheck.match.phantom import default_phantom  # noqa: E402
+from carmcheck.synth.render import RenderSettings, _Rays, _sphere_chord, render  # noqa: E402
 
 
 def _timings(ph, n: int) -> None:

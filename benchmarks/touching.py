@@ -27,12 +27,12 @@ from collections import Counter  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from carmcheck.detect import detect_bbs  # noqa: E402
-from carmcheck.fleet import NOMINAL_F_PX, Placement, view_pose  # noqa: E402
-from carmcheck.geometry import intrinsics  # noqa: E402
-from carmcheck.match import match_bbs  # noqa: E402
-from carmcheck.phantom import BB, Phantom, default_phantom  # noqa: E402
-from carmcheck.render import RenderSettings, render  # noqa: E402
+from carmcheck.image.detect import detect_bbs  # noqa: E402
+from carmcheck.synth.fleet import NOMINAL_F_PX, Placement, view_pose  # noqa: E402
+from carmcheck.geometry.projection import intrinsics  # noqa: E402
+from carmcheck.match.matcher import match_bbs  # noqa: E402
+from carmcheck.match.phantom import BB, Phantom, default_phantom  # noqa: E402
+from carmcheck.synth.render import RenderSettings, render  # noqa: E402
 
 GAPS_PX = (-0.3, 0.3, 0.8, 1.2, 1.6, 2.0, 2.5, 3.0, 4.0, 5.0, 6.5, 8.0)
 BANDS = ((-1, 0), (0, 0.5), (0.5, 1.0), (1.0, 1.4), (1.4, 1.8), (1.8, 2.2), (2.2, 2.7), (2.7, 3.5),

@@ -60,10 +60,10 @@ _DETECT_CACHE: dict[tuple, object] = {}
 
 
 def memoise_detection(monkeypatch) -> None:
-    """Patch ``carmcheck.detect.detect_bbs`` so each (pixels, options) is detected only once."""
-    import carmcheck.detect
+    """Patch ``carmcheck.image.detect.detect_bbs`` so each (pixels, options) is detected only once."""
+    import carmcheck.image.detect
 
-    real = carmcheck.detect.detect_bbs
+    real = carmcheck.image.detect.detect_bbs
     real = getattr(real, "__wrapped_real__", real)
 
     def detect_bbs(pixels, **kw):
@@ -75,7 +75,7 @@ def memoise_detection(monkeypatch) -> None:
         return _DETECT_CACHE[key]
 
     detect_bbs.__wrapped_real__ = real  # type: ignore[attr-defined]
-    monkeypatch.setattr(carmcheck.detect, "detect_bbs", detect_bbs)
+    monkeypatch.setattr(carmcheck.image.detect, "detect_bbs", detect_bbs)
 
 
 # ---- real images, re-tagged -----------------------------------------------------------------
@@ -110,8 +110,8 @@ def tagged_pair(folder: Path, *, patient: dict | None = None, prefix: str = "") 
 
 def small_dicom(path: Path, image: np.ndarray | None = None, *, view: str = "AP",
                 serial: str = "BAD0001", transfer_syntax: str = "explicit") -> Path:
-    """A valid little DICOM (128 x 128 unless ``image`` says otherwise) via carmcheck.export."""
-    from carmcheck.export import AcquisitionTags, write_dicom
+    """A valid little DICOM (128 x 128 unless ``image`` says otherwise) via carmcheck.synth.export."""
+    from carmcheck.synth.export import AcquisitionTags, write_dicom
 
     if image is None:
         image = np.random.default_rng(1).integers(900, 1100, size=(128, 128)).astype(np.uint16)
@@ -179,7 +179,7 @@ def smooth_noise(shape=(256, 256), seed: int = 3) -> np.ndarray:
 
 
 def phantom_dict() -> dict:
-    from carmcheck.phantom import default_phantom
+    from carmcheck.match.phantom import default_phantom
 
     return json.loads(default_phantom().model_dump_json())
 

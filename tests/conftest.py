@@ -24,7 +24,7 @@ def rng() -> np.random.Generator:
 @pytest.fixture(scope="session")
 def default_scene():
     """The paper's simulated scene with carmcheck's defaults (seed 0)."""
-    from carmcheck.simulation import SimulationParams, build_scene
+    from carmcheck.study.simulation import SimulationParams, build_scene
 
     return build_scene(SimulationParams())
 

@@ -2,8 +2,8 @@
 
 The images are not rendered: each "image" file holds the exact pinhole projections of the
 default phantom's BBs for a fleet unit's true intrinsics and a placement, plus seeded Gaussian
-detection noise, and :func:`fake_ingest` (monkeypatched over ``carmcheck.ingest.ingest_image``)
-turns it into the :class:`~carmcheck.ingest.Acquisition` the real loader/detector/matcher would
+detection noise, and :func:`fake_ingest` (monkeypatched over ``carmcheck.qa.ingest.ingest_image``)
+turns it into the :class:`~carmcheck.qa.ingest.Acquisition` the real loader/detector/matcher would
 give. Everything after ingestion -- calibrate, perturb, check, report and the registry -- is the
 real code. The rendered end-to-end path is exercised by ``carmcheck demo`` (tests/test_demo.py).
 
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from carmcheck import geometry
+from carmcheck.geometry import projection as geometry
 
 NOISE_PX = 0.05
 _CACHE: dict[str, Path] = {}
@@ -31,7 +31,7 @@ def write_fake_image(path: Path, *, serial: str | None, view_tag: str | None, K:
                      R: np.ndarray, t: np.ndarray, acquired_at: dt.datetime, seed: int,
                      phantom=None, drop: tuple[str, ...] = ()) -> Path:
     """Write one fake image: the projections of every BB (minus ``drop``) with noise."""
-    from carmcheck.phantom import default_phantom
+    from carmcheck.match.phantom import default_phantom
 
     ph = phantom or default_phantom()
     rng = np.random.default_rng(seed)
@@ -48,10 +48,10 @@ def write_fake_image(path: Path, *, serial: str | None, view_tag: str | None, K:
 
 
 def fake_ingest(path, *, phantom, view=None, pixel_spacing_mm=None, **_kw):
-    """:func:`carmcheck.ingest.ingest_image` for the files of :func:`write_fake_image`."""
+    """:func:`carmcheck.qa.ingest.ingest_image` for the files of :func:`write_fake_image`."""
     from carmcheck.errors import InputError
-    from carmcheck.imaging import ImageMeta
-    from carmcheck.ingest import Acquisition, MatchedBB
+    from carmcheck.image.load import ImageMeta
+    from carmcheck.qa.ingest import Acquisition, MatchedBB
 
     p = Path(path)
     raw = p.read_bytes()
@@ -85,8 +85,8 @@ def fake_ingest(path, *, phantom, view=None, pixel_spacing_mm=None, **_kw):
 
 
 def unit_spec(serial: str):
-    from carmcheck.fleet import fleet_spec
-    from carmcheck.phantom import default_phantom
+    from carmcheck.synth.fleet import fleet_spec
+    from carmcheck.match.phantom import default_phantom
 
     return fleet_spec(default_phantom()).unit(serial)
 
@@ -95,7 +95,7 @@ def write_pair(folder: Path, serial: str, *, when: dt.datetime, seed: int,
                focal_offset_px: dict[str, float] | None = None, placement=None,
                tags: bool = True) -> tuple[Path, Path]:
     """A fake AP/LAT pair of a fleet unit; ``focal_offset_px`` moves the true focal length."""
-    from carmcheck.fleet import view_pose
+    from carmcheck.synth.fleet import view_pose
 
     unit = unit_spec(serial)
     out = []
@@ -115,12 +115,12 @@ def build_registry(root: Path, serials=("E0284", "E1272"), *, monkeypatch=None) 
     """Calibrate (real ``carmcheck calibrate``) each serial from its four fleet pairs."""
     from typer.testing import CliRunner
 
-    import carmcheck.ingest
+    import carmcheck.qa.ingest
     from carmcheck.cli import app
 
     db = root / "registry.sqlite"
-    old = carmcheck.ingest.ingest_image
-    carmcheck.ingest.ingest_image = fake_ingest
+    old = carmcheck.qa.ingest.ingest_image
+    carmcheck.qa.ingest.ingest_image = fake_ingest
     try:
         for serial in serials:
             unit = unit_spec(serial)
@@ -131,7 +131,7 @@ def build_registry(root: Path, serials=("E0284", "E1272"), *, monkeypatch=None) 
             res = CliRunner().invoke(app, ["calibrate", "--db", str(db), *map(str, files)])
             assert res.exit_code == 0, res.output
     finally:
-        carmcheck.ingest.ingest_image = old
+        carmcheck.qa.ingest.ingest_image = old
     return db
 
 

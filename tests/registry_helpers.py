@@ -103,7 +103,7 @@ def write_batch(reg, batch: str, rng: random.Random, *, pause_s: float = 0.0) ->
 
 
 def _crash_worker(db: str, seed: int) -> None:
-    from carmcheck.registry import Registry
+    from carmcheck.store.registry import Registry
 
     rng = random.Random(seed)
     with Registry.open(db) as reg:
@@ -118,7 +118,7 @@ def _crash_worker(db: str, seed: int) -> None:
 
 
 def _concurrent_worker(db: str, worker: int, n: int, go_file: str) -> None:
-    from carmcheck.registry import Registry
+    from carmcheck.store.registry import Registry
 
     rng = random.Random(worker)
     deadline = time.monotonic() + 60
@@ -376,10 +376,10 @@ def _cli(args: list[str]) -> None:
     sys.path.insert(0, str(HERE.parent))
     import fleet_fixture
 
-    import carmcheck.ingest
-    from carmcheck.registry import Registry
+    import carmcheck.qa.ingest
+    from carmcheck.store.registry import Registry
 
-    carmcheck.ingest.ingest_image = fleet_fixture.fake_ingest
+    carmcheck.qa.ingest.ingest_image = fleet_fixture.fake_ingest
     pause_s = float(os.environ.get("CARMCHECK_TEST_TX_PAUSE_S", "0") or 0)
     original = Registry.transaction
 

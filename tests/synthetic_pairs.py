@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from carmcheck import geometry
-from carmcheck.phantom import BB, Phantom
+from carmcheck.geometry import projection as geometry
+from carmcheck.match.phantom import BB, Phantom
 
 R_LAT = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
 

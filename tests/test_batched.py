@@ -18,9 +18,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from carmcheck import batched as B
-from carmcheck import geometry as g
-from carmcheck import montecarlo as mc
+from carmcheck.study import batched as B
+from carmcheck.geometry import projection as g
+from carmcheck.study import montecarlo as mc
 
 # the issue's equality requirement: same draws, same RMSE / reprojection within these
 TOL_MM = 1e-4
@@ -42,7 +42,7 @@ def real_like_pair(
     it). ``holdout`` BBs are scored but left out of the fit; ``registration`` says where the
     rigid fit onto the phantom is estimated (``PairData.registration``).
     """
-    from carmcheck.pnp import solve_pnp
+    from carmcheck.geometry.pnp import solve_pnp
 
     rng = np.random.default_rng(seed)
     X = rng.uniform(-45, 45, size=(n, 3))

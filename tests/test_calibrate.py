@@ -9,7 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from carmcheck.calibrate import (
+from carmcheck.geometry.calibrate import (
     ViewObservation,
     calibrate_view,
     decompose_projection_matrix,
@@ -19,7 +19,7 @@ from carmcheck.calibrate import (
     residuals,
 )
 from carmcheck.errors import AnalysisError, InputError
-from carmcheck.geometry import rodrigues, rotation_y
+from carmcheck.geometry.projection import rodrigues, rotation_y
 
 F, CX, CY = 4500.0, 520.0, 505.0
 SHAPE = (1024, 1024)

@@ -7,8 +7,8 @@ import datetime as dt
 import numpy as np
 import pytest
 
-from carmcheck import geometry
-from carmcheck.check import (
+from carmcheck.geometry import projection as geometry
+from carmcheck.qa.check import (
     BaselineView,
     CheckCriteria,
     StudyBound,
@@ -148,7 +148,7 @@ def test_baseline_distortion_is_removed_before_pinhole_steps():
     good = run_check("E0284", obs["AP"], obs["LAT"], PH, with_k, BOUND)
     assert good.rmse_mm < 1e-4, good.rmse_mm
     assert all(abs(good.drift[v].df_px) < 0.5 for v in ("AP", "LAT"))
-    from carmcheck.check import undistort_points
+    from carmcheck.qa.check import undistort_points
 
     und = undistort_points(np.asarray(obs["AP"].points_px), with_k["AP"])
     R, t = pose("AP", tilt_deg=4.0, shift_mm=(5.0, -3.0, 2.0))

@@ -2,7 +2,7 @@
 
 Images are not rendered here (tests/test_ingest.py does one real image): each "image" file holds
 exact pinhole projections of the default phantom plus seeded noise, and a fake
-``carmcheck.ingest.ingest_image`` turns it into the Acquisition the loader/detector/matcher would
+``carmcheck.qa.ingest.ingest_image`` turns it into the Acquisition the loader/detector/matcher would
 give. Everything after ingestion (calibration, serial/view rules, registry) is the real code.
 """
 
@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from carmcheck import geometry
+from carmcheck.geometry import projection as geometry
 from carmcheck.cli import app
-from carmcheck.phantom import default_phantom
+from carmcheck.match.phantom import default_phantom
 
 runner = CliRunner()
 PH = default_phantom()
@@ -61,8 +61,8 @@ def write_image(folder: Path, name: str, *, view: str | None, k: int, serial: st
 
 def fake_ingest(path, *, phantom, view=None, pixel_spacing_mm=None, **_kw):
     from carmcheck.errors import InputError
-    from carmcheck.imaging import ImageMeta
-    from carmcheck.ingest import Acquisition, MatchedBB
+    from carmcheck.image.load import ImageMeta
+    from carmcheck.qa.ingest import Acquisition, MatchedBB
 
     raw = Path(path).read_bytes()
     try:
@@ -93,9 +93,9 @@ def fake_ingest(path, *, phantom, view=None, pixel_spacing_mm=None, **_kw):
 
 @pytest.fixture(autouse=True)
 def _fake_ingest(monkeypatch):
-    import carmcheck.ingest
+    import carmcheck.qa.ingest
 
-    monkeypatch.setattr(carmcheck.ingest, "ingest_image", fake_ingest)
+    monkeypatch.setattr(carmcheck.qa.ingest, "ingest_image", fake_ingest)
 
 
 def fleet(folder: Path, n: int = 4, **kw) -> list[Path]:
@@ -154,7 +154,7 @@ def test_json_contract_and_registry(tmp_path):
 
 
 def test_table_for_people_and_baseline(tmp_path):
-    from carmcheck.registry import Registry
+    from carmcheck.store.registry import Registry
 
     db = tmp_path / "reg.sqlite"
     files = fleet(tmp_path / "img")

@@ -8,10 +8,10 @@ import json
 import pytest
 from typer.testing import CliRunner
 
-import carmcheck.ingest
+import carmcheck.qa.ingest
 import fleet_fixture as ff
 from carmcheck.cli import app
-from carmcheck.registry import Registry
+from carmcheck.store.registry import Registry
 
 runner = CliRunner()
 WHEN = dt.datetime(2026, 2, 2, 9, 0)
@@ -34,7 +34,7 @@ def db(studied, tmp_path):
 
 @pytest.fixture(autouse=True)
 def fake_images(monkeypatch):
-    monkeypatch.setattr(carmcheck.ingest, "ingest_image", ff.fake_ingest)
+    monkeypatch.setattr(carmcheck.qa.ingest, "ingest_image", ff.fake_ingest)
 
 
 def _check(db, *paths, extra=()):

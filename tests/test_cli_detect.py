@@ -18,11 +18,11 @@ CONTRACT_BB = {"x", "y", "diameter_px", "contrast", "snr", "id"}
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     """A 512 x 512 AP render (f = 2400 px: what a half-size 9-inch image has) as PNG and DICOM."""
-    from carmcheck.export import AcquisitionTags, write_image
-    from carmcheck.fleet import view_pose
-    from carmcheck.geometry import intrinsics
-    from carmcheck.phantom import default_phantom
-    from carmcheck.render import RenderSettings, render
+    from carmcheck.synth.export import AcquisitionTags, write_image
+    from carmcheck.synth.fleet import view_pose
+    from carmcheck.geometry.projection import intrinsics
+    from carmcheck.match.phantom import default_phantom
+    from carmcheck.synth.render import RenderSettings, render
 
     d = tmp_path_factory.mktemp("detect")
     ph = default_phantom()

@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from carmcheck.cli import app
-from carmcheck.registry import SCHEMA_VERSION, Registry
+from carmcheck.store.registry import SCHEMA_VERSION, Registry
 
 runner = CliRunner()
 T0 = datetime(2026, 3, 1, 8, 30, tzinfo=timezone.utc)
@@ -150,7 +150,7 @@ def test_env_and_option_precedence(db: Path, tmp_path: Path, monkeypatch) -> Non
 
 
 def test_history_upgrades_an_older_writable_registry(tmp_path: Path) -> None:
-    import carmcheck.registry as registry
+    import carmcheck.store.registry as registry
 
     db = tmp_path / "v1.sqlite"
     conn = sqlite3.connect(db)

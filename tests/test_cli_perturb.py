@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 import fleet_fixture as ff
 from carmcheck.cli import app
-from carmcheck.registry import Registry
+from carmcheck.store.registry import Registry
 
 runner = CliRunner()
 

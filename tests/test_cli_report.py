@@ -9,7 +9,7 @@ from html.parser import HTMLParser
 import pytest
 from typer.testing import CliRunner
 
-import carmcheck.ingest
+import carmcheck.qa.ingest
 import fleet_fixture as ff
 from carmcheck.cli import app
 
@@ -29,7 +29,7 @@ def db(studied, tmp_path):
 
 @pytest.fixture(autouse=True)
 def fake_images(monkeypatch):
-    monkeypatch.setattr(carmcheck.ingest, "ingest_image", ff.fake_ingest)
+    monkeypatch.setattr(carmcheck.qa.ingest, "ingest_image", ff.fake_ingest)
 
 
 def _check(db, tmp_path, serial, **kw):

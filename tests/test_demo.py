@@ -9,10 +9,10 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-import carmcheck.ingest
+import carmcheck.qa.ingest
 import fleet_fixture as ff
 from carmcheck.cli import app
-from carmcheck.registry import Registry
+from carmcheck.store.registry import Registry
 
 runner = CliRunner()
 REPO = Path(__file__).resolve().parent.parent
@@ -23,8 +23,8 @@ def _fake_fleet(root: Path, serial: str) -> Path:
     for pair in unit.pairs:
         ff.write_pair(root / serial, serial, when=pair.acquired_at, seed=pair.index,
                       placement=pair.placement)
-    from carmcheck.fleet import fleet_spec
-    from carmcheck.phantom import default_phantom
+    from carmcheck.synth.fleet import fleet_spec
+    from carmcheck.match.phantom import default_phantom
 
     spec = fleet_spec(default_phantom())
     (root / "fleet.json").write_text(spec.model_dump_json())
@@ -34,7 +34,7 @@ def _fake_fleet(root: Path, serial: str) -> Path:
 def test_demo_orchestrates_every_step(tmp_path, monkeypatch):
     import carmcheck.cli.demo as demo
 
-    monkeypatch.setattr(carmcheck.ingest, "ingest_image", ff.fake_ingest)
+    monkeypatch.setattr(carmcheck.qa.ingest, "ingest_image", ff.fake_ingest)
 
     def fake_check_pair(unit, phantom, folder):
         return ff.write_pair(folder / unit.serial, unit.serial,
@@ -65,8 +65,8 @@ def test_demo_orchestrates_every_step(tmp_path, monkeypatch):
 def test_demo_refuses_an_unknown_serial(tmp_path):
     data = tmp_path / "fleet"
     data.mkdir()
-    from carmcheck.fleet import fleet_spec
-    from carmcheck.phantom import default_phantom
+    from carmcheck.synth.fleet import fleet_spec
+    from carmcheck.match.phantom import default_phantom
 
     (data / "fleet.json").write_text(fleet_spec(default_phantom()).model_dump_json())
     res = runner.invoke(app, ["demo", "--data", str(data), "--serial", "E0000",

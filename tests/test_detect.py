@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import ndimage as ndi
 
-from carmcheck.detect import (
+from carmcheck.image.detect import (
     DetectionResult,
     FieldMask,
     detect_bbs,
@@ -15,8 +15,8 @@ from carmcheck.detect import (
     find_field,
 )
 from carmcheck.errors import InputError
-from carmcheck.detection import classify as classifymod
-from carmcheck.detection import fit as fitmod
+from carmcheck.image.detection import classify as classifymod
+from carmcheck.image.detection import fit as fitmod
 
 
 def synth(shape, centres, radii, *, I0=4000.0, mu_per_px=0.15, blur=0.7, rng=None, field_radius=None,
@@ -185,10 +185,10 @@ def test_impossible_diameter_ranges(rng_):
 def test_rendered_image_with_distractors():
     """On a physically based render (anatomy, scatter, II blur, vignetting, screws): no distractor is
     passed on as a BB, nearly every separate BB in the field is found, and centres are sub-pixel."""
-    from carmcheck.fleet import view_pose
-    from carmcheck.geometry import intrinsics
-    from carmcheck.phantom import default_phantom
-    from carmcheck.render import RenderSettings, render
+    from carmcheck.synth.fleet import view_pose
+    from carmcheck.geometry.projection import intrinsics
+    from carmcheck.match.phantom import default_phantom
+    from carmcheck.synth.render import RenderSettings, render
 
     ph = default_phantom()
     R, t = view_pose("AP", source_iso_mm=420.0)
@@ -209,7 +209,7 @@ def test_rendered_image_with_distractors():
 def test_profile_fit_recovers_centres_on_a_fluence_gradient():
     # noise-free spheres of two sizes on strong multiplicative shading plus an offset (scatter-
     # like): the forward-model fit is within 0.02 px from a start 0.3 px off (0.004-0.016 measured)
-    from carmcheck.detection.fit import _fit_profile
+    from carmcheck.image.detection.fit import _fit_profile
 
     rng = np.random.default_rng(11)
     centres = grid(n=3, step=100, start=70, rng=rng)
@@ -270,7 +270,7 @@ def test_masked_median_equals_nanmedian():
     # the one-sort masked median against numpy's reference, empty rows included
     import warnings
 
-    from carmcheck.detection.refine import _masked_median
+    from carmcheck.image.detection.refine import _masked_median
 
     g = np.random.default_rng(3)
     for _ in range(40):
@@ -309,7 +309,7 @@ def test_fit_block_normal_equations_equal_the_dense_jacobian():
 
 def test_core_fraction_equals_the_per_blob_form():
     # saturation fraction of the core, stacked by patch size, against the per-blob expression
-    from carmcheck.detection.refine import _core_fraction_at
+    from carmcheck.image.detection.refine import _core_fraction_at
 
     g = np.random.default_rng(4)
     for _ in range(20):
@@ -331,7 +331,7 @@ def test_radial_misfit_forward_fill_equals_the_bin_loop():
     # empty radial bins take the previous bin's value: vectorised fill against the bin-by-bin loop
     import math
 
-    from carmcheck.detection.refine import _radial_misfit
+    from carmcheck.image.detection.refine import _radial_misfit
 
     def reference(res, rho, R):
         n, binw = len(res), 0.5
@@ -385,7 +385,7 @@ def test_every_centre_says_how_it_was_found(rng, monkeypatch):
 def test_masked_median_selection_equals_the_sort_form():
     # wide rows take the per-row selection path: the same values as sorting the +inf-filled rows
     # (NaNs sort last), ties, infinities, NaNs and empty rows included
-    from carmcheck.detection.refine import _masked_median
+    from carmcheck.image.detection.refine import _masked_median
 
     def reference(v, m):
         cnt = m.sum(axis=1)
@@ -416,7 +416,7 @@ def _reference_refine_group(sig, c0, r0, *, half, max_iter, zero_level=None, ins
     """The refinement on whole square patches (every pixel of every step), for comparison."""
     import math
 
-    from carmcheck.detection.refine import (
+    from carmcheck.image.detection.refine import (
         ANNULUS_WIDTH,
         _central_mean,
         _masked_mad,
@@ -526,7 +526,7 @@ def test_refinement_on_pixel_subsets_equals_whole_patches(multiplicative, field)
     # to be re-centred, and a field mask or a BB at the image border (edge-padded patches). A
     # BB whose annulus the field edge cuts to a sliver is left out: its cubic background is
     # ill-posed and moves with the rounding of any implementation
-    from carmcheck.detection.refine import _refine_group
+    from carmcheck.image.detection.refine import _refine_group
 
     rng = np.random.default_rng(21)
     truth = np.array([[60.3, 70.6], [150.2, 160.7], [238.6, 92.4], [200.4, 250.1], [14.2, 150.5]])
@@ -552,7 +552,7 @@ def test_refinement_on_pixel_subsets_equals_whole_patches(multiplicative, field)
 def test_refinement_subsets_grow_and_floor_like_whole_patches():
     # a start radius well below the BB's (the residuals are extended as the radius grows), and a
     # background falling to ~0 beside the BB (the denominator's floor, over the whole square)
-    from carmcheck.detection.refine import _refine_group
+    from carmcheck.image.detection.refine import _refine_group
 
     rng = np.random.default_rng(3)
     img = synth((200, 200), np.array([[100.3, 99.6]]), np.array([9.0]), shading=0.5, rng=rng)

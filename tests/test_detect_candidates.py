@@ -1,4 +1,4 @@
-"""Candidate stage of carmcheck.detect: duplicates merged, small BBs not swallowed, sub-pixel starts.
+"""Candidate stage of carmcheck.image.detect: duplicates merged, small BBs not swallowed, sub-pixel starts.
 
 From ground truth: synthetic overviews with known blob centres, and a rendered scene in which a
 2 mm BB sits in the large-scale response of dense anatomy (the case blob_log's own pruning lost).
@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from carmcheck import detect as D
-from carmcheck.detection import candidates as candmod
-from carmcheck.detection import classify as classifymod
-from carmcheck.detection import fit as fitmod
+from carmcheck.image import detect as D
+from carmcheck.image.detection import candidates as candmod
+from carmcheck.image.detection import classify as classifymod
+from carmcheck.image.detection import fit as fitmod
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_detect import grid, nearest, synth  # noqa: E402
@@ -240,7 +240,7 @@ def test_directional_radius_is_the_ellipse_boundary_along_the_direction():
 
 
 def test_the_refined_major_axis_of_an_elongated_blob_is_its_direction():
-    from carmcheck.detection.refine import _refine
+    from carmcheck.image.detection.refine import _refine
 
     for ang in (0.0, 0.5, 1.2, -0.8):
         img = synth((120, 120), [], [], rng=np.random.default_rng(5), mu_per_px=0.25,
@@ -301,10 +301,10 @@ def test_object_growth_equals_the_per_window_reference():
 def test_a_very_clean_image_keeps_its_bbs():
     # without noise the image's median fit residual is the model's own small misfit: the misfit
     # rule's floor (MODEL_ERROR_FRACTION of each BB's contrast) keeps clean BBs from "irregular"
-    from carmcheck.fleet import view_pose
-    from carmcheck.geometry import intrinsics
-    from carmcheck.phantom import default_phantom
-    from carmcheck.render import RenderSettings, render
+    from carmcheck.synth.fleet import view_pose
+    from carmcheck.geometry.projection import intrinsics
+    from carmcheck.match.phantom import default_phantom
+    from carmcheck.synth.render import RenderSettings, render
 
     R, t = view_pose("AP")
     r = render(default_phantom(), intrinsics(4800.0, 511.5, 511.5), R, t, rng=np.random.default_rng(4),
@@ -324,10 +324,10 @@ def test_a_faint_blob_in_a_very_clean_image_is_low_contrast_not_a_bb(monkeypatch
     # as on the overview)
     from scipy.spatial import cKDTree
 
-    from carmcheck.fleet import Placement, view_pose
-    from carmcheck.geometry import intrinsics
-    from carmcheck.phantom import default_phantom
-    from carmcheck.render import RenderSettings, render
+    from carmcheck.synth.fleet import Placement, view_pose
+    from carmcheck.geometry.projection import intrinsics
+    from carmcheck.match.phantom import default_phantom
+    from carmcheck.synth.render import RenderSettings, render
 
     rng = np.random.default_rng(9516)
     # (the draws of the benchmark scene this case was found in: the same anatomy follows)

@@ -1,4 +1,4 @@
-"""The forward-model fit's helpers (carmcheck.detect._fit_*) against slow reference forms."""
+"""The forward-model fit's helpers (carmcheck.image.detect._fit_*) against slow reference forms."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from carmcheck.detection import fit as fitmod
-from carmcheck.detection import refine as refinemod
+from carmcheck.image.detection import fit as fitmod
+from carmcheck.image.detection import refine as refinemod
 
 
 def _rows(rng, n, m):

@@ -1,4 +1,4 @@
-"""The OpenCV morphology, blur and mask helpers of carmcheck.detect against their slow references.
+"""The OpenCV morphology, blur and mask helpers of carmcheck.image.detect against their slow references.
 
 Each fast helper must give exactly what the scipy / plain numpy form gives (the detector was tuned
 with those), on random masks and images of random sizes, including masks touching the border;
@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from scipy import ndimage as ndi
 
-from carmcheck.detection import candidates as candmod
-from carmcheck.detection import field as fieldmod
-from carmcheck.detection import imageops as imgops
-from carmcheck.detection import models
+from carmcheck.image.detection import candidates as candmod
+from carmcheck.image.detection import field as fieldmod
+from carmcheck.image.detection import imageops as imgops
+from carmcheck.image.detection import models
 
 
 def _masks(seed: int, count: int = 40):

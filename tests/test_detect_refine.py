@@ -1,4 +1,4 @@
-"""Refinement stage (carmcheck.detect._refine / _refine_group): batching, monomial normal
+"""Refinement stage (carmcheck.image.detect._refine / _refine_group): batching, monomial normal
 equations, row dots, and the early stop of noise candidates."""
 
 import sys
@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from carmcheck.detection.refine import _batch_classes, _patch_basis, _refine, _refine_group, _rowdot
+from carmcheck.image.detection.refine import _batch_classes, _patch_basis, _refine, _refine_group, _rowdot
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_detect import synth  # noqa: E402

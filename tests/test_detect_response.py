@@ -1,4 +1,4 @@
-"""The detector's white knee, measured from the image's noise (carmcheck.detection.response)."""
+"""The detector's white knee, measured from the image's noise (carmcheck.image.detection.response)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from carmcheck import detect as D
-from carmcheck.detection import response as respmod
+from carmcheck.image import detect as D
+from carmcheck.image.detection import response as respmod
 
 KNEE, TOP = 3200.0, 4095.0
 
@@ -83,10 +83,10 @@ def test_bin_noise_equals_sorted_medians_per_bin():
 
 
 def _scene(seed, *, brightness, tilt=(15.0, -15.0, 30.0), dose=3000.0, knee=KNEE):
-    from carmcheck.fleet import NOMINAL_F_PX, Placement, view_pose
-    from carmcheck.geometry import intrinsics
-    from carmcheck.phantom import default_phantom
-    from carmcheck.render import RenderSettings, render
+    from carmcheck.synth.fleet import NOMINAL_F_PX, Placement, view_pose
+    from carmcheck.geometry.projection import intrinsics
+    from carmcheck.match.phantom import default_phantom
+    from carmcheck.synth.render import RenderSettings, render
 
     R, t = view_pose("AP", placement=Placement(tilt_deg=tilt))
     K = intrinsics(NOMINAL_F_PX["AP"], 511.5, 511.5)
@@ -125,10 +125,10 @@ def test_bbs_on_a_compressed_background_are_measured_once_the_knee_is_undone():
 
 def test_the_knee_is_undone_for_bright_bbs_too():
     # the inverted display (metal bright): the video chain's whites are the image's darks
-    from carmcheck.fleet import NOMINAL_F_PX, Placement, view_pose
-    from carmcheck.geometry import intrinsics
-    from carmcheck.phantom import default_phantom
-    from carmcheck.render import RenderSettings, render
+    from carmcheck.synth.fleet import NOMINAL_F_PX, Placement, view_pose
+    from carmcheck.geometry.projection import intrinsics
+    from carmcheck.match.phantom import default_phantom
+    from carmcheck.synth.render import RenderSettings, render
 
     R, t = view_pose("AP", placement=Placement(tilt_deg=(15.0, -15.0, 30.0)))
     K = intrinsics(NOMINAL_F_PX["AP"], 511.5, 511.5)

@@ -120,7 +120,7 @@ def crop(tmp_path_factory):
     """A 384 x 384 window of the AP image holding several BBs, as a 16-bit PNG."""
     import cv2
 
-    from carmcheck.imaging import load_image
+    from carmcheck.image.load import load_image
 
     px = load_image(bi.FLEET_AP).pixels
     window = np.ascontiguousarray(px[320:704, 320:704])
@@ -130,8 +130,8 @@ def crop(tmp_path_factory):
 
 
 def test_repeated_detection_gives_bit_identical_centres(crop):
-    from carmcheck.detect import detect_bbs
-    from carmcheck.imaging import load_image
+    from carmcheck.image.detect import detect_bbs
+    from carmcheck.image.load import load_image
 
     px = load_image(crop).pixels
     kw = dict(diameter_px_range=(8.0, 40.0), polarity="dark")

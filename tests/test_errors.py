@@ -109,7 +109,7 @@ def world(tmp_path_factory):
 
 def _registries(world, where: Path) -> dict[str, str]:
     """Fresh copies for one row: the row may write, the next row must not see it."""
-    from carmcheck.registry import SCHEMA_VERSION
+    from carmcheck.store.registry import SCHEMA_VERSION
 
     where.mkdir(parents=True)
     where.chmod(0o755)
@@ -166,9 +166,9 @@ def _invoke(args: list[str], *, as_nobody: bool) -> tuple[int, str, str]:
         return res.exit_code, res.stdout, res.stderr
     # load what the command may import while the files are still readable, then drop privileges
     import carmcheck.cli.qa_records  # noqa: F401
-    import carmcheck.registry  # noqa: F401
-    import carmcheck.tolerance  # noqa: F401
-    from carmcheck.phantom import default_phantom
+    import carmcheck.store.registry  # noqa: F401
+    import carmcheck.qa.tolerance  # noqa: F401
+    from carmcheck.match.phantom import default_phantom
 
     default_phantom()  # package data may sit in a venv user nobody cannot read
 
@@ -222,7 +222,7 @@ def test_row(row, world, tmp_path, monkeypatch):
     if before is not None:
         assert bi.registry_state(db) == before
     if row["registry"] == "written":
-        from carmcheck.registry import Registry
+        from carmcheck.store.registry import Registry
 
         with Registry.open(db, readonly=True) as reg:
             assert reg.counts()["calibrations"] > 0
@@ -253,7 +253,7 @@ def test_a_colour_png_of_a_radiograph_is_converted_and_used(world, tmp_path):
     from typer.testing import CliRunner
 
     from carmcheck.cli import app
-    from carmcheck.imaging import load_image
+    from carmcheck.image.load import load_image
 
     grey = load_image(bi.FLEET_AP).pixels.astype(np.uint16)
     bgr = np.dstack([grey, grey, (grey * 0.9).astype(np.uint16)])  # a warm tint

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from carmcheck.cli import app
 from carmcheck.errors import InputError
-from carmcheck.export import (
+from carmcheck.synth.export import (
     RF_IMAGE_STORAGE,
     TRANSFER_SYNTAXES,
     AcquisitionTags,
@@ -21,7 +21,7 @@ from carmcheck.export import (
     write_tiff,
     write_truth,
 )
-from carmcheck.render import RenderTruth
+from carmcheck.synth.render import RenderTruth
 
 runner = CliRunner()
 AT = datetime(2025, 3, 5, 7, 54, 34)
@@ -97,7 +97,7 @@ def test_monochrome1_stores_the_inverse_and_inverts_back(tmp_path, image):
     # what a viewer displays: MONOCHROME1 mirrored over the range of BitsStored
     np.testing.assert_array_equal((1 << ds.BitsStored) - 1 - stored, image)
     # and carmcheck's own loader gives the same display pixels for both photometrics
-    from carmcheck.imaging import load_image
+    from carmcheck.image.load import load_image
 
     p2 = write_dicom(tmp_path / "m2.dcm", image, meta=_meta())
     a, b = load_image(p1), load_image(p2)
@@ -155,10 +155,10 @@ def test_png_tiff_round_trip_16_bit(tmp_path, image, writer, suffix):
 
 
 def test_truth_sidecar_path_and_content(tmp_path):
-    from carmcheck.fleet import view_pose
-    from carmcheck.geometry import intrinsics
-    from carmcheck.phantom import default_phantom
-    from carmcheck.render import RenderSettings, render
+    from carmcheck.synth.fleet import view_pose
+    from carmcheck.geometry.projection import intrinsics
+    from carmcheck.match.phantom import default_phantom
+    from carmcheck.synth.render import RenderSettings, render
 
     R, t = view_pose("AP")
     r = render(default_phantom(), intrinsics(4800, 63.5, 63.5), R, t, shape=(128, 128),

@@ -10,11 +10,11 @@ import pytest
 from typer.testing import CliRunner
 
 from carmcheck.cli import app
-from carmcheck.export import write_fleet
-from carmcheck.fleet import NOMINAL_F_PX, SERIALS, FleetSpec, fleet_spec, view_pose
-from carmcheck.geometry import project
-from carmcheck.phantom import default_phantom
-from carmcheck.render import RenderTruth
+from carmcheck.synth.export import write_fleet
+from carmcheck.synth.fleet import NOMINAL_F_PX, SERIALS, FleetSpec, fleet_spec, view_pose
+from carmcheck.geometry.projection import project
+from carmcheck.match.phantom import default_phantom
+from carmcheck.synth.render import RenderTruth
 
 REPO = Path(__file__).resolve().parents[1]
 FLEET = REPO / "sample_data" / "fleet"

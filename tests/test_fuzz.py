@@ -57,7 +57,7 @@ def alarm(seconds: int = _ALARM_S):
 
 
 def _load_or_input_error(path: Path):
-    from carmcheck.imaging import LoadedImage, load_image
+    from carmcheck.image.load import LoadedImage, load_image
 
     with alarm(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -253,7 +253,7 @@ def test_a_bmp_bomb_is_refused_before_decoding(tmp_path):
 
 
 def test_a_damaged_tiff_is_one_error_and_no_decoder_log(tmp_path, capfd):
-    from carmcheck.imaging import load_image
+    from carmcheck.image.load import load_image
 
     p = tmp_path / "cut.tif"
     p.write_bytes(bi.tiff_header(600, 600))  # strips announced, none there
@@ -266,7 +266,7 @@ def test_a_damaged_tiff_is_one_error_and_no_decoder_log(tmp_path, capfd):
 
 
 def _phantom_or_input_error(path: Path) -> None:
-    from carmcheck.phantom import Phantom, load_phantom
+    from carmcheck.match.phantom import Phantom, load_phantom
 
     with alarm(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -317,7 +317,7 @@ def test_yaml_alias_bombs_are_refused_quickly(tmp_path, target):
     p.write_text(_alias_bomb(target))
     with pytest.raises(InputError):
         with alarm(10):
-            from carmcheck.phantom import load_phantom
+            from carmcheck.match.phantom import load_phantom
 
             load_phantom(p)
 

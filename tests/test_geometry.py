@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from carmcheck import geometry as g
+from carmcheck.geometry import projection as g
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:

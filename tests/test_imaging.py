@@ -16,7 +16,7 @@ from pydicom.encaps import encapsulate
 from pydicom.uid import ExplicitVRLittleEndian, JPEGLosslessSV1, JPEGLSLossless, generate_uid
 
 from carmcheck.errors import InputError
-from carmcheck.imaging import (
+from carmcheck.image.load import (
     DEFAULT_F_PX,
     ImageMeta,
     LoadedImage,

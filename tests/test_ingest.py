@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from carmcheck.errors import AnalysisError
-from carmcheck.fleet import view_pose
-from carmcheck.geometry import intrinsics
-from carmcheck.ingest import Acquisition, diameter_range_px, ingest_image, ingest_loaded
-from carmcheck.phantom import default_phantom
+from carmcheck.synth.fleet import view_pose
+from carmcheck.geometry.projection import intrinsics
+from carmcheck.qa.ingest import Acquisition, diameter_range_px, ingest_image, ingest_loaded
+from carmcheck.match.phantom import default_phantom
 
 PH = default_phantom()
 # a half-size detector (512 x 512 at 0.42 mm) keeps the render and the detection quick
@@ -21,8 +21,8 @@ F, CX, CY, SPACING = 2400.0, 258.0, 252.5, 0.42
 
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
-    from carmcheck.export import AcquisitionTags, write_dicom
-    from carmcheck.render import RenderSettings, render
+    from carmcheck.synth.export import AcquisitionTags, write_dicom
+    from carmcheck.synth.render import RenderSettings, render
 
     R, t = view_pose("AP", source_iso_mm=650.0)
     r = render(PH, intrinsics(F, CX, CY), R, t, shape=(512, 512),
@@ -67,7 +67,7 @@ def test_observation_feeds_the_calibration(acq):
 
 
 def test_no_patient_identifier_anywhere(acq):
-    from carmcheck.registry import assert_no_patient_keys
+    from carmcheck.store.registry import assert_no_patient_keys
 
     text = acq.model_dump_json() + json.dumps(acq.registry_tags()) + json.dumps(acq.registry_detections())
     assert "DOE" not in text and "P-4711" not in text
@@ -84,7 +84,7 @@ def test_sizes_come_from_the_header(acq):
 
 
 def test_a_failed_match_is_a_value(rendered):
-    from carmcheck.imaging import load_image
+    from carmcheck.image.load import load_image
 
     loaded = load_image(rendered[0])
     flat = np.full((512, 512), 1500.0, np.float32) + np.random.default_rng(0).normal(0, 20, (512, 512)).astype(np.float32)
@@ -96,7 +96,7 @@ def test_a_failed_match_is_a_value(rendered):
 
 
 def _detections(truth, polarity):
-    from carmcheck.detect import Detection, DetectionResult, FieldMask
+    from carmcheck.image.detect import Detection, DetectionResult, FieldMask
 
     bbs = [
         Detection(x=b.x, y=b.y, diameter_px=b.diameter_px, contrast=100.0, snr=50.0, roundness=1.0,
@@ -109,8 +109,8 @@ def _detections(truth, polarity):
 
 
 def test_auto_polarity_retries_the_other_one(rendered, monkeypatch):
-    import carmcheck.detect
-    from carmcheck.imaging import load_image
+    import carmcheck.image.detect
+    from carmcheck.image.load import load_image
 
     calls = []
 
@@ -118,7 +118,7 @@ def test_auto_polarity_retries_the_other_one(rendered, monkeypatch):
         calls.append(polarity)
         return _detections(rendered[1], "bright" if polarity in ("auto", "bright") else "dark")
 
-    monkeypatch.setattr(carmcheck.detect, "detect_bbs", fake)
+    monkeypatch.setattr(carmcheck.image.detect, "detect_bbs", fake)
     loaded = load_image(rendered[0])
     a = ingest_loaded(loaded, phantom=PH)
     assert calls == ["auto", "dark"] and a.ok and a.polarity == "dark" and len(a.matched) >= 30

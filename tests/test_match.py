@@ -1,4 +1,4 @@
-"""Tests of carmcheck.match: synthetic projections from ground truth (no renderer needed)."""
+"""Tests of carmcheck.match.matcher: synthetic projections from ground truth (no renderer needed)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from carmcheck.errors import AnalysisError
-from carmcheck.geometry import intrinsics, project, rotation_x, rotation_y, rotation_z
-from carmcheck.match import MatchResult, match_bbs, p3p
-from carmcheck.phantom import BB, Phantom
+from carmcheck.geometry.projection import intrinsics, project, rotation_x, rotation_y, rotation_z
+from carmcheck.match.matcher import MatchResult, match_bbs, p3p
+from carmcheck.match.phantom import BB, Phantom
 
 R_NOMINAL = {"AP": np.eye(3), "LAT": rotation_y(-math.pi / 2)}
 IMAGE = (1024, 1024)
@@ -144,7 +144,7 @@ def phantom() -> Phantom:
 
 
 def test_quartic_roots_match_numpy():
-    from carmcheck.match import _quartic_roots
+    from carmcheck.match.matcher import _quartic_roots
 
     rng = np.random.default_rng(0)
     co = rng.normal(size=(300, 4)) * rng.uniform(0.1, 10, (300, 1))
@@ -160,7 +160,7 @@ def test_p3p_recovers_the_true_pose_in_c_arm_geometry():
     rng = np.random.default_rng(1)
     B = 2000
     X = rng.uniform(-75, 75, (B, 3, 3))
-    from carmcheck.geometry import rodrigues
+    from carmcheck.geometry.projection import rodrigues
 
     Rs = rodrigues(rng.normal(size=(B, 3)))
     ts = np.c_[rng.uniform(-20, 20, (B, 2)), rng.uniform(400, 800, B)]
@@ -229,7 +229,7 @@ def test_random_phantom_sweep_no_wrong_ids(phantom):
 
 
 def test_default_phantom_sweep_no_wrong_ids():
-    from carmcheck.phantom import default_phantom
+    from carmcheck.match.phantom import default_phantom
 
     wrong, refused = _sweep(default_phantom(), seed=12, n=80)
     assert wrong == 0
@@ -418,12 +418,12 @@ def test_result_round_trips_through_json(phantom):
 
 
 def test_pose_and_focal_refinement_matches_a_reference_solver():
-    """The matcher's LM (analytic Jacobian) against scipy's least_squares and carmcheck.pnp."""
+    """The matcher's LM (analytic Jacobian) against scipy's least_squares and carmcheck.geometry.pnp."""
     from scipy.optimize import least_squares
 
-    from carmcheck.geometry import rodrigues
-    from carmcheck.match import _refine
-    from carmcheck.pnp import solve_pnp
+    from carmcheck.geometry.projection import rodrigues
+    from carmcheck.match.matcher import _refine
+    from carmcheck.geometry.pnp import solve_pnp
 
     rng = np.random.default_rng(20)
     X = rng.uniform(-50, 50, (30, 3))
@@ -445,7 +445,7 @@ def test_pose_and_focal_refinement_matches_a_reference_solver():
     Rm, tm, fm, r = _refine(R0, t0, 5000.0, c, X, x, free_f=True, iters=60)
     assert abs(fm - ref.x[6]) < 0.05
     assert np.sqrt(np.mean(np.sum(r**2, 1))) == pytest.approx(np.sqrt(np.mean(ref.fun**2) * 2), rel=1e-6)
-    # focal length held: the same optimum as carmcheck.pnp's solve (SQPNP start + OpenCV LM)
+    # focal length held: the same optimum as carmcheck.geometry.pnp's solve (SQPNP start + OpenCV LM)
     K = intrinsics(4800 * 1.04, 511.5, 511.5)
     _, _, _, r = _refine(R0, t0, K[0, 0], c, X, x, free_f=False, iters=60)
     pnp = solve_pnp(K, X, x, max_rms_px=math.inf, max_err_px=math.inf)

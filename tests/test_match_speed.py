@@ -1,4 +1,4 @@
-"""The faster internals of carmcheck.match give what the straightforward versions gave."""
+"""The faster internals of carmcheck.match.matcher give what the straightforward versions gave."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 
-from carmcheck import match as m
-from carmcheck.phantom import default_phantom
+from carmcheck.match import matcher as m
+from carmcheck.match.phantom import default_phantom
 
 
 def _scene(rng, n_det=30, view="AP"):

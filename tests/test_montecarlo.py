@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from carmcheck import montecarlo as mc
-from carmcheck.geometry import intrinsics, project
+from carmcheck.study import montecarlo as mc
+from carmcheck.geometry.projection import intrinsics, project
 
 
 def reference_trial(pair, u, focal_px, pp_px, fit_noise=(0.0, 0.0), eval_noise=(0.0, 0.0)):
@@ -210,7 +210,7 @@ def test_engine_dispatch_and_argument_checks(pair):
     with pytest.raises(ValueError, match="focal_px"):
         mc.run_level(pair, -1.0, 1.0, draws)
     try:
-        import carmcheck.batched  # noqa: F401
+        import carmcheck.study.batched  # noqa: F401
     except ImportError:
         with pytest.raises(NotImplementedError):
             mc.run_level(pair, 1.0, 1.0, draws, engine="batched")

@@ -7,7 +7,7 @@ import datetime as dt
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from carmcheck.pairing import FileInfo, pair_files
+from carmcheck.qa.pairing import FileInfo, pair_files
 
 
 def _f(path, serial="E0284", view="AP", when="2026-03-01T10:00:00", sha=None, error=None):

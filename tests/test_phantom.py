@@ -15,15 +15,15 @@ from typer.testing import CliRunner
 
 from carmcheck.cli import app
 from carmcheck.errors import InputError
-from carmcheck.fleet import (
+from carmcheck.synth.fleet import (
     NOMINAL_F_PX,
     design_default_phantom,
     fleet_spec,
     projected_gaps_px,
     view_pose,
 )
-from carmcheck.geometry import intrinsics
-from carmcheck.phantom import (
+from carmcheck.geometry.projection import intrinsics
+from carmcheck.match.phantom import (
     CoplanarPhantomWarning,
     Phantom,
     default_phantom,

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from carmcheck import geometry as g
-from carmcheck.pnp import MIN_POINTS, PnPResult, _check_pose, solve_pnp
+from carmcheck.geometry import projection as g
+from carmcheck.geometry.pnp import MIN_POINTS, PnPResult, _check_pose, solve_pnp
 
 K = g.intrinsics(4500.0, 511.5, 511.5)
 

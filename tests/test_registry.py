@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 from pydantic import BaseModel
 
-import carmcheck.registry as registry
-from carmcheck.registry import (
+import carmcheck.store.registry as registry
+from carmcheck.store.registry import (
     MIGRATIONS,
     SCHEMA_VERSION,
     PatientDataError,
@@ -104,7 +104,7 @@ def test_awkward_path_characters(tmp_path: Path) -> None:
 
 
 def test_import_is_light() -> None:
-    code = ("import sys, carmcheck.registry as r; "
+    code = ("import sys, carmcheck.store.registry as r; "
             "bad = [m for m in ('sqlite3', 'platformdirs', 'numpy', 'typer', 'rich') "
             "if m in sys.modules]; print(bad)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -27,7 +27,7 @@ from registry_helpers import (  # noqa: E402
     worker_command,
 )
 
-from carmcheck.registry import Registry  # noqa: E402
+from carmcheck.store.registry import Registry  # noqa: E402
 
 pytestmark = pytest.mark.slow
 RUNS = int(os.environ.get("CARMCHECK_CLI_CRASH_RUNS", "6"))
@@ -153,11 +153,11 @@ def test_every_command_refuses_a_newer_schema_and_leaves_it(base: Path, tmp_path
 
     from typer.testing import CliRunner
 
-    import carmcheck.ingest
+    import carmcheck.qa.ingest
     from carmcheck.cli import app
-    from carmcheck.registry import SCHEMA_VERSION
+    from carmcheck.store.registry import SCHEMA_VERSION
 
-    monkeypatch.setattr(carmcheck.ingest, "ingest_image", ff.fake_ingest)
+    monkeypatch.setattr(carmcheck.qa.ingest, "ingest_image", ff.fake_ingest)
     db = ff.copy_registry(base, tmp_path / "reg")
     conn = sqlite3.connect(db)
     conn.execute("INSERT INTO schema_migrations VALUES (99, '2031-01-01T00:00:00+00:00', 'x')")
@@ -176,10 +176,10 @@ def test_writing_commands_refuse_an_uncreatable_path(tmp_path: Path, command: st
                                                      monkeypatch) -> None:
     from typer.testing import CliRunner
 
-    import carmcheck.ingest
+    import carmcheck.qa.ingest
     from carmcheck.cli import app
 
-    monkeypatch.setattr(carmcheck.ingest, "ingest_image", ff.fake_ingest)
+    monkeypatch.setattr(carmcheck.qa.ingest, "ingest_image", ff.fake_ingest)
     blocker = tmp_path / "afile"
     blocker.write_text("")
     db = blocker / "registry.sqlite"

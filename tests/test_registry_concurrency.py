@@ -19,7 +19,7 @@ from registry_helpers import worker_command  # noqa: E402
 
 import pytest  # noqa: E402
 
-from carmcheck.registry import BUSY_TIMEOUT_S, Registry, RegistryError  # noqa: E402
+from carmcheck.store.registry import BUSY_TIMEOUT_S, Registry, RegistryError  # noqa: E402
 
 WORKERS = 8
 PER_WORKER = 6
@@ -70,7 +70,7 @@ def test_a_writer_waits_for_a_held_lock(tmp_path: Path) -> None:
     holder.execute("BEGIN IMMEDIATE")
     proc = subprocess.Popen(
         [sys.executable, "-c",
-         "import sys, time; from carmcheck.registry import Registry\n"
+         "import sys, time; from carmcheck.store.registry import Registry\n"
          "with Registry.open(sys.argv[1]) as r:\n"
          "    print('ready', flush=True)\n"
          "    t = time.perf_counter()\n"
@@ -93,7 +93,7 @@ def test_a_writer_waits_for_a_held_lock(tmp_path: Path) -> None:
 
 
 def test_busy_after_the_timeout_is_a_clean_error(tmp_path: Path, monkeypatch) -> None:
-    import carmcheck.registry as registry
+    import carmcheck.store.registry as registry
 
     db = tmp_path / "registry.sqlite"
     Registry.open(db).close()

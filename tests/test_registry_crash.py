@@ -20,7 +20,7 @@ from registry_helpers import (  # noqa: E402
     worker_command,
 )
 
-from carmcheck.registry import SCHEMA_VERSION, Registry  # noqa: E402
+from carmcheck.store.registry import SCHEMA_VERSION, Registry  # noqa: E402
 
 KILLS = int(os.environ.get("CARMCHECK_CRASH_KILLS", "24"))
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from carmcheck.fleet import NOMINAL_F_PX, Placement, view_pose
-from carmcheck.geometry import intrinsics, project
-from carmcheck.phantom import Phantom, default_phantom
-from carmcheck.render import (
+from carmcheck.synth.fleet import NOMINAL_F_PX, Placement, view_pose
+from carmcheck.geometry.projection import intrinsics, project
+from carmcheck.match.phantom import Phantom, default_phantom
+from carmcheck.synth.render import (
     MAX_LEVEL,
     RenderSettings,
     RenderTruth,

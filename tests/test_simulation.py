@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from carmcheck.geometry import camera_centre_mm, project
-from carmcheck.simulation import (
+from carmcheck.geometry.projection import camera_centre_mm, project
+from carmcheck.study.simulation import (
     SimulationParams,
     TooFewPointsError,
     build_scene,

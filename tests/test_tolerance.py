@@ -7,12 +7,12 @@ import datetime as dt
 import numpy as np
 import pytest
 
-from carmcheck import montecarlo as mc
-from carmcheck import tolerance
-from carmcheck.check import BaselineView, ViewObservation
+from carmcheck.study import montecarlo as mc
+from carmcheck.qa import tolerance
+from carmcheck.qa.check import BaselineView, ViewObservation
 from carmcheck.errors import AnalysisError, InputError
-from carmcheck.montecarlo import MeanStd, ReprojStats, Stats
-from carmcheck.tolerance import (
+from carmcheck.study.montecarlo import MeanStd, ReprojStats, Stats
+from carmcheck.qa.tolerance import (
     PerturbCriteria,
     PerturbLevel,
     StudyPair,
@@ -23,7 +23,7 @@ from carmcheck.tolerance import (
     run_study,
     tolerance_bound,
 )
-from carmcheck.phantom import Phantom
+from carmcheck.match.phantom import Phantom
 from synthetic_pairs import observe, pose, random_phantom
 
 PH = random_phantom(32, seed=3)

@@ -1,7 +1,7 @@
 """carmcheck calibrate: a serial's baseline intrinsics (AP and LAT) from phantom images.
 
-Every image goes through :func:`carmcheck.ingest.ingest_image` (load, detect, match); each view's
-images are calibrated jointly by :func:`carmcheck.calibrate.calibrate_view`; the acquisitions and
+Every image goes through :func:`carmcheck.qa.ingest.ingest_image` (load, detect, match); each view's
+images are calibrated jointly by :func:`carmcheck.geometry.calibrate.calibrate_view`; the acquisitions and
 both calibrations are then written to the registry in one transaction. Nothing is written unless
 every step succeeded.
 """
@@ -197,11 +197,11 @@ def calibrate_command(
     if not (files or ap or lat):
         raise typer.BadParameter("give at least one image file or directory", param_hint="FILES_OR_DIRS")
 
-    from carmcheck.calibrate import calibrate_view
+    from carmcheck.geometry.calibrate import calibrate_view
     from carmcheck.cli.output import notice, progress
-    from carmcheck.ingest import ingest_image
-    from carmcheck.phantom import default_phantom, load_phantom
-    from carmcheck.registry import Registry
+    from carmcheck.qa.ingest import ingest_image
+    from carmcheck.match.phantom import default_phantom, load_phantom
+    from carmcheck.store.registry import Registry
 
     phantom = load_phantom(phantom_file) if phantom_file is not None else default_phantom()
     jobs: list[tuple[Path, str | None]] = []

@@ -21,7 +21,7 @@ def ingest_pair(ap_path: Path, lat_path: Path, *, phantom: Any, serial: str | No
         ``{"AP": Acquisition, "LAT": Acquisition}`` (matched).
     """
     from carmcheck.errors import InputError
-    from carmcheck.ingest import ingest_image
+    from carmcheck.qa.ingest import ingest_image
 
     given = {"AP": ap_path, "LAT": lat_path}
     acq = {v: ingest_image(p, phantom=phantom, pixel_spacing_mm=pixel_spacing) for v, p in given.items()}
@@ -76,7 +76,7 @@ def check_pair(reg: Any, serial: str, acq: dict, *, phantom_file: Path | None,
     (CheckResult, int)
         The result and its check id.
     """
-    from carmcheck.check import CheckCriteria, run_check
+    from carmcheck.qa.check import CheckCriteria, run_check
     from carmcheck.cli.qa_records import (
         baseline_views,
         load_phantom_for,
@@ -98,7 +98,7 @@ def check_pair(reg: Any, serial: str, acq: dict, *, phantom_file: Path | None,
     bound = study_bound(study)
     import logging
 
-    logging.getLogger("carmcheck.check").debug(
+    logging.getLogger("carmcheck.qa.check").debug(
         "check %s: baseline calibrations %s, tolerance study %d (bound %s px), images %s",
         serial, [recs[v].id for v in ("AP", "LAT")], study.id, bound.bound_focal_px,
         [acq[v].sha256[:12] for v in ("AP", "LAT")],
@@ -197,10 +197,10 @@ def _check_dir(folder: Path, *, serial: str | None, phantom_file: Path | None,
                as_json: bool) -> int:
     from carmcheck.cli.output import console, emit_json, notice, progress
     from carmcheck.errors import CarmcheckError
-    from carmcheck.ingest import ingest_image
-    from carmcheck.pairing import FileInfo, pair_files
-    from carmcheck.phantom import default_phantom, load_phantom
-    from carmcheck.registry import Registry
+    from carmcheck.qa.ingest import ingest_image
+    from carmcheck.qa.pairing import FileInfo, pair_files
+    from carmcheck.match.phantom import default_phantom, load_phantom
+    from carmcheck.store.registry import Registry
 
     phantom = load_phantom(phantom_file) if phantom_file is not None else default_phantom()
     files = _list_dir(folder)
@@ -319,8 +319,8 @@ def check_command(
         raise typer.BadParameter(f"got {len(paths)} paths; give AP LAT (two images) or one DIR",
                                  param_hint="'AP LAT | DIR'")
     from carmcheck.cli.output import emit_json
-    from carmcheck.phantom import default_phantom, load_phantom
-    from carmcheck.registry import Registry
+    from carmcheck.match.phantom import default_phantom, load_phantom
+    from carmcheck.store.registry import Registry
 
     phantom = load_phantom(phantom_file) if phantom_file is not None else default_phantom()
     with Registry.open(db) as reg:

@@ -53,8 +53,8 @@ def _check_pair(unit, phantom, folder: Path) -> tuple[Path, Path]:
     """Render a new AP/LAT pair of ``unit`` 14 days after its last pair (its true intrinsics)."""
     from datetime import timedelta
 
-    from carmcheck.export import AcquisitionTags, write_dicom
-    from carmcheck.fleet import NOMINAL_SID_MM, PIXEL_SPACING_MM, SOURCE_ISO_MM, render_pair
+    from carmcheck.synth.export import AcquisitionTags, write_dicom
+    from carmcheck.synth.fleet import NOMINAL_SID_MM, PIXEL_SPACING_MM, SOURCE_ISO_MM, render_pair
 
     last = unit.pairs[-1]
     first = unit.pairs[0]
@@ -100,7 +100,7 @@ class _SerialTask:
 
 def _serial_pipeline(task: _SerialTask) -> _SerialResult:
     """calibrate, perturb, check and the HTML report of one serial (top level: picklable)."""
-    from carmcheck.phantom import default_phantom
+    from carmcheck.match.phantom import default_phantom
 
     unit, fleet_dir, db_path, work = task.unit, task.fleet_dir, task.db_path, task.work
     trials, engine = task.trials, task.engine
@@ -243,14 +243,14 @@ def demo(
     if data is not None and not (data / "fleet.json").is_file():
         raise InputError(f"{data} holds no fleet.json", hint="pass the sample_data/fleet folder")
     if fleet_dir is None:
-        from carmcheck.export import write_fleet
+        from carmcheck.synth.export import write_fleet
 
         fleet_dir = work / "fleet"
         notice("carmcheck demo: sample_data/fleet not found (not a source checkout?); rendering "
                f"the sample fleet into {fleet_dir} from its seeds (takes longer)")
         write_fleet(fleet_dir, serials=list(serials) or None)
 
-    from carmcheck.fleet import FleetSpec
+    from carmcheck.synth.fleet import FleetSpec
 
     spec = FleetSpec.model_validate_json((fleet_dir / "fleet.json").read_text(encoding="utf-8"))
     unknown = sorted(set(serials) - {u.serial for u in spec.units})
@@ -267,7 +267,7 @@ def demo(
         + (" (perturb defaults to 1000; fewer here to keep the demo under a minute)"
            if trials < 1000 else ""))
 
-    from carmcheck.registry import Registry
+    from carmcheck.store.registry import Registry
 
     Registry.open(db_path).close()  # create the schema once, before any worker opens it
     tasks = [_SerialTask(unit, fleet_dir, db_path, work, trials, engine) for unit in spec.units]

@@ -30,7 +30,7 @@ def parse_diameter_range(text: str) -> tuple[float, float]:
 
 
 def _field_from_shutter(meta):
-    from carmcheck.detect import FieldMask
+    from carmcheck.image.detect import FieldMask
 
     sh = meta.shutter
     if sh is None:
@@ -75,7 +75,7 @@ def detect_command(
     from carmcheck.cli.detect_models import DetectedBB, DetectOutput, MatchSummary, RejectedBlob
     from carmcheck.cli.output import console, emit_json, notice
     from carmcheck.errors import AnalysisError
-    from carmcheck.phantom import MIN_BBS, default_phantom, load_phantom
+    from carmcheck.match.phantom import MIN_BBS, default_phantom, load_phantom
 
     if polarity not in ("auto", "dark", "bright"):
         raise _bad("--polarity", f"{polarity!r} is not allowed; valid: auto, dark, bright")
@@ -88,9 +88,9 @@ def detect_command(
         # the overlay is always PNG: a .jpg or .dcm name would hold bytes of another format
         raise _bad("--overlay", f"{overlay} does not end in .png; valid: a file name ending in .png")
 
-    from carmcheck.detect import detect_bbs
-    from carmcheck.imaging import DEFAULT_SID_MM, approximate_K, load_image
-    from carmcheck.ingest import diameter_range_px
+    from carmcheck.image.detect import detect_bbs
+    from carmcheck.image.load import DEFAULT_SID_MM, approximate_K, load_image
+    from carmcheck.qa.ingest import diameter_range_px
 
     ph = load_phantom(phantom_file) if phantom_file is not None else default_phantom()
     loaded = load_image(image, frame=frame)
@@ -121,7 +121,7 @@ def detect_command(
             hint="check that the image shows the phantom; try --polarity or --bb-diameter-px MIN,MAX",
         )
     elif not no_match:
-        from carmcheck.match import match_bbs
+        from carmcheck.match.matcher import match_bbs
 
         if len(det.bbs) < MIN_BBS:
             failure = AnalysisError(
@@ -147,7 +147,7 @@ def detect_command(
                     the_view, view_source = m.view, "match"
 
     if overlay is not None:  # also on failure: it shows what was found
-        from carmcheck.overlay import write_overlay
+        from carmcheck.image.overlay import write_overlay
 
         write_overlay(overlay, loaded.pixels, det, ids)
         notice(f"carmcheck: wrote {overlay}")

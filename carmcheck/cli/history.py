@@ -1,8 +1,8 @@
 """carmcheck history: a serial's calibrations, tolerance studies and checks over time.
 
 Also home of :func:`db_option`, the ``--db`` option every command shares. It lives here (not in
-carmcheck.registry) so that command modules can use it at import time without loading the
-registry and pydantic: import ``carmcheck.registry`` inside the command function.
+carmcheck.store.registry) so that command modules can use it at import time without loading the
+registry and pydantic: import ``carmcheck.store.registry`` inside the command function.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import typer
 
 from carmcheck.cli.app import app
 
-ENV_VAR = "CARMCHECK_DB"  # same as carmcheck.registry.ENV_VAR (kept literal: no import)
+ENV_VAR = "CARMCHECK_DB"  # same as carmcheck.store.registry.ENV_VAR (kept literal: no import)
 
 DB_OPTION_HELP = (
     "Registry database file. Precedence: --db, then $CARMCHECK_DB, then registry.sqlite in the "
@@ -26,7 +26,7 @@ DB_OPTION_HELP = (
 def db_option() -> Any:
     """The shared ``--db PATH`` option: ``db: Optional[Path] = db_option()``.
 
-    Pass the value (``None`` when not given) to ``carmcheck.registry.Registry.open(db)`` or
+    Pass the value (``None`` when not given) to ``carmcheck.store.registry.Registry.open(db)`` or
     ``resolve_db_path(db)``, which apply the precedence --db > $CARMCHECK_DB > default.
     """
     return typer.Option(
@@ -128,7 +128,7 @@ def history_command(
     read.
     """
     from carmcheck.errors import InputError
-    from carmcheck.registry import Registry, resolve_db_path
+    from carmcheck.store.registry import Registry, resolve_db_path
 
     path = resolve_db_path(db)
     # read-write when possible, so an older schema is upgraded; read-only (never creating or

@@ -17,7 +17,7 @@ def default_engine() -> str:
     """The batched engine when this build has it, else the OpenCV reference loop."""
     import importlib.util
 
-    return "batched" if importlib.util.find_spec("carmcheck.batched") else "opencv"
+    return "batched" if importlib.util.find_spec("carmcheck.study.batched") else "opencv"
 
 
 def parallel_map(jobs: int):
@@ -39,8 +39,8 @@ def study_pairs(reg: Any, serial: str, baselines: dict[str, Any]):
         One line per stored image that could not be paired.
     """
     from carmcheck.cli.qa_records import observation_from_record, parse_time
-    from carmcheck.pairing import FileInfo, pair_files
-    from carmcheck.tolerance import StudyPair
+    from carmcheck.qa.pairing import FileInfo, pair_files
+    from carmcheck.qa.tolerance import StudyPair
 
     records = {}
     for v in ("AP", "LAT"):
@@ -171,7 +171,7 @@ def perturb_command(
     stored in the registry; exit 1 when the verdict is FAIL.
     """
     from carmcheck.cli.simulate import check_plot_path, parse_levels, parse_number
-    from carmcheck.tolerance import default_focal_levels, default_pp_levels
+    from carmcheck.qa.tolerance import default_focal_levels, default_pp_levels
 
     if focal is None and focal_levels is None:
         raise typer.BadParameter("give the largest focal perturbation, e.g. --focal 500 (or "
@@ -201,8 +201,8 @@ def perturb_command(
 
     from carmcheck.cli.output import emit_json, notice, progress
     from carmcheck.cli.qa_records import baseline_views, load_phantom_for, require_baselines
-    from carmcheck.registry import Registry
-    from carmcheck.tolerance import PerturbCriteria, run_study
+    from carmcheck.store.registry import Registry
+    from carmcheck.qa.tolerance import PerturbCriteria, run_study
 
     with Registry.open(db) as reg:
         recs = require_baselines(reg, serial)
@@ -233,7 +233,7 @@ def perturb_command(
                 calibration_ids=[recs[v].id for v in ("AP", "LAT")],
             )
     if plot is not None:
-        from carmcheck.plots import plot_tolerance_levels
+        from carmcheck.reports.study_plot import plot_tolerance_levels
 
         plot_tolerance_levels(study.levels, plot, title=f"{serial}: tolerance study")
         notice(f"carmcheck perturb: wrote {plot}")

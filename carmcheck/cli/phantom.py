@@ -21,7 +21,7 @@ app.add_typer(phantom_app, name="phantom")
 def _load(file: Optional[Path]):
     """Load ``file`` (or the bundled default); coplanar warnings become one stderr line."""
     from carmcheck.cli.output import notice
-    from carmcheck.phantom import CoplanarPhantomWarning, default_phantom_path, load_phantom
+    from carmcheck.match.phantom import CoplanarPhantomWarning, default_phantom_path, load_phantom
 
     path = file if file is not None else default_phantom_path()
     with warnings.catch_warnings(record=True) as caught:

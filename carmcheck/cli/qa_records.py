@@ -1,7 +1,7 @@
 """Glue between registry records and the pure inputs of perturb, check and report (issue 6).
 
-Registry records (:mod:`carmcheck.registry`) become :class:`carmcheck.check.BaselineView`,
-:class:`carmcheck.check.ViewObservation` and :class:`carmcheck.check.StudyBound`; the phantom
+Registry records (:mod:`carmcheck.store.registry`) become :class:`carmcheck.qa.check.BaselineView`,
+:class:`carmcheck.qa.check.ViewObservation` and :class:`carmcheck.qa.check.StudyBound`; the phantom
 of a baseline is verified. Imported inside command functions only.
 """
 
@@ -11,7 +11,7 @@ import datetime as dt
 from pathlib import Path
 from typing import Any
 
-from carmcheck.check import VIEWS, BaselineView, StudyBound, ViewObservation
+from carmcheck.qa.check import VIEWS, BaselineView, StudyBound, ViewObservation
 from carmcheck.errors import AnalysisError, InputError, RegistryError
 
 __all__ = [
@@ -72,7 +72,7 @@ def require_baselines(reg: Any, serial: str) -> dict[str, Any]:
 
 def load_phantom_for(phantom_file: Path | None, baselines: dict[str, Any]):
     """The phantom to use (``--phantom`` or the bundled one), checked against the baseline's."""
-    from carmcheck.phantom import default_phantom, load_phantom
+    from carmcheck.match.phantom import default_phantom, load_phantom
 
     phantom = load_phantom(phantom_file) if phantom_file is not None else default_phantom()
     sha = phantom.sha256()
@@ -112,7 +112,7 @@ def observation_from_record(rec: Any) -> ViewObservation:
 
 
 def observation_from_acquisition(acq: Any, view: str) -> ViewObservation:
-    """A freshly ingested :class:`carmcheck.ingest.Acquisition` (after ``require_matched``)."""
+    """A freshly ingested :class:`carmcheck.qa.ingest.Acquisition` (after ``require_matched``)."""
     return ViewObservation(
         view=view,
         ids=acq.ids,
@@ -125,7 +125,7 @@ def observation_from_acquisition(acq: Any, view: str) -> ViewObservation:
 
 
 def study_bound(rec: Any) -> StudyBound:
-    """What the latest study record vouches for (see :mod:`carmcheck.check`)."""
+    """What the latest study record vouches for (see :mod:`carmcheck.qa.check`)."""
     result = rec.result or {}
     pp_levels = (result.get("params") or {}).get("pp_levels") or []
     max_pp = rec.bound_pp_px if rec.bound_pp_px is not None else (max(pp_levels) if pp_levels else None)

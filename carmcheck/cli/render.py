@@ -107,9 +107,9 @@ def render_cmd(
             raise typer.BadParameter("give either --out FILE or --fleet DIR, not both", param_hint="'--fleet'")
         if fleet.exists() and not fleet.is_dir():
             raise typer.BadParameter(f"{fleet} is a file; give a directory", param_hint="'--fleet'")
-        from carmcheck.export import write_fleet
-        from carmcheck.fleet import PAIRS_PER_UNIT, SERIALS
-        from carmcheck.phantom import load_phantom
+        from carmcheck.synth.export import write_fleet
+        from carmcheck.synth.fleet import PAIRS_PER_UNIT, SERIALS
+        from carmcheck.match.phantom import load_phantom
 
         _check(pair is None or 1 <= pair <= PAIRS_PER_UNIT, "--pair", f"valid range is 1..{PAIRS_PER_UNIT}")
         _check(serial is None or serial in SERIALS, "--serial",
@@ -160,11 +160,11 @@ def render_cmd(
 
     import numpy as np
 
-    from carmcheck.export import AcquisitionTags, truth_path, write_image, write_truth
-    from carmcheck.fleet import NOMINAL_F_PX, Placement, view_pose
-    from carmcheck.geometry import intrinsics
-    from carmcheck.phantom import default_phantom, load_phantom
-    from carmcheck.render import RenderSettings, render
+    from carmcheck.synth.export import AcquisitionTags, truth_path, write_image, write_truth
+    from carmcheck.synth.fleet import NOMINAL_F_PX, Placement, view_pose
+    from carmcheck.geometry.projection import intrinsics
+    from carmcheck.match.phantom import default_phantom, load_phantom
+    from carmcheck.synth.render import RenderSettings, render
 
     ph = load_phantom(phantom_file) if phantom_file is not None else default_phantom()
     v = view.value

@@ -19,7 +19,7 @@ def _overlay_sources(reg: Any, serial: str, checks: list, baselines: dict):
     image of each view. Returns ``[(OverlaySource, pixels-or-None)]``; the pixels are read only
     when the stored file is still there with the same sha256."""
     from carmcheck.cli.qa_records import parse_time
-    from carmcheck.registry import file_sha256
+    from carmcheck.store.registry import file_sha256
     from carmcheck.reports.model import Detection, OverlaySource
 
     picks: dict[str, tuple[Any, str]] = {}
@@ -90,8 +90,8 @@ def build_serial_report(reg: Any, serial: str, *, now: dt.datetime, max_age_days
 def serial_figures(report: Any, image_paths: dict[str, Path | None]) -> dict[str, bytes]:
     """The PNG figures of the HTML report."""
     from carmcheck.errors import CarmcheckError
-    from carmcheck.imaging import load_image
-    from carmcheck.report_plots import overlay_png, study_png, trend_png
+    from carmcheck.image.load import load_image
+    from carmcheck.reports.figures import overlay_png, study_png, trend_png
 
     figs: dict[str, bytes] = {}
     if report.study is not None:
@@ -168,7 +168,7 @@ def report_command(
                                  param_hint="'--out'")
 
     from carmcheck.cli.output import notice
-    from carmcheck.registry import Registry
+    from carmcheck.store.registry import Registry
 
     now = dt.datetime.now(dt.timezone.utc)
     with Registry.open(db, readonly=True) as reg:

@@ -11,7 +11,7 @@ import typer
 from carmcheck.cli.app import app
 
 if TYPE_CHECKING:  # pragma: no cover
-    from carmcheck.simulation import SimulationResult
+    from carmcheck.study.simulation import SimulationResult
 
 _MAX_COUNT = 1_000_000
 #: the PnP residual checks reject RMS > 10 px; noise of sigma s alone gives an RMS of s * sqrt(2)
@@ -148,7 +148,7 @@ def run_and_show(
     """
     from carmcheck.cli.output import emit_json, notice, progress
     from carmcheck.errors import InputError
-    from carmcheck.simulation import TooFewPointsError, levels_of, run_simulation
+    from carmcheck.study.simulation import TooFewPointsError, levels_of, run_simulation
 
     n_levels = len(levels_of(params))
     try:
@@ -181,7 +181,7 @@ def run_and_show(
             "excluded from the statistics; see the 'failed' count of each level"
         )
     if plot is not None:
-        from carmcheck.plots import plot_tolerance_levels
+        from carmcheck.reports.study_plot import plot_tolerance_levels
 
         try:
             plot_tolerance_levels(
@@ -309,7 +309,7 @@ def simulate(
     n_jobs = parse_number("--jobs", jobs, integer=True, minimum=1, maximum=256)
     check_plot_path(plot)
 
-    from carmcheck.simulation import SimulationParams
+    from carmcheck.study.simulation import SimulationParams
 
     run_and_show(SimulationParams(**values), json_out=json_out, plot=plot, jobs=n_jobs)
 

@@ -17,7 +17,7 @@ import datetime as dt
 from collections.abc import Sequence
 from typing import Any
 
-from carmcheck.check import CheckResult
+from carmcheck.qa.check import CheckResult
 from carmcheck.reports.model import (
     BaselineSummary,
     CheckSummary,
@@ -28,7 +28,7 @@ from carmcheck.reports.model import (
     Status,
     StudySummary,
 )
-from carmcheck.tolerance import ToleranceStudy
+from carmcheck.qa.tolerance import ToleranceStudy
 
 __all__ = ["baseline_summary", "status_of", "serial_report", "fleet_row", "fleet_report"]
 
@@ -38,7 +38,7 @@ def _utc(t: dt.datetime) -> dt.datetime:
 
 
 def baseline_summary(rec: Any) -> BaselineSummary:
-    """From a :class:`carmcheck.registry.CalibrationRecord`."""
+    """From a :class:`carmcheck.store.registry.CalibrationRecord`."""
     return BaselineSummary(
         view=rec.view,
         calibration_id=rec.id,

@@ -90,7 +90,7 @@ def serial_html(r: SerialReport, figures: Mapping[str, bytes]) -> str:
     r : SerialReport
     figures : mapping
         PNG bytes by key: ``"study"``, ``"trend"``, ``"overlay:AP"``, ``"overlay:LAT"`` (each
-        optional; see :mod:`carmcheck.report_plots`).
+        optional; see :mod:`carmcheck.reports.figures`).
     """
     dev = " ".join(x for x in (r.manufacturer, r.model) if x)
     parts = [

@@ -12,8 +12,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict
 
-from carmcheck.check import CheckResult
-from carmcheck.tolerance import ToleranceStudy
+from carmcheck.qa.check import CheckResult
+from carmcheck.qa.tolerance import ToleranceStudy
 
 __all__ = [
     "Verdict",

@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 
-from carmcheck.detection.fit import _fit_profile, directional_radius
-from carmcheck.detection.models import Detection, DetectionResult, Rejection
-from carmcheck.detection.refine import _core_fraction_at
+from carmcheck.image.detection.fit import _fit_profile, directional_radius
+from carmcheck.image.detection.models import Detection, DetectionResult, Rejection
+from carmcheck.image.detection.refine import _core_fraction_at
 
 
 def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, inside) -> DetectionResult:
@@ -25,7 +25,7 @@ def _refit(result: DetectionResult, ref: dict, sig: np.ndarray, *, zero_level, i
     otherwise a BB whose fit failed keeps its centroid centre (``centre_method="centroid"``).
     An irregular BB is fitted once more in a ``RETRY_WINDOW`` window first, and kept when that fit
     passes. Elongated candidates are masked, and their gaps measured, as ellipses along their
-    major axes (:func:`carmcheck.detection.fit.directional_radius`).
+    major axes (:func:`carmcheck.image.detection.fit.directional_radius`).
     """
     fin = np.all(np.isfinite(ref["centre"]), axis=1)
     cand_c = ref["centre"][fin]

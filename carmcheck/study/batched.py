@@ -1,6 +1,6 @@
 """The batched Monte Carlo engine: every trial of a level at once, in numpy.
 
-The reference engine (:mod:`carmcheck.montecarlo`, ``engine="opencv"``) runs one OpenCV PnP per
+The reference engine (:mod:`carmcheck.study.montecarlo`, ``engine="opencv"``) runs one OpenCV PnP per
 view and trial. This module computes the same quantities for a batch of trials with array
 operations over trials ``T`` and points ``N``:
 
@@ -9,7 +9,7 @@ operations over trials ``T`` and points ``N``:
   reprojection error (the objective of OpenCV's ``solvePnPRefineLM``) over the 6-dof pose, with
   analytic Jacobians, per-trial damping and a per-trial convergence test, started from the
   baseline pose (the solution moves continuously with K);
-* :func:`triangulate_batch` -- the DLT of :func:`carmcheck.geometry.triangulate` (unit-norm rows,
+* :func:`triangulate_batch` -- the DLT of :func:`carmcheck.geometry.projection.triangulate` (unit-norm rows,
   smallest right singular vector), in closed form for all trials and points;
 * :func:`kabsch_batch` -- rigid alignment without scaling or reflection (polar decomposition by
   Newton's iteration; SVD with the reflection guard where that is not safe);
@@ -18,7 +18,7 @@ operations over trials ``T`` and points ``N``:
   after the targets and the rigid fit is estimated on them alone, then applied to the targets;
 * :func:`run_level_batched`, :func:`run_levels_batched` -- one level (or several sharing the
   draws, in one batch) of the tolerance study, returning the reference engine's
-  :class:`~carmcheck.montecarlo.TrialMetrics`; trials the batch cannot vouch for are re-solved by
+  :class:`~carmcheck.study.montecarlo.TrialMetrics`; trials the batch cannot vouch for are re-solved by
   the reference PnP, so failures and their reasons are the reference's.
 
 Why the solve is cheap: with the camera-frame update ``R <- exp([dw]x) R``,
@@ -53,7 +53,7 @@ import numpy as np
 
 
 if TYPE_CHECKING:  # pragma: no cover
-    from carmcheck.montecarlo import ObservationNoise, PairData, TrialMetrics
+    from carmcheck.study.montecarlo import ObservationNoise, PairData, TrialMetrics
 
 __all__ = [
     "PoseBatch",
@@ -87,7 +87,7 @@ _TRI_MIN_ITER = 3
 #: trials x points per chunk, so the working arrays stay in cache
 _CHUNK_POINTS = 64_000
 #: a 2D point set counts as possibly collinear below this singular-value ratio; the reference's
-#: own test (carmcheck.pnp, 1e-3) then decides, so this only has to be the looser of the two
+#: own test (carmcheck.geometry.pnp, 1e-3) then decides, so this only has to be the looser of the two
 _COLLINEAR_SCREEN = 2e-3
 
 
@@ -290,10 +290,10 @@ class PoseBatch:
     converged : (T,) bool ndarray
         The step fell below the tolerance within the iteration limit.
     ok : (T,) bool ndarray
-        Converged and passed the checks of :func:`carmcheck.pnp.solve_pnp` (finite pose, every
+        Converged and passed the checks of :func:`carmcheck.geometry.pnp.solve_pnp` (finite pose, every
         point in front of the source, RMS and largest residual within the limits).
     reasons : tuple of (str or None), length T
-        Why a trial is not ``ok``, in :func:`carmcheck.pnp.solve_pnp`'s words where it has them.
+        Why a trial is not ``ok``, in :func:`carmcheck.geometry.pnp.solve_pnp`'s words where it has them.
     """
 
     R: np.ndarray
@@ -703,14 +703,14 @@ def solve_pnp_batch(
     step_tol : float
         Convergence threshold on the scaled step (radians; translation over the mean depth).
     max_rms_px, max_err_px : float, optional
-        Residual limits (defaults :data:`carmcheck.pnp.DEFAULT_MAX_RMS_PX` and
-        :data:`carmcheck.pnp.DEFAULT_MAX_ERR_PX`).
+        Residual limits (defaults :data:`carmcheck.geometry.pnp.DEFAULT_MAX_RMS_PX` and
+        :data:`carmcheck.geometry.pnp.DEFAULT_MAX_ERR_PX`).
 
     Returns
     -------
     PoseBatch
     """
-    from carmcheck.pnp import DEFAULT_MAX_ERR_PX, DEFAULT_MAX_RMS_PX
+    from carmcheck.geometry.pnp import DEFAULT_MAX_ERR_PX, DEFAULT_MAX_RMS_PX
 
     _tune_allocator()
     max_rms_px = DEFAULT_MAX_RMS_PX if max_rms_px is None else float(max_rms_px)
@@ -835,7 +835,7 @@ def solve_pnp_batch(
 def triangulate_batch(P: list[np.ndarray], points_px: list[np.ndarray]) -> np.ndarray:
     """Linear (DLT) triangulation of M points in V >= 2 views for T trials.
 
-    The same estimator as :func:`carmcheck.geometry.triangulate`: rows ``x P3 - P1`` and
+    The same estimator as :func:`carmcheck.geometry.projection.triangulate`: rows ``x P3 - P1`` and
     ``y P3 - P2`` of every view scaled to unit norm, homogeneous solution = the eigenvector of the
     smallest eigenvalue of ``A^T A`` (the smallest right singular vector of ``A``). With
     ``A^T A = [[C, c], [c^T, beta]]`` the eigenvector is ``(x, 1)`` with ``(C - lambda I) x = -c``;
@@ -844,7 +844,7 @@ def triangulate_batch(P: list[np.ndarray], points_px: list[np.ndarray]) -> np.nd
     ``lambda`` the Rayleigh quotient is iterated until the points stop moving (3-4 steps of one
     symmetric 3x3 product each, ``C^-1`` formed once). It converges when ``lambda`` is small
     against ``C``'s eigenvalues -- rays that nearly meet, as in every scored trial; for wildly
-    inconsistent rays compare with :func:`carmcheck.geometry.triangulate`.
+    inconsistent rays compare with :func:`carmcheck.geometry.projection.triangulate`.
 
     Parameters
     ----------
@@ -993,7 +993,7 @@ def _kabsch_svd(H: np.ndarray) -> np.ndarray:
 def kabsch_batch(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rigid transforms (no scaling, no reflection) mapping each trial's ``source`` onto ``target``.
 
-    The batched :func:`carmcheck.geometry.kabsch`: ``R`` is the polar factor of ``H^T`` (with
+    The batched :func:`carmcheck.geometry.projection.kabsch`: ``R`` is the polar factor of ``H^T`` (with
     ``H = sum (p - p_bar)(q - q_bar)^T``), computed by Newton's iteration with determinant
     scaling; trials where ``det H <= 0`` (a reflection would fit better) or the iteration does not
     settle take the SVD with the reflection guard instead.
@@ -1153,11 +1153,11 @@ def run_level_batched(
 ) -> TrialMetrics:
     """Every trial of one level with the batched engine (``run_level(..., engine="batched")``).
 
-    Same inputs, draws, noise and outputs as the reference loop of :mod:`carmcheck.montecarlo`.
+    Same inputs, draws, noise and outputs as the reference loop of :mod:`carmcheck.study.montecarlo`.
     Trials the batched solve cannot vouch for -- not converged, residual over the limits, points
     behind the source, or inputs the reference rejects before solving (non-positive focal length,
     collinear points, non-finite values, too few points) -- are handed to the reference
-    :func:`carmcheck.pnp.solve_pnp` one by one when ``fallback`` is true (the default), so a
+    :func:`carmcheck.geometry.pnp.solve_pnp` one by one when ``fallback`` is true (the default), so a
     failure and its reason are exactly the reference's; with ``fallback=False`` they fail with the
     batched solve's reason. Fallbacks are rare: none in the paper's study.
 
@@ -1167,7 +1167,7 @@ def run_level_batched(
     focal_px, pp_px : float
         Level scales, pixels.
     draws : (T, 2, 3) ndarray
-        Unit draws (:func:`carmcheck.montecarlo.draw_perturbations`).
+        Unit draws (:func:`carmcheck.study.montecarlo.draw_perturbations`).
     noise : ObservationNoise, optional
     max_rms_px, max_err_px : float, optional
         PnP residual limits (the reference's defaults).
@@ -1226,7 +1226,7 @@ def run_levels_batched(
     list of TrialMetrics
         One per level, in order.
     """
-    from carmcheck.montecarlo import TrialMetrics
+    from carmcheck.study.montecarlo import TrialMetrics
 
     draws = np.asarray(draws, dtype=float)
     T = draws.shape[0]
@@ -1270,7 +1270,7 @@ def _run_trials(
     step_tol: float,
 ):
     """The engine on a flat batch: row k is draw ``trial[k]`` at scales ``focal[k], pp[k]``."""
-    from carmcheck.pnp import DEFAULT_MAX_ERR_PX, DEFAULT_MAX_RMS_PX, MIN_POINTS, _collinear
+    from carmcheck.geometry.pnp import DEFAULT_MAX_ERR_PX, DEFAULT_MAX_RMS_PX, MIN_POINTS, _collinear
 
     _tune_allocator()
     max_rms_px = DEFAULT_MAX_RMS_PX if max_rms_px is None else float(max_rms_px)
@@ -1330,8 +1330,8 @@ def _run_trials(
                 if fail_why[i] is not None:
                     continue  # the AP view already failed this trial
                 if fallback:
-                    from carmcheck.montecarlo import perturbed_intrinsics
-                    from carmcheck.pnp import solve_pnp
+                    from carmcheck.study.montecarlo import perturbed_intrinsics
+                    from carmcheck.geometry.pnp import solve_pnp
 
                     K = perturbed_intrinsics(view.K, u_all[i, v], focal[lo + i], pp[lo + i])
                     res = solve_pnp(

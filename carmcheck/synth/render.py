@@ -27,8 +27,8 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from carmcheck.geometry import camera_centre_mm
-from carmcheck.phantom import Phantom
+from carmcheck.geometry.projection import camera_centre_mm
+from carmcheck.match.phantom import Phantom
 
 __all__ = [
     "RenderSettings",

@@ -13,7 +13,7 @@ Verdict semantics
 PASS needs every one of:
 
 - both PnP solves with the baseline intrinsics are trustworthy (residual checked, see
-  :mod:`carmcheck.pnp`);
+  :mod:`carmcheck.geometry.pnp`);
 - the 3D RMSE is at most ``max_rmse_mm``;
 - in each view, ``|df|`` is at most the tolerance bound of the serial's latest tolerance study,
   and ``|dcx|`` and ``|dcy|`` are at most the largest principal-point level that study tested
@@ -36,9 +36,9 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from carmcheck import geometry
+from carmcheck.geometry import projection
 from carmcheck.errors import AnalysisError
-from carmcheck.phantom import Phantom
+from carmcheck.match.phantom import Phantom
 
 __all__ = [
     "VIEWS",
@@ -92,7 +92,7 @@ class BaselineView(BaseModel):
     calibrated_at: dt.datetime | None = None
 
     def K(self) -> np.ndarray:  # noqa: N802 - the matrix is called K everywhere
-        return geometry.intrinsics(self.f_px, self.cx_px, self.cy_px)
+        return projection.intrinsics(self.f_px, self.cx_px, self.cy_px)
 
 
 class StudyBound(BaseModel):
@@ -162,7 +162,7 @@ class CheckResult(BaseModel):
 
 
 def _pnp(K, dist, X, x):
-    from carmcheck.pnp import solve_pnp
+    from carmcheck.geometry.pnp import solve_pnp
 
     return solve_pnp(K, X, x, dist_coeffs=dist)
 
@@ -174,14 +174,14 @@ def _dist_coeffs(k: tuple[float, float] | None) -> np.ndarray | None:
 
 
 def _reestimate(obs: ViewObservation, X_mm: np.ndarray, base: BaselineView) -> ViewDrift:
-    """Today's f, cx, cy from the one image of the 3D phantom (:func:`carmcheck.calibrate.calibrate_view`).
+    """Today's f, cx, cy from the one image of the 3D phantom (:func:`carmcheck.geometry.calibrate.calibrate_view`).
 
     Observations are first corrected with the baseline's radial distortion (if any): one image
     cannot pin down distortion and intrinsics together, and the drift asked about is the
     pinhole's.
     """
-    from carmcheck.calibrate import ViewObservation as CalObservation
-    from carmcheck.calibrate import calibrate_view
+    from carmcheck.geometry.calibrate import ViewObservation as CalObservation
+    from carmcheck.geometry.calibrate import calibrate_view
     from carmcheck.errors import CarmcheckError
 
     try:
@@ -335,7 +335,7 @@ def run_check(
         res = _pnp(baseline[v].K(), _dist_coeffs(baseline[v].dist_k), X, np.asarray(o.points_px))
         if res.ok:
             poses[v] = (res.R, res.t)
-            dist = float(np.linalg.norm(geometry.camera_centre_mm(res.R, res.t)))
+            dist = float(np.linalg.norm(projection.camera_centre_mm(res.R, res.t)))
         else:
             dist = None
         fits[v] = ViewFit(
@@ -371,14 +371,14 @@ def run_check(
             for v in VIEWS
         }
         X_true = phantom.xyz_mm[[index[i] for i in common]]
-        X_hat = geometry.triangulate(
+        X_hat = projection.triangulate(
             [baseline[v].K() for v in VIEWS],
             [poses[v][0] for v in VIEWS],
             [poses[v][1] for v in VIEWS],
             [pts[v] for v in VIEWS],
         )
-        aligned = geometry.procrustes_align(X_hat, X_true)
-        rmse = geometry.rmse_mm(aligned, X_true)
+        aligned = projection.procrustes_align(X_hat, X_true)
+        rmse = projection.rmse_mm(aligned, X_true)
         max_err = float(np.max(np.linalg.norm(aligned - X_true, axis=1)))
 
     drift: dict[str, ViewDrift] = {}

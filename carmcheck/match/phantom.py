@@ -27,6 +27,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from carmcheck.errors import InputError
+from carmcheck.geometry.pnp import MIN_POINTS
 
 __all__ = [
     "BB",
@@ -40,7 +41,7 @@ __all__ = [
     "default_phantom_path",
 ]
 
-MIN_BBS = 6  # PnP and DLT need at least six points in general position
+MIN_BBS = MIN_POINTS  # PnP and DLT need at least six points in general position
 MAX_COORD_MM = 10_000.0  # a phantom is not ten metres across: larger values are typos
 MAX_DIAMETER_MM = 100.0
 

@@ -17,7 +17,7 @@ Pure: arrays in, pydantic out. The pipeline (:func:`detect_bbs`):
    one spot are merged; weak ones (a tenth of the 5th strongest contrast, step edges, a small
    fraction of the local fluence) are dropped. Each start gets a sub-pixel overview centroid and
    a half-maximum radius measured at no less than the smallest BB scale.
-4b. **Response** (multiplicative model, :mod:`carmcheck.detection.response`): a white knee of the
+4b. **Response** (multiplicative model, :mod:`carmcheck.image.detection.response`): a white knee of the
    video chain, measured from the image's noise (photon transfer), is undone on the full-resolution
    signal; pixels too flat to undo (clipped white) are excluded from every background and fit, and
    a blob on a clipped background is rejected as "saturated".
@@ -37,7 +37,7 @@ Pure: arrays in, pydantic out. The pipeline (:func:`detect_bbs`):
    of the wrong size, low contrast (also: removing less than ``min_fraction`` of the fluence,
    multiplicative model), saturated, elongated, touching another blob, or irregular
    are returned in ``rejected`` with that reason and never in ``bbs``.
-7. **Forward-model fit** (:func:`carmcheck.detection.fit._fit_profile`): the final centre of every accepted BB is a
+7. **Forward-model fit** (:func:`carmcheck.image.detection.fit._fit_profile`): the final centre of every accepted BB is a
    Poisson-weighted least-squares fit of the physics of its shadow (Beer-Lambert transmission of
    a sphere's chord, Gaussian blur, local cubic background of which a constant scatter level is
    not attenuated), vectorised over BBs, with neighbouring shadows and outliers masked out (a
@@ -61,7 +61,7 @@ Pure: arrays in, pydantic out. The pipeline (:func:`detect_bbs`):
 
 The result is deterministic: no randomness, stable sorts, bbs ordered by (y, x).
 
-The stages live in :mod:`carmcheck.detection`: ``field`` (2), ``candidates`` (3-4), ``refine`` (5),
+The stages live in :mod:`carmcheck.image.detection`: ``field`` (2), ``candidates`` (3-4), ``refine`` (5),
 ``response`` (4b), ``classify`` (6, and the rules applied to the fit), ``fit`` (7), with the result models in
 ``models`` and shared image operations in ``imageops``; this module is the pipeline.
 """
@@ -73,7 +73,7 @@ from typing import Literal
 
 import numpy as np
 
-from carmcheck.detection.candidates import (
+from carmcheck.image.detection.candidates import (
     MAX_CANDIDATES,
     _log_noise,
     _merge_duplicates,
@@ -82,10 +82,10 @@ from carmcheck.detection.candidates import (
     _polarity_score,
     _ring_step,
 )
-from carmcheck.detection.classify import _classify, _refit
-from carmcheck.detection.field import _field_downsample, _field_from_overview, find_field
-from carmcheck.detection.imageops import _block_mean, _ds_to_full, _erode, _gauss, _nearest_index, _robust_noise
-from carmcheck.detection.models import (
+from carmcheck.image.detection.classify import _classify, _refit
+from carmcheck.image.detection.field import _field_downsample, _field_from_overview, find_field
+from carmcheck.image.detection.imageops import _block_mean, _ds_to_full, _erode, _gauss, _nearest_index, _robust_noise
+from carmcheck.image.detection.models import (
     REJECTION_REASONS,
     Detection,
     DetectionResult,
@@ -93,8 +93,8 @@ from carmcheck.detection.models import (
     Polarity,
     Rejection,
 )
-from carmcheck.detection.refine import _ROUND_FREEZE, _refine
-from carmcheck.detection.response import estimate_response, linearise
+from carmcheck.image.detection.refine import _ROUND_FREEZE, _refine
+from carmcheck.image.detection.response import estimate_response, linearise
 from carmcheck.errors import InputError
 from carmcheck.threads import single_threaded
 
@@ -194,7 +194,7 @@ def detect_bbs(
     Parameters
     ----------
     pixels : (H, W) ndarray
-        Grey image, MONOCHROME2 display order (see :mod:`carmcheck.imaging`).
+        Grey image, MONOCHROME2 display order (see :mod:`carmcheck.image.load`).
     diameter_px_range : (float, float)
         Smallest and largest BB shadow diameter expected, pixels
         (:func:`expected_diameter_range_px`, or ``--bb-diameter-px MIN,MAX``).
@@ -228,7 +228,7 @@ def detect_bbs(
         not reported. Steel BBs of 1.5-4 mm remove 30-80 %.
     response : {"auto", "linear"}
         ``auto`` (multiplicative model only): a white knee of the response is measured from the
-        image's noise (:func:`carmcheck.detection.response.estimate_response`) and undone before
+        image's noise (:func:`carmcheck.image.detection.response.estimate_response`) and undone before
         refinement; the result's ``response`` says what was found. ``linear``: taken as linear.
 
     Returns

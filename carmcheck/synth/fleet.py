@@ -2,7 +2,7 @@
 
 Everything here is pure: :func:`fleet_spec` builds the specification (serials, each unit's true
 intrinsics, placements, dates, seeds) and :func:`render_fleet` yields the rendered images with the
-acquisition tags a real unit would write. ``carmcheck.export.write_fleet`` puts them on disk, and
+acquisition tags a real unit would write. ``carmcheck.synth.export.write_fleet`` puts them on disk, and
 ``carmcheck render --fleet DIR`` regenerates the committed ``sample_data/fleet`` bit for bit.
 
 The geometry (see docs/phantom.md): SID ~= 1008 mm (f ~= 4800 px at 0.21 mm/px), source to
@@ -22,8 +22,8 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
-from carmcheck.geometry import intrinsics, project, rotation_x, rotation_y, rotation_z
-from carmcheck.phantom import BB, Body, Phantom
+from carmcheck.geometry.projection import intrinsics, project, rotation_x, rotation_y, rotation_z
+from carmcheck.match.phantom import BB, Body, Phantom
 
 __all__ = [
     "SERIALS",
@@ -255,7 +255,7 @@ def fleet_spec(phantom: Phantom) -> FleetSpec:
     return FleetSpec(
         description=(
             "Synthetic sample fleet: five GE OEC 9900 Elite 9-inch C-arms, four AP/LAT pairs "
-            "each, rendered by carmcheck.render from per-unit seeds (the intrinsics here are "
+            "each, rendered by carmcheck.synth.render from per-unit seeds (the intrinsics here are "
             "the truth)"
         ),
         phantom_name=phantom.name,
@@ -275,13 +275,13 @@ class FleetImage:
     view: View
     acquired_at: datetime
     filename_stem: str  # "<date>_<pair>_<view>", e.g. "20250303_1_AP"
-    rendered: object  # carmcheck.render.Rendered
+    rendered: object  # carmcheck.synth.render.Rendered
     unit: UnitSpec
 
 
 def render_pair(phantom: Phantom, unit: UnitSpec, pair: PairSpec) -> dict[str, object]:
     """Render the AP and LAT images of one pair; returns ``{"AP": Rendered, "LAT": Rendered}``."""
-    from carmcheck.render import RenderSettings, render
+    from carmcheck.synth.render import RenderSettings, render
 
     out = {}
     for view in ("AP", "LAT"):

@@ -28,8 +28,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict
 
 from carmcheck.errors import AnalysisError, InputError
-from carmcheck.geometry import camera_centre_mm, rodrigues
-from carmcheck.phantom import MIN_BBS
+from carmcheck.geometry.projection import camera_centre_mm, rodrigues
+from carmcheck.geometry.pnp import MIN_POINTS as MIN_BBS
 
 __all__ = [
     "ViewObservation",
@@ -103,7 +103,7 @@ class ViewObservation:
     def from_phantom(
         cls, phantom, ids: Sequence[str], points_px: np.ndarray, *, source: str | None = None
     ) -> ViewObservation:
-        """Build an observation from a :class:`~carmcheck.phantom.Phantom` and matched ids."""
+        """Build an observation from a :class:`~carmcheck.match.phantom.Phantom` and matched ids."""
         rows = [phantom.index(i) for i in ids]
         return cls(tuple(ids), phantom.xyz_mm[rows], points_px, source)
 

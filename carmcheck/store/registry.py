@@ -5,7 +5,7 @@ the file is a versioned schema with recorded migrations, written in WAL mode wit
 ``synchronous=FULL`` (a committed result survives a power cut, not only a crash), and every
 command's writes go into one transaction::
 
-    from carmcheck.registry import Registry
+    from carmcheck.store.registry import Registry
 
     with Registry.open(db) as reg:            # db from --db; None = CARMCHECK_DB or the default
         with reg.transaction():               # BEGIN IMMEDIATE ... COMMIT, or ROLLBACK on error

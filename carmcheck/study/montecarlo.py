@@ -4,7 +4,7 @@ One trial of a level ``(focal_px = Df, pp_px = Dc)``, following the seed paper:
 
 1. perturb each view's intrinsics independently, ``f' = f + u0 Df``, ``cx' = cx + u1 Dc``,
    ``cy' = cy + u2 Dc`` with ``u ~ U(-1, 1)`` (the draws, :func:`draw_perturbations`);
-2. re-estimate each view's pose by PnP (:func:`carmcheck.pnp.solve_pnp`, started from the view's
+2. re-estimate each view's pose by PnP (:func:`carmcheck.geometry.pnp.solve_pnp`, started from the view's
    baseline pose ``R0, t0``) from that view's fit points and observations, with the perturbed K;
 3. triangulate the evaluation points (DLT) from their AP and LAT observations with the perturbed
    intrinsics and the re-estimated poses;
@@ -39,7 +39,7 @@ The first ``k`` trials of a study with ``trials >= k`` are the same trials.
 Engines
 -------
 ``engine="opencv"`` is the reference loop here. ``engine="batched"`` dispatches to
-``carmcheck.batched.run_level_batched(pair, focal_px, pp_px, draws, *, noise=None, max_rms_px=...,
+``carmcheck.study.batched.run_level_batched(pair, focal_px, pp_px, draws, *, noise=None, max_rms_px=...,
 max_err_px=...)`` which must return the same :class:`TrialMetrics` within 1e-4 from the same draws.
 """
 
@@ -52,8 +52,8 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from carmcheck.geometry import kabsch, procrustes_align, project, rmse_mm, triangulate
-from carmcheck.pnp import DEFAULT_MAX_ERR_PX, DEFAULT_MAX_RMS_PX, solve_pnp
+from carmcheck.geometry.projection import kabsch, procrustes_align, project, rmse_mm, triangulate
+from carmcheck.geometry.pnp import DEFAULT_MAX_ERR_PX, DEFAULT_MAX_RMS_PX, solve_pnp
 
 __all__ = [
     "ViewData",
@@ -511,7 +511,7 @@ def run_level(
         Per-trial observation offsets from :func:`draw_noise`.
     engine : {"opencv", "batched"}
         ``"opencv"``: the reference loop (one :func:`solve_pnp` per view and trial);
-        ``"batched"``: :mod:`carmcheck.batched`, all trials at once.
+        ``"batched"``: :mod:`carmcheck.study.batched`, all trials at once.
     max_rms_px, max_err_px : float
         PnP residual limits above which a trial is a failure (opencv engine).
 
@@ -524,7 +524,7 @@ def run_level(
         return _run_level_opencv(pair, float(focal_px), float(pp_px), draws, noise, max_rms_px, max_err_px)
     if engine == "batched":
         try:
-            from carmcheck.batched import run_level_batched
+            from carmcheck.study.batched import run_level_batched
         except ImportError as exc:  # the batched engine lives in its own module (issue 7)
             raise NotImplementedError("the batched engine is not available in this build") from exc
         return run_level_batched(
@@ -556,7 +556,7 @@ def run_levels(
     if engine == "batched":
         # issue 7: groups of levels in one batch of >= ~4000 trials (larger arrays, fewer numpy
         # calls; each level's result is the same as alone)
-        from carmcheck.batched import run_levels_batched
+        from carmcheck.study.batched import run_levels_batched
 
         levels = [(float(f), float(c)) for f, c in levels]
         for f, c in levels:

@@ -15,7 +15,7 @@ Why it matters: a BB on a compressed background has its rim flattened more on th
 when the background slopes across it, which biases its centre by up to 0.2-0.3 px (the rendered
 tilted phantoms, see docs/benchmarks.md).
 
-Pure: arrays in, a :class:`~carmcheck.detection.models.ResponseCurve` (or None) out.
+Pure: arrays in, a :class:`~carmcheck.image.detection.models.ResponseCurve` (or None) out.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from carmcheck.detection.models import ResponseCurve
+from carmcheck.image.detection.models import ResponseCurve
 
 #: fine level bins of the noise histogram; analysis bins merge up to _MERGE of them
 _FINE_BINS = 256

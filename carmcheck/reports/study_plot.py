@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from carmcheck.montecarlo import LevelResult
+from carmcheck.study.montecarlo import LevelResult
 
 __all__ = ["plot_tolerance_levels"]
 

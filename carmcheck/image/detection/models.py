@@ -8,7 +8,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from carmcheck.detection.imageops import _block_mean, _ds_to_full, _erode
+from carmcheck.image.detection.imageops import _block_mean, _ds_to_full, _erode
 
 
 Polarity = Literal["dark", "bright"]

@@ -30,9 +30,9 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from carmcheck.detection.classify import TOUCH_GAP_PX
+from carmcheck.image.detection.classify import TOUCH_GAP_PX
 from carmcheck.errors import AnalysisError
-from carmcheck.phantom import MIN_BBS, Phantom
+from carmcheck.match.phantom import MIN_BBS, Phantom
 from carmcheck.threads import single_threaded
 
 __all__ = [
@@ -107,7 +107,7 @@ class MatchResult(BaseModel):
     #: phantom BB ids left unassigned because two detections (or two BBs) fell inside the gate
     conflicts: list[str] = Field(default_factory=list)
     #: phantom BB ids left unassigned because, under the pose, their shadow comes within
-    #: ``carmcheck.detection.classify.TOUCH_GAP_PX`` of another BB's: a centre measured there is not trusted
+    #: ``carmcheck.image.detection.classify.TOUCH_GAP_PX`` of another BB's: a centre measured there is not trusted
     #: (the detector cannot always see it, e.g. a small BB's shadow inside a large one's)
     touching: list[str] = Field(default_factory=list)
     min_matched: int = 0
@@ -1192,8 +1192,8 @@ def _result(scene, phantom, perm, K, fit, runner, tried, n_min, max_rms_px, gate
     matched_bbs = {int(i) for i in fit.pairs[:, 0]}
     missing = [bb.id for i, bb in enumerate(phantom.bbs) if i not in matched_bbs]
     X, x = scene.X[fit.pairs[:, 0]], scene.x[fit.pairs[:, 1]]
-    # K held: an independent solve (carmcheck.pnp, SQPNP start + LM), own LM as the fallback
-    from carmcheck.pnp import solve_pnp
+    # K held: an independent solve (carmcheck.geometry.pnp, SQPNP start + LM), own LM as the fallback
+    from carmcheck.geometry.pnp import solve_pnp
 
     pnp = solve_pnp(K, X, x, max_rms_px=math.inf, max_err_px=math.inf)
     if pnp.ok and math.isfinite(pnp.rms_px):

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from carmcheck.detect import DetectionResult
+from carmcheck.image.detect import DetectionResult
 from carmcheck.errors import InputError
 
 __all__ = ["draw_overlay", "write_overlay"]

@@ -1,7 +1,7 @@
 """Write rendered radiographs as DICOM (with the tags a real C-arm writes), 16-bit PNG / TIFF, and
 their truth sidecars; write the whole sample fleet.
 
-This and ``carmcheck.imaging`` (the loader) are the only modules that touch image files. pydicom
+This and ``carmcheck.image.load`` (the loader) are the only modules that touch image files. pydicom
 and OpenCV are imported inside the functions.
 
 DICOM files are X-Ray Radiofluoroscopic Image Storage, Modality RF, 16 bits allocated / 12 stored.
@@ -338,7 +338,7 @@ def write_fleet(
     """Render and write the whole sample fleet (``sample_data/fleet`` layout).
 
     ``<out_dir>/<serial>/<date>_<pair>_<view>.dcm`` with ``.truth.json`` sidecars, and
-    ``<out_dir>/fleet.json`` (the :class:`carmcheck.fleet.FleetSpec`: the true intrinsics).
+    ``<out_dir>/fleet.json`` (the :class:`carmcheck.synth.fleet.FleetSpec`: the true intrinsics).
     ``serials`` / ``pairs`` (1..4) restrict which images are written; every image is the same
     bytes whichever subset is asked for, and ``fleet.json`` always describes the whole fleet.
 
@@ -347,8 +347,8 @@ def write_fleet(
     list of Path
         The image files written.
     """
-    from carmcheck.fleet import NOMINAL_SID_MM, SOURCE_ISO_MM, fleet_spec, render_fleet
-    from carmcheck.phantom import default_phantom
+    from carmcheck.synth.fleet import NOMINAL_SID_MM, SOURCE_ISO_MM, fleet_spec, render_fleet
+    from carmcheck.match.phantom import default_phantom
 
     ph = phantom or default_phantom()
     full = fleet_spec(ph)

@@ -27,8 +27,8 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from carmcheck.geometry import intrinsics, project, rotation_y
-from carmcheck.montecarlo import (
+from carmcheck.geometry.projection import intrinsics, project, rotation_y
+from carmcheck.study.montecarlo import (
     LevelResult,
     PairData,
     ViewData,
@@ -37,7 +37,7 @@ from carmcheck.montecarlo import (
     run_levels,
     study_rngs,
 )
-from carmcheck.pnp import MIN_POINTS
+from carmcheck.geometry.pnp import MIN_POINTS
 
 __all__ = [
     "SimulationParams",
@@ -227,7 +227,7 @@ class SimulationResult(BaseModel):
 
 
 class TooFewPointsError(ValueError):
-    """The geometry keeps fewer than :data:`carmcheck.pnp.MIN_POINTS` points."""
+    """The geometry keeps fewer than :data:`carmcheck.geometry.pnp.MIN_POINTS` points."""
 
     def __init__(self, kept: int, sampled: int) -> None:
         super().__init__(f"the geometry keeps {kept} of {sampled} points, at least {MIN_POINTS} are needed")
@@ -254,7 +254,7 @@ def run_simulation(
     Raises
     ------
     TooFewPointsError
-        When the filters keep fewer than :data:`carmcheck.pnp.MIN_POINTS` points.
+        When the filters keep fewer than :data:`carmcheck.geometry.pnp.MIN_POINTS` points.
     """
     rngs = study_rngs(params.seed)
     scene = build_scene(params, rngs.points)

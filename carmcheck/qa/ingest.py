@@ -17,10 +17,10 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
-from carmcheck.detection.models import ResponseCurve
+from carmcheck.image.detection.models import ResponseCurve
 from carmcheck.errors import AnalysisError, InputError
-from carmcheck.imaging import ImageMeta
-from carmcheck.phantom import MIN_BBS, Phantom
+from carmcheck.image.load import ImageMeta
+from carmcheck.match.phantom import MIN_BBS, Phantom
 
 __all__ = [
     "MatchedBB",
@@ -51,7 +51,7 @@ class MatchedBB(BaseModel):
 class Acquisition(BaseModel):
     """One phantom image after detection and matching. Holds no patient identifier.
 
-    ``meta`` is the loader's :class:`~carmcheck.imaging.ImageMeta` (device and acquisition tags
+    ``meta`` is the loader's :class:`~carmcheck.image.load.ImageMeta` (device and acquisition tags
     only). ``view`` and ``pixel_spacing_mm`` are the values in force: the caller's explicit choice
     (``view_source`` / ``spacing_source`` = "option") or the header's ("tags").
     """
@@ -112,9 +112,9 @@ class Acquisition(BaseModel):
         return self
 
     def observation(self, phantom: Phantom):
-        """The :class:`~carmcheck.calibrate.ViewObservation` of this image (after
+        """The :class:`~carmcheck.geometry.calibrate.ViewObservation` of this image (after
         :meth:`require_matched`), labelled with the file path."""
-        from carmcheck.calibrate import ViewObservation
+        from carmcheck.geometry.calibrate import ViewObservation
 
         self.require_matched()
         return ViewObservation.from_phantom(phantom, self.ids, self.points_px(), source=self.path)
@@ -161,7 +161,7 @@ def diameter_range_px(
     source_object_mm : float, optional
         Source-to-isocentre distance from the header, millimetres.
     """
-    from carmcheck.detect import expected_diameter_range_px
+    from carmcheck.image.detect import expected_diameter_range_px
 
     if source_object_mm is not None and 0 < source_object_mm < sid_mm:
         near, far = 0.85 * source_object_mm, min(1.2 * source_object_mm, 0.98 * sid_mm)
@@ -213,7 +213,7 @@ def ingest_image(
     InputError
         The file cannot be loaded or is blank / saturated (from the loader and the detector).
     """
-    from carmcheck.imaging import load_image
+    from carmcheck.image.load import load_image
 
     return ingest_loaded(
         load_image(path, frame=frame), phantom=phantom, view=view,
@@ -230,12 +230,12 @@ def ingest_loaded(
     polarity: Literal["auto", "dark", "bright"] = "auto",
     diameter_px_range: tuple[float, float] | None = None,
 ) -> Acquisition:
-    """:func:`ingest_image` for an image already in memory (a :class:`~carmcheck.imaging.LoadedImage`).
+    """:func:`ingest_image` for an image already in memory (a :class:`~carmcheck.image.load.LoadedImage`).
 
     ``loaded.meta.path`` labels the result.
     """
-    from carmcheck.detect import detect_bbs
-    from carmcheck.imaging import DEFAULT_SID_MM, approximate_K
+    from carmcheck.image.detect import detect_bbs
+    from carmcheck.image.load import DEFAULT_SID_MM, approximate_K
 
     if pixel_spacing_mm is not None and not (pixel_spacing_mm > 0 and math.isfinite(pixel_spacing_mm)):
         raise InputError(f"pixel spacing must be a positive number of mm, got {pixel_spacing_mm}")
@@ -291,7 +291,7 @@ def ingest_loaded(
 
 
 def _match(det, phantom: Phantom, K_guess: np.ndarray, view, shape, common: dict) -> Acquisition:
-    from carmcheck.match import match_bbs
+    from carmcheck.match.matcher import match_bbs
 
     pts = det.points_px()
     diam = det.diameters_px()

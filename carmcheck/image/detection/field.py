@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 
-from carmcheck.detection.imageops import _block_mean, _dilate, _ds_to_full, _erode, _gauss
-from carmcheck.detection.models import FieldMask
+from carmcheck.image.detection.imageops import _block_mean, _dilate, _ds_to_full, _erode, _gauss
+from carmcheck.image.detection.models import FieldMask
 
 
 def find_field(pixels: np.ndarray) -> FieldMask:

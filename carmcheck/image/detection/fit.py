@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from carmcheck.detection.refine import _masked_median
+from carmcheck.image.detection.refine import _masked_median
 
 
 #: background terms of the fit: 6 = quadratic, 10 = cubic (a quadratic leaves the anatomy's

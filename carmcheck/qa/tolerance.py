@@ -4,7 +4,7 @@ For every stored AP/LAT pair of a serial, starting from the serial's baseline in
 trial perturbs each view's focal length by ``U(-1,1) Df`` and each principal-point coordinate by
 ``U(-1,1) Dc`` (independently per view), re-estimates both poses by PnP on the matched BBs,
 triangulates, aligns rigidly to the phantom and scores RMSE (mm) and reprojection (px). The
-engine is :mod:`carmcheck.montecarlo`; this module builds its inputs from stored detections,
+engine is :mod:`carmcheck.study.montecarlo`; this module builds its inputs from stored detections,
 runs the levels, aggregates per level (all pairs pooled) and per pair, and decides.
 
 Verdict and bound
@@ -49,9 +49,9 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from carmcheck.check import VIEWS, BaselineView, ViewObservation, undistort_points
+from carmcheck.qa.check import VIEWS, BaselineView, ViewObservation, undistort_points
 from carmcheck.errors import AnalysisError, InputError
-from carmcheck.montecarlo import (
+from carmcheck.study.montecarlo import (
     LevelResult,
     PairData,
     TrialMetrics,
@@ -60,7 +60,7 @@ from carmcheck.montecarlo import (
     run_level,
     summarise_level,
 )
-from carmcheck.phantom import Phantom
+from carmcheck.match.phantom import Phantom
 
 __all__ = [
     "DEFAULT_PP_LEVELS",
@@ -244,7 +244,7 @@ def build_pair_folds(
     AnalysisError
         The views share fewer than 6 BBs, or the baseline PnP of a view fails.
     """
-    from carmcheck.pnp import solve_pnp
+    from carmcheck.geometry.pnp import solve_pnp
 
     obs = {"AP": pair.ap, "LAT": pair.lat}
     pts = {
@@ -348,7 +348,7 @@ def run_pair(task: _PairTask) -> list[TrialMetrics]:
     """Every level of one pair: trial ``i`` runs on fold ``i mod n_folds`` (top level: picklable).
 
     With the batched engine each fold runs all its levels in one call
-    (:func:`carmcheck.batched.run_levels_batched`: large batches, and a trial's result does not
+    (:func:`carmcheck.study.batched.run_levels_batched`: large batches, and a trial's result does not
     depend on its batch, so this is exactly the level-by-level answer); the reference engine
     runs level by level.
     """
@@ -360,8 +360,8 @@ def run_pair(task: _PairTask) -> list[TrialMetrics]:
         if idx.size == 0:
             continue
         if task.engine == "batched":
-            from carmcheck.batched import run_levels_batched
-            from carmcheck.montecarlo import _check_level_args
+            from carmcheck.study.batched import run_levels_batched
+            from carmcheck.study.montecarlo import _check_level_args
 
             for f, c in task.levels:
                 _check_level_args(f, c, task.draws)

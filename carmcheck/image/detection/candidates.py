@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 
-from carmcheck.detection.imageops import _erode, _gauss, _max_filter
-from carmcheck.detection.refine import _HALF_MAX_S
+from carmcheck.image.detection.imageops import _erode, _gauss, _max_filter
+from carmcheck.image.detection.refine import _HALF_MAX_S
 
 
 #: at most this many blob candidates are refined (the strongest)

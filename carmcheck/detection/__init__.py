@@ -1,1 +1,0 @@
-"""The stages of BB detection; the entry point is :func:`carmcheck.detect.detect_bbs`."""
