@@ -1,4 +1,8 @@
-"""Tests of carmcheck.match.matcher: synthetic projections from ground truth (no renderer needed)."""
+"""Tests of carmcheck.match.matcher: synthetic projections from ground truth (no renderer needed).
+
+The adversarial sweeps (any frame, symmetric designs, twins' distractors) are in
+tests/test_match_adversarial.py; the rendered images through the CLI in tests/test_cli_match.py.
+"""
 
 from __future__ import annotations
 
@@ -6,136 +10,16 @@ import math
 
 import numpy as np
 import pytest
+from match_cases import IMAGE, make_case, random_phantom, random_pose, run, symmetric_phantom, wrong_ids
 
 from carmcheck.errors import AnalysisError
-from carmcheck.geometry.projection import intrinsics, project, rotation_x, rotation_y, rotation_z
+from carmcheck.geometry.projection import intrinsics, project, rotation_x
 from carmcheck.match.matcher import MatchResult, match_bbs, p3p
 from carmcheck.match.phantom import BB, Phantom
 
-R_NOMINAL = {"AP": np.eye(3), "LAT": rotation_y(-math.pi / 2)}
-IMAGE = (1024, 1024)
-
-
-def random_phantom(rng, *, n=32, n_large=8, size_mm=120.0, name="test-random") -> Phantom:
-    """A size-coded random phantom: BBs apart in 3D and in the AP (x, y) and LAT (y, z) planes."""
-    pts: list[np.ndarray] = []
-    while len(pts) < n:
-        p = rng.uniform(-size_mm / 2, size_mm / 2, 3)
-        if all(
-            np.linalg.norm(p - q) >= 14 and np.linalg.norm((p - q)[:2]) >= 9 and np.linalg.norm((p - q)[1:]) >= 9
-            for q in pts
-        ):
-            pts.append(p)
-    large = set(rng.choice(n, n_large, replace=False).tolist())
-    bbs = [
-        BB(id=f"B{k + 1:02d}", xyz_mm=tuple(float(v) for v in p), diameter_mm=4.0 if k in large else 2.0)
-        for k, p in enumerate(pts)
-    ]
-    return Phantom(name=name, bbs=bbs)
-
-
-def random_pose(rng, view, *, max_tilt_deg=20.0, d_range=(450.0, 750.0), shift_mm=15.0):
-    tilt = np.radians(rng.uniform(-max_tilt_deg, max_tilt_deg, 2))
-    R = rotation_z(rng.uniform(0, 2 * math.pi)) @ rotation_x(tilt[0]) @ rotation_y(tilt[1]) @ R_NOMINAL[view]
-    t = np.array([*rng.uniform(-shift_mm, shift_mm, 2), rng.uniform(*d_range)])
-    return R, t
-
-
-def make_case(
-    rng,
-    phantom,
-    *,
-    view=None,
-    drop_frac=(0.0, 0.25),
-    n_distractors=(0, 10),
-    noise_px=(0.05, 0.3),
-    f_err=0.05,
-    pp_err_px=30.0,
-    max_tilt_deg=20.0,
-    d_range=(450.0, 750.0),
-    diameter_noise=0.05,
-    k1=0.0,
-):
-    """Detections of ``phantom`` from a random pose; returns a dict with inputs and truth."""
-    view = view or ("AP", "LAT")[int(rng.integers(2))]
-    f_true = rng.uniform(4700, 4900)
-    K_true = intrinsics(f_true, 511.5 + rng.uniform(-20, 20), 511.5 + rng.uniform(-20, 20))
-    X = phantom.xyz_mm
-    for _ in range(200):
-        R, t = random_pose(rng, view, max_tilt_deg=max_tilt_deg, d_range=d_range)
-        uv = project(K_true, R, t, X)
-        inside = np.all((uv > 20) & (uv < np.array(IMAGE[::-1]) - 20), axis=1)
-        if inside.mean() >= 1 - drop_frac[1] - 1e-9:
-            break
-    else:  # pragma: no cover - the pose ranges above always leave room
-        raise RuntimeError("no pose keeps the phantom in the image")
-    if k1:
-        # radial distortion about the principal point, normalised coordinates (conventions.md)
-        c = K_true[:2, 2]
-        n = (uv - c) / f_true
-        uv = c + n * (1 + k1 * np.sum(n * n, axis=1, keepdims=True)) * f_true
-    n_bb = len(X)
-    target_drop = int(math.floor(rng.uniform(*drop_frac) * n_bb))
-    keep = inside.copy()
-    extra = max(0, target_drop - int((~inside).sum()))
-    if extra:
-        keep[rng.choice(np.nonzero(inside)[0], extra, replace=False)] = False
-    depth = (X @ R.T + t)[:, 2]
-    diam = phantom.diameters_mm * f_true / depth
-    pts = uv[keep] + rng.normal(0, rng.uniform(*noise_px), (int(keep.sum()), 2))
-    dia = diam[keep] * np.exp(rng.normal(0, diameter_noise, int(keep.sum())))
-    truth = [phantom.bbs[i].id for i in np.nonzero(keep)[0]]
-    n_dis = int(rng.integers(n_distractors[0], n_distractors[1] + 1))
-    dpts, ddia = [], []
-    while len(dpts) < n_dis:
-        p = rng.uniform(20, 1004, 2)
-        # a detector cannot separate a blob this close to a BB, and a BB-sized blob exactly where
-        # an occluded BB should be is that BB as far as any matcher can tell (docs/matching.md)
-        if np.all(np.linalg.norm(uv - p, axis=1) > 12) and all(np.linalg.norm(p - q) > 12 for q in dpts):
-            dpts.append(p)
-            ddia.append(float(rng.choice(diam)) * rng.uniform(0.8, 1.2))
-    points = np.vstack([pts, np.reshape(dpts, (-1, 2))])
-    diameters = np.concatenate([dia, ddia])
-    truth = truth + [None] * n_dis
-    order = rng.permutation(len(points))
-    f_guess = f_true * (1 + rng.uniform(-f_err, f_err))
-    K_guess = intrinsics(f_guess, 511.5 + rng.uniform(-pp_err_px, pp_err_px), 511.5 + rng.uniform(-pp_err_px, pp_err_px))
-    return dict(
-        points=points[order],
-        diameters=diameters[order],
-        truth=[truth[k] for k in order],
-        K_guess=K_guess,
-        K_true=K_true,
-        view=view,
-        R=R,
-        t=t,
-    )
-
-
-def run(case, phantom, **kw) -> MatchResult:
-    return match_bbs(
-        case["points"], phantom, case["K_guess"], diameters_px=case["diameters"], image_shape=IMAGE, **kw
-    )
-
-
-def wrong_ids(res: MatchResult, truth) -> int:
-    return sum(1 for got, want in zip(res.ids, truth) if got is not None and got != want)
-
-
-def symmetric_phantom(rng, *, axis="z") -> Phantom:
-    """A phantom with a two-fold rotation symmetry (180 deg about ``axis``), sizes included."""
-    half = random_phantom(rng, n=16, n_large=4, name="half")
-    flip = {"z": np.array([-1.0, -1.0, 1.0]), "y": np.array([-1.0, 1.0, -1.0])}[axis]
-    bbs = []
-    for b in half.bbs:
-        bbs.append(BB(id=b.id + "a", xyz_mm=b.xyz_mm, diameter_mm=b.diameter_mm))
-        bbs.append(BB(id=b.id + "b", xyz_mm=tuple(np.array(b.xyz_mm) * flip), diameter_mm=b.diameter_mm))
-    return Phantom(name=f"symmetric-{axis}", bbs=bbs)
-
-
 @pytest.fixture(scope="module")
 def phantom() -> Phantom:
-    return random_phantom(np.random.default_rng(123))
+    return random_phantom(np.random.default_rng(123), views=True)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -246,7 +130,7 @@ def test_match_finds_every_visible_bb_when_clean(phantom):
     # the pose found is the true one (the focal length error goes into depth)
     assert np.allclose(np.array(res.R), case["R"], atol=0.02)
     assert res.matched >= len(phantom.bbs) - len(res.conflicts)
-    assert res.view == case["view"]
+    assert res.view == case["view"] and res.tilt_deg < 28.5  # tilts of +-20 deg about two axes
 
 
 def test_without_diameters_still_correct(phantom):
@@ -256,14 +140,21 @@ def test_without_diameters_still_correct(phantom):
     assert res.ok and wrong_ids(res, case["truth"]) == 0
 
 
-def test_view_hint_restricts_the_search(phantom):
+def test_a_mislabelled_view_is_reported_never_searched_around(phantom):
     rng = np.random.default_rng(5)
     case = make_case(rng, phantom, view="LAT")
-    assert run(case, phantom, view_hint="LAT").ok
-    wrong_view = run(case, phantom, view_hint="AP", max_hypotheses=20_000)
+    right = run(case, phantom, view_hint="LAT")
+    assert right.ok and right.view == "LAT" and wrong_ids(right, case["truth"]) == 0
+    wrong_view = run(case, phantom, view_hint="AP")
     assert not wrong_view.ok and all(i is None for i in wrong_view.ids)
     assert wrong_view.reason == "the detections match phantom 'test-random' in a LAT view, not the AP view given"
-    assert wrong_view.hint.startswith("check the view (--view) or the image's positioner angle;")
+    assert wrong_view.hint == f"check the view (--view) or the image's positioner angle; {right.matched} BBs matched as LAT"
+    # the label did not narrow the search: the same hypotheses, the same pose
+    assert wrong_view.hypotheses == right.hypotheses and wrong_view.R == right.R
+    # a phantom that declares no views: the label is not checked, the view is not guessed
+    bare = phantom.model_copy(update={"views": None})
+    res = run(case, bare, view_hint="AP")
+    assert res.ok and res.view is None and math.isnan(res.tilt_deg) and res.ids == right.ids
 
 
 # ---------------------------------------------------------------------------------------------
@@ -294,16 +185,21 @@ def test_mirrored_phantom_is_refused(phantom):
         assert not res.ok and all(i is None for i in res.ids)
 
 
-def test_symmetric_phantom_is_ambiguous_not_wrong():
+def test_symmetric_phantom_is_refused_naming_its_symmetry():
     sym = symmetric_phantom(np.random.default_rng(5), axis="z")
     rng = np.random.default_rng(9)
-    for _ in range(4):
-        case = make_case(rng, sym, view="AP")
+    for view in ("AP", "LAT"):
+        case = make_case(rng, sym, view=view)
         res = run(case, sym)
-        assert not res.ok
-        assert res.reason.startswith("ambiguous: two different assignments")
-        assert res.runner_up_matched >= 0.7 * len(sym.bbs) * 0.5
-        assert all(i is None for i in res.ids)
+        assert not res.ok and all(i is None for i in res.ids)
+        # the axis is the z axis, named at its point nearest the BBs' centroid
+        zc = float(np.mean(sym.xyz_mm[:, 2]))
+        assert res.reason == (
+            "phantom 'symmetric-z' is symmetric: a 2-fold rotation (180 deg) about (0.00, 0.00, 1.00) "
+            f"through (0.0, 0.0, {zc:.1f}) mm puts every BB on a BB of its size (B01a on B01b, ...), "
+            "so no image can tell the two assignments apart"
+        )
+        assert res.hypotheses == 0  # refused before any search: no image could be matched
 
 
 def test_too_few_detections():
@@ -452,7 +348,7 @@ def test_pose_and_focal_refinement_matches_a_reference_solver():
     assert np.sqrt(np.mean(np.sum(r**2, 1))) == pytest.approx(pnp.rms_px, rel=1e-6)
 
 
-def test_phantom_upside_down_needs_the_orientation_prior_off(phantom):
+def test_phantom_upside_down_is_found_like_any_other_orientation(phantom):
     rng = np.random.default_rng(21)
     case = make_case(rng, phantom, view="AP", n_distractors=(2, 2))
     # the same detections as if the phantom had been turned over: X -> (x, -y, -z) flips the beam
@@ -460,9 +356,7 @@ def test_phantom_upside_down_needs_the_orientation_prior_off(phantom):
         name="flipped",
         bbs=[BB(id=b.id, xyz_mm=(b.xyz_mm[0], -b.xyz_mm[1], -b.xyz_mm[2]), diameter_mm=b.diameter_mm) for b in phantom.bbs],
     )
-    refused = run(case, flipped, max_hypotheses=10_000)
-    assert not refused.ok and wrong_ids(refused, case["truth"]) == 0
-    found = run(case, flipped, max_tilt_deg=None)
+    found = run(case, flipped)
     assert found.ok and wrong_ids(found, case["truth"]) == 0
     # the beam (third row of R) runs along -z of the flipped phantom's frame
     assert np.array(found.R)[2] @ np.array([0.0, 0.0, 1.0]) < -0.8

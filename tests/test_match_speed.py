@@ -10,13 +10,12 @@ from carmcheck.match import matcher as m
 from carmcheck.match.phantom import default_phantom
 
 
-def _scene(rng, n_det=30, view="AP"):
+def _scene(rng, n_det=30):
     ph = default_phantom()
     x = rng.uniform(100, 900, (n_det, 2))
     d = rng.uniform(12, 30, n_det)
     K = np.array([[4800.0, 0, 511.5], [0, 4800.0, 511.5], [0, 0, 1]])
-    beams = np.stack([m._BEAM[view]])
-    scene = m._Scene(x, ph.xyz_mm, ph.diameters_mm, d, K, beams, math.radians(35.0), (1024, 1024))
+    scene = m._Scene(x, ph.xyz_mm, ph.diameters_mm, d, K, (1024, 1024))
     return scene, d
 
 
@@ -25,24 +24,7 @@ def _phantom_triples_ref(scene, compat, tri):
     a, b, c = tri
     ia, ib, ic = (np.nonzero(compat[k])[0] for k in (a, b, c))
     g = np.stack(np.meshgrid(ia, ib, ic, indexing="ij"), axis=-1).reshape(-1, 3)
-    g = g[(g[:, 0] != g[:, 1]) & (g[:, 0] != g[:, 2]) & (g[:, 1] != g[:, 2])]
-    if scene.beams is None or g.shape[0] == 0:
-        return g
-    x = scene.x
-    ell = np.array([np.linalg.norm(x[a] - x[b]), np.linalg.norm(x[a] - x[c]), np.linalg.norm(x[b] - x[c])])
-    e1, e2 = x[b] - x[a], x[c] - x[a]
-    area_sign = np.sign(e1[0] * e2[1] - e1[1] * e2[0])
-    sides = ((g[:, 0], g[:, 1]), (g[:, 0], g[:, 2]), (g[:, 1], g[:, 2]))
-    keep = np.zeros(g.shape[0], bool)
-    for v in range(scene.beams.shape[0]):
-        lo = np.max(np.stack([ell[k] / scene.L_hi[v][i, j] for k, (i, j) in enumerate(sides)]), axis=0)
-        with np.errstate(divide="ignore"):
-            hi = np.min(np.stack([ell[k] / scene.L_lo[v][i, j] for k, (i, j) in enumerate(sides)]), axis=0)
-        ok = lo <= m._DEPTH_RATIO * hi
-        sense = scene.sense[v][g[:, 0], g[:, 1], g[:, 2]]
-        ok &= (sense == 0) | (sense == area_sign)
-        keep |= ok
-    return g[keep]
+    return g[(g[:, 0] != g[:, 1]) & (g[:, 0] != g[:, 2]) & (g[:, 1] != g[:, 2])]
 
 
 def _size_votes_ref(d, D):
@@ -63,8 +45,8 @@ def _size_votes_ref(d, D):
 
 def test_phantom_triples_as_the_reference():
     rng = np.random.default_rng(0)
-    for view in ("AP", "LAT"):
-        scene, d = _scene(rng, view=view)
+    for _ in range(2):
+        scene, d = _scene(rng)
         for mu in [*m._size_votes(d, scene.D), None]:
             compat = m._compat(scene, mu)
             for _ in range(40):

@@ -77,7 +77,10 @@ def test_default_phantom_has_no_symmetry(ph):
 
 
 def test_default_phantom_is_reproducible_from_its_design(ph):
-    assert design_default_phantom() == ph
+    # the file adds the nominal beams of docs/conventions.md to the designed BBs
+    assert {v: b.beam for v, b in ph.views.items()} == {"AP": (0.0, 0.0, 1.0), "LAT": (1.0, 0.0, 0.0)}
+    assert design_default_phantom().model_copy(update={"views": ph.views}) == ph
+    assert design_default_phantom().sha256() == ph.sha256()  # the views do not change the hash
     assert (REPO / "sample_data" / "phantoms" / "default.json").read_bytes() == (
         default_phantom_path().read_bytes()
     )
@@ -101,7 +104,7 @@ def test_default_bbs_project_apart_at_every_sample_pose(ph):
 def test_projected_gaps_detect_an_overlap():
     bbs = [{"id": f"B{i}", "xyz_mm": [10.0 * i, 5.0 * (i % 2), 3.0 * i], "diameter_mm": 2.0}
            for i in range(6)]
-    bbs.append({"id": "B6", "xyz_mm": [0.5, 0.0, 0.0], "diameter_mm": 2.0})  # behind B0 in AP
+    bbs.append({"id": "B6", "xyz_mm": [0.5, 0.0, 30.0], "diameter_mm": 2.0})  # behind B0 in AP
     p = Phantom.model_validate({"name": "x", "bbs": bbs})
     R, t = view_pose("AP")
     g = projected_gaps_px(p, intrinsics(4800, 511.5, 511.5), R, t)
@@ -178,8 +181,9 @@ def test_coplanar_phantom_validates_with_one_warning_line(tmp_path):
     assert res.exit_code == 0
     assert res.stdout.startswith("valid: 36 BBs (12 x 4 mm, 24 x 2 mm), coplanar, ")
     assert res.stderr == (
-        f"carmcheck: warning: {path}: phantom 'carmcheck-default': all BBs are coplanar; "
-        "one view of it cannot give intrinsics\n"
+        f"carmcheck: warning: {path}: phantom 'carmcheck-default': all BBs are coplanar; calibration "
+        "needs depth, which one image of a plane cannot give: calibrate needs several images per view "
+        "at different tilts\n"
     )
 
 

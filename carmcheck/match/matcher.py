@@ -8,16 +8,20 @@ The method (docs/matching.md explains the why and the thresholds):
    source distance and to a systematic bias in the detector's diameter estimate).
 2. **Minimal-set hypotheses.** Triples of detections, rarest size class first, are paired with
    every size-compatible ordered triple of phantom BBs and solved by a vectorised P3P (Grunert's
-   quartic). Poses whose beam direction is outside the allowed tilt from the nominal AP/LAT view
-   (in-plane rotation is free) are dropped; the rest are scored by how many phantom BBs project
-   within a coarse gate of a detection.
+   quartic). Every orientation is allowed (the phantom file's frame is arbitrary); the poses are
+   scored by how many phantom BBs project within a coarse gate of a detection of their size.
 3. **Refinement.** The best hypotheses are refined by alternating optimal assignment
    (``scipy.optimize.linear_sum_assignment`` with a gate) and a Levenberg-Marquardt fit of pose +
    focal length, the gate shrinking to the final one.
-4. **Verification.** The result is refused (``ok=False``) when too few BBs match, the residual is
-   too large, or a substantially different assignment explains the detections almost as well.
-   Detections that two BBs (or BBs that two detections) could claim inside the gate are left
-   unassigned rather than guessed.
+4. **Verification.** Rivals are the best other hypotheses of the search and the twins of the
+   answer under every symmetry and near-symmetry of the phantom (carmcheck.match.symmetry).
+   Every BB-like detection is evidence: a hypothesis that puts BBs of another size on detections
+   the answer explains is refuted; any other that explains nearly as many detections makes the
+   match ambiguous. The result is refused (``ok=False``) then, and when too few BBs match or the
+   residual is too large. Detections that two BBs (or BBs that two detections) could claim inside
+   the gate are left unassigned rather than guessed.
+5. **View.** When the phantom file declares its AP and LAT beams, the view the pose is nearest
+   is checked against the view given; a mismatch is a refusal, never a narrower search.
 
 Pure numpy/scipy/OpenCV; no I/O.
 """
@@ -30,9 +34,10 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from carmcheck.image.detection.classify import TOUCH_GAP_PX
 from carmcheck.errors import AnalysisError
+from carmcheck.image.detection.classify import TOUCH_GAP_PX
 from carmcheck.match.phantom import MIN_BBS, Phantom
+from carmcheck.match.symmetry import SYMMETRY_TOL_MM, Motion, describe_motion, near_symmetries, spread_order
 from carmcheck.threads import single_threaded
 
 __all__ = [
@@ -42,9 +47,10 @@ __all__ = [
     "DEFAULT_MAX_RMS_PX",
     "DEFAULT_GATE_PX",
     "DEFAULT_MIN_GATE_PX",
-    "DEFAULT_MAX_TILT_DEG",
     "DEFAULT_MIN_FRACTION",
     "DEFAULT_AMBIGUITY_RATIO",
+    "SIZE_REFUTES",
+    "TWIN_FRACTION",
 ]
 
 #: refuse when the RMS residual of the matched set (pose + focal length fitted) exceeds this
@@ -53,22 +59,22 @@ DEFAULT_MAX_RMS_PX = 1.5
 DEFAULT_GATE_PX = 4.0
 #: the gate never shrinks below this, however small the residuals (detection bias, rounding)
 DEFAULT_MIN_GATE_PX = 1.5
-#: largest angle between the beam and the nominal AP/LAT beam a pose may have
-DEFAULT_MAX_TILT_DEG = 35.0
 #: at least this fraction of the phantom's BBs (and never fewer than six) must match
 DEFAULT_MIN_FRACTION = 0.5
 #: a different assignment matching at least this fraction as many BBs makes the match ambiguous
 DEFAULT_AMBIGUITY_RATIO = 0.7
-
-#: nominal beam direction (phantom frame) of each view: the third row of R (docs/conventions.md)
-_BEAM = {"AP": np.array([0.0, 0.0, 1.0]), "LAT": np.array([1.0, 0.0, 0.0])}
+#: a hypothesis putting BBs of another size on this many more detections than the answer does
+#: is refuted by the sizes: under it such a detection would be a blob of BB size sitting, to a
+#: few pixels, where one of its BBs should be and is not seen
+SIZE_REFUTES = 1
+#: the twin of the answer is evaluated under every motion mapping at least this fraction of
+#: the phantom's BBs onto BBs (a twin of fewer reaches half the detections only on distractors)
+TWIN_FRACTION = 0.5
 #: half-width (natural log) of the magnification window a size class may take: BB depth spread
 #: across the phantom (about +-12 % at 650 mm), f error and diameter measurement error
 _SIZE_LOG_TOL = math.log(1.3)
 _MAX_HYPOTHESES = 60_000  # phantom-triple pairings tried before giving up
 _BATCH = 4000
-#: depth ratio between the nearest and farthest BB a pose may have (about 5 phantom radii away)
-_DEPTH_RATIO = 1.5
 
 
 class MatchResult(BaseModel):
@@ -97,6 +103,8 @@ class MatchResult(BaseModel):
     f_px: float = math.nan
     R: list[list[float]] = Field(default_factory=list)
     t: list[float] = Field(default_factory=list)
+    #: the declared view (phantom ``views``) whose beam axis the pose's beam is nearest, and the
+    #: angle between the two axes; None and NaN when the phantom declares no views
     view: Literal["AP", "LAT"] | None = None
     tilt_deg: float = math.nan
     source_distance_mm: float = math.nan
@@ -113,6 +121,10 @@ class MatchResult(BaseModel):
     min_matched: int = 0
     gate_px: float = DEFAULT_GATE_PX
     hypotheses: int = 0
+    #: twins of the answer evaluated (one per symmetry or near-symmetry of the phantom)
+    twins: int = 0
+    #: hypotheses (twins and search rivals) refuted by the sizes of the detections
+    size_refuted: int = 0
     runner_up_matched: int = 0
     runner_up_rms_px: float | None = None
 
@@ -411,38 +423,10 @@ def _refine(
 # --------------------------------------------------------------------------------------------
 
 
-_PAIR_CACHE: dict[bytes, tuple] = {}
-
-
-def _pair_geometry(X: np.ndarray, beams: np.ndarray):
-    """Pair lengths (M, M) and, per beam, pair angles (M, M) and triangle-normal cosines (M, M, M).
-
-    Depends on the phantom alone: cached (a few phantoms per process at most).
-    """
-    key = X.tobytes() + beams.tobytes()
-    hit = _PAIR_CACHE.get(key)
-    if hit is not None:
-        return hit
-    V = X[None, :, :] - X[:, None, :]  # (M, M, 3): X_l - X_i
-    L = np.linalg.norm(V, axis=2)
-    Nrm = np.cross(V[:, :, None, :], V[:, None, :, :])  # normals of (i, l, m)
-    Nlen = np.linalg.norm(Nrm, axis=3)
-    angles = []
-    with np.errstate(invalid="ignore", divide="ignore"):
-        for beam in beams:
-            phi = np.arccos(np.clip(np.abs(V @ beam) / np.where(L > 0, L, 1), 0, 1))
-            cosn = (Nrm @ beam) / np.where(Nlen > 0, Nlen, 1)
-            angles.append((phi, cosn))
-    if len(_PAIR_CACHE) > 8:
-        _PAIR_CACHE.clear()
-    _PAIR_CACHE[key] = (L, angles)
-    return L, angles
-
-
 class _Scene:
-    """Everything fixed for one call: detections, phantom, camera guess, size compatibility."""
+    """Everything fixed for one call: detections, phantom, camera guess, the search grid."""
 
-    def __init__(self, x, X, D, d, K, beams, max_tilt_rad, image_shape):
+    def __init__(self, x, X, D, d, K, image_shape):
         self.x = x
         self.X = X
         self.D = D
@@ -453,10 +437,6 @@ class _Scene:
         Kinv = np.linalg.inv(K)
         rays = np.c_[x, np.ones(self.N)] @ Kinv.T
         self.rays = rays / np.linalg.norm(rays, axis=1, keepdims=True)
-        self.beams = beams
-        self.cos_tilt = math.cos(max_tilt_rad)
-        if beams is not None:
-            self._prior_bounds(K, max_tilt_rad)
         # the coarse gate for minimal-set hypotheses: a fraction of the typical BB spacing
         if self.N >= 2:
             dd = np.linalg.norm(x[:, None] - x[None], axis=2)
@@ -468,20 +448,6 @@ class _Scene:
         self.g_coarse = float(np.clip(0.3 * nn, 6.0, 25.0))
         self._build_grid(image_shape)
         self.probes = _spread_subset(X, 12)
-
-    def _prior_bounds(self, K, max_tilt_rad):
-        """Per allowed view: projected length bounds of every BB pair, fixed triangle senses."""
-        # a BB is seen along its own ray, up to the field angle away from the optical axis
-        field = float(np.max(np.arccos(np.clip(self.rays[:, 2], -1, 1)))) if self.N else 0.0
-        tau = min(max_tilt_rad + field + math.radians(3.0), math.pi / 2)
-        L, angles = _pair_geometry(self.X, self.beams)
-        self.L_lo, self.L_hi, self.sense = [], [], []
-        # the normal within 90 deg - tau of the beam (either way) fixes the image sense
-        lim = math.cos(math.pi / 2 - tau) if tau < math.pi / 2 else 2.0
-        for phi, cosn in angles:
-            self.L_lo.append(L * np.sin(np.clip(phi - tau, 0, math.pi / 2)))
-            self.L_hi.append(L * np.sin(np.clip(phi + tau, 0, math.pi / 2)))
-            self.sense.append(np.where(cosn >= lim, 1, np.where(cosn <= -lim, -1, 0)).astype(np.int8))
 
     def _build_grid(self, image_shape):
         from scipy.ndimage import distance_transform_edt
@@ -520,13 +486,6 @@ class _Scene:
         uv[P[:, 2] <= 0] = np.nan
         return uv, P[:, 2]
 
-    def beam_ok(self, R: np.ndarray) -> np.ndarray:
-        """Poses (S, 3, 3) whose beam lies within the allowed tilt of a nominal beam."""
-        if self.beams is None:
-            return np.ones(R.shape[0], bool)
-        beam = R[:, 2, :]
-        return np.max(beam @ self.beams.T, axis=1) >= self.cos_tilt
-
 
 _SPREAD_CACHE: dict[tuple, np.ndarray] = {}
 
@@ -547,15 +506,7 @@ def _spread_subset(X: np.ndarray, k: int) -> np.ndarray:
 
 
 def _spread_subset_uncached(X: np.ndarray, k: int) -> np.ndarray:
-    k = min(k, X.shape[0])
-    d = np.linalg.norm(X - X.mean(axis=0), axis=1)
-    chosen = [int(np.argmax(d))]
-    dmin = np.linalg.norm(X - X[chosen[0]], axis=1)
-    while len(chosen) < k:
-        nxt = int(np.argmax(dmin))
-        chosen.append(nxt)
-        dmin = np.minimum(dmin, np.linalg.norm(X - X[nxt], axis=1))
-    return np.array(sorted(chosen))
+    return np.sort(spread_order(X)[: min(k, X.shape[0])])
 
 
 def _size_votes(d: np.ndarray, D: np.ndarray) -> list[float]:
@@ -642,39 +593,14 @@ def _detection_triples(scene: _Scene, compat: np.ndarray, rng, limit: int = 1500
 
 
 def _phantom_triples(scene: _Scene, compat: np.ndarray, tri: tuple) -> np.ndarray:
-    """Ordered phantom triples (n, 3) that detection triple ``tri`` can show under the prior.
+    """Ordered triples (n, 3) of distinct phantom BBs whose sizes detection triple ``tri`` can show.
 
-    Necessary conditions only (they never drop a pairing the allowed poses can produce): sizes,
-    side lengths and, for triangles facing the beam, the sense of rotation in the image.
+    Sizes are the only condition: any orientation of the phantom is allowed.
     """
-    a, b, c = tri
-    ia, ib, ic = (np.nonzero(compat[k])[0] for k in (a, b, c))
-    # on the (ia, ib, ic) grid by broadcasting: the same tests element by element as on the
-    # list of pairings, and np.nonzero gives the pairings in the same (C) order
+    ia, ib, ic = (np.nonzero(compat[k])[0] for k in tri)
+    # on the (ia, ib, ic) grid by broadcasting; np.nonzero gives the pairings in C order
     A, Bv, C = ia[:, None, None], ib[None, :, None], ic[None, None, :]
-    keep = (A != Bv) & (A != C) & (Bv != C)
-    if scene.beams is not None and keep.any():
-        x = scene.x
-        ell = np.array([np.linalg.norm(x[a] - x[b]), np.linalg.norm(x[a] - x[c]), np.linalg.norm(x[b] - x[c])])
-        e1, e2 = x[b] - x[a], x[c] - x[a]
-        area_sign = np.sign(e1[0] * e2[1] - e1[1] * e2[0])
-        ab, ac, bc = np.ix_(ia, ib), np.ix_(ia, ic), np.ix_(ib, ic)
-        shown = np.zeros(keep.shape, bool)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            for v in range(scene.beams.shape[0]):
-                Lh, Ll = scene.L_hi[v], scene.L_lo[v]
-                lo = np.maximum(
-                    np.maximum(ell[0] / Lh[ab][:, :, None], ell[1] / Lh[ac][:, None, :]), ell[2] / Lh[bc][None, :, :]
-                )
-                hi = np.minimum(
-                    np.minimum(ell[0] / Ll[ab][:, :, None], ell[1] / Ll[ac][:, None, :]), ell[2] / Ll[bc][None, :, :]
-                )
-                ok = lo <= _DEPTH_RATIO * hi
-                sense = scene.sense[v][np.ix_(ia, ib, ic)]
-                ok &= (sense == 0) | (sense == area_sign)
-                shown |= ok
-        keep &= shown
-    i, j, k = np.nonzero(keep)
+    i, j, k = np.nonzero((A != Bv) & (A != C) & (Bv != C))
     return np.stack([ia[i], ib[j], ic[k]], axis=1)
 
 
@@ -711,6 +637,8 @@ class _Fit:
         self.res = res  # (n,) px
         self.conflicts = list(conflicts)
         self.touching = list(touching)
+        self.k = 0  # contradictions: detections of another size where the pose puts a BB
+        self.motion: Motion | None = None  # the phantom motion whose twin of the answer this is
 
     @property
     def n(self) -> int:
@@ -764,8 +692,8 @@ def _touching_bbs(scene, R, t, f) -> np.ndarray:
     return np.any(gap <= TOUCH_GAP_PX, axis=1)  # (NaN: behind the source, never touching)
 
 
-def _refine_hypothesis(scene, compat, R, t, gate_px, min_gate_px, *, iters: int = 10) -> _Fit | None:
-    f = scene.f0
+def _refine_hypothesis(scene, compat, R, t, gate_px, min_gate_px, *, iters: int = 10, f: float | None = None) -> _Fit | None:
+    f = scene.f0 if f is None else f
     gate = scene.g_coarse
     size_scale = None
     prev = None
@@ -833,11 +761,47 @@ def _refine_hypothesis(scene, compat, R, t, gate_px, min_gate_px, *, iters: int 
     return fit
 
 
+def _contradictions(scene, compat, fit: _Fit, gate_px: float) -> int:
+    """BB-like detections the fit leaves unexplained although it puts, within ``gate_px``, a BB
+    of a size they cannot be (BBs it left out as touching or in conflict do not count: a merged
+    shadow is not a size)."""
+    uv, _ = scene.project(fit.R, fit.t, fit.f)
+    free_bb = np.ones(scene.M, bool)
+    free_bb[fit.pairs[:, 0]] = False
+    free_bb[fit.touching + fit.conflicts] = False
+    free_bb &= np.all(np.isfinite(uv), axis=1)
+    free_det = compat.any(axis=1)
+    free_det[fit.pairs[:, 1]] = False
+    bi, dj = np.nonzero(free_bb)[0], np.nonzero(free_det)[0]
+    if bi.size == 0 or dj.size == 0:
+        return 0
+    d = np.hypot(uv[bi, 0][:, None] - scene.x[dj, 0][None], uv[bi, 1][:, None] - scene.x[dj, 1][None])
+    clash = (d <= gate_px) & ~compat[dj][:, bi].T
+    return int(clash.any(axis=0).sum())
+
+
+def _twin_screen(fit: _Fit, g: Motion, compat: np.ndarray, n_like: int) -> tuple[int, int]:
+    """Upper bound of the twin's explained detections, and its contradictions among the fit's.
+
+    Under the twin (pose ``fit`` composed with ``g``) the BB that ``g`` puts on BB ``i`` appears
+    where the fit shows BB ``i``: on its detection, of the same size or not.
+    """
+    inv = np.full(g.perm.shape[0], -1)
+    m = g.perm >= 0
+    inv[g.perm[m]] = np.nonzero(m)[0]
+    src = inv[fit.pairs[:, 0]]
+    has = src >= 0
+    same = compat[fit.pairs[has, 1], src[has]]
+    n_same = int(same.sum())
+    return n_same + (n_like - fit.n), int((~same).sum())
+
+
 def _fail_result(n_det: int, reason: str, hint: str, **kw) -> MatchResult:
     return MatchResult(ok=False, reason=reason, hint=hint, ids=[None] * n_det, **kw)
 
 
-def _match_once(
+@single_threaded
+def match_bbs(
     points_px: np.ndarray,
     phantom: Phantom,
     K_guess: np.ndarray,
@@ -847,7 +811,6 @@ def _match_once(
     image_shape: tuple[int, int] | None = None,
     rng_seed: int = 0,
     dist_coeffs: np.ndarray | None = None,
-    max_tilt_deg: float | None = DEFAULT_MAX_TILT_DEG,
     min_matched: int | None = None,
     min_fraction: float = DEFAULT_MIN_FRACTION,
     max_rms_px: float = DEFAULT_MAX_RMS_PX,
@@ -863,24 +826,24 @@ def _match_once(
     points_px : (N, 2) ndarray
         Detected BB centres ``(x, y)``, pixels (docs/conventions.md).
     phantom : Phantom
-        The phantom the image should show.
+        The phantom the image should show, in any frame.
     K_guess : (3, 3) ndarray
         Approximate intrinsics (from SID and pixel spacing, or defaults). Its focal length may be
         off by several per cent (the matching model fits it) and its principal point by tens of
         pixels.
     diameters_px : (N,) ndarray, optional
         Detected BB diameters, pixels. Used through ratios only, to pair detections with the BBs
-        they can be on a size-coded phantom and to reject blobs of the wrong size.
+        they can be on a size-coded phantom, to reject blobs of the wrong size and to refute
+        hypotheses that put BBs of another size on them.
     view_hint : {"AP", "LAT"}, optional
-        Nominal view; None allows either. The in-plane rotation is always free.
+        The view the image is labelled with (tags or ``--view``). Checked against the pose when
+        the phantom declares its views; it never restricts the search.
     image_shape : (rows, cols), optional
         Image size, pixels (extends the search grid to the whole image).
     rng_seed : int
         Seed of the minimal-set sampling (the result is deterministic for a given seed).
     dist_coeffs : (2,) or (5,) ndarray, optional
         Radial distortion ``k1, k2`` (OpenCV order); detections are undistorted first.
-    max_tilt_deg : float or None
-        Largest angle between the beam and the nominal beam of the view; None: any orientation.
     min_matched : int, optional
         BBs that must match; default ``max(6, ceil(min_fraction * n_bbs))``.
     min_fraction : float
@@ -895,7 +858,7 @@ def _match_once(
         Smallest final gate, pixels.
     ambiguity_ratio : float
         A different assignment matching at least this fraction of the winner's count within
-        ``max_rms_px`` makes the result ambiguous.
+        ``max_rms_px``, and not refuted by the sizes, makes the result ambiguous.
     max_hypotheses : int
         Minimal-set pairings tried before giving up.
 
@@ -926,6 +889,9 @@ def _match_once(
     M = len(phantom.bbs)
     n_min = int(min_matched) if min_matched is not None else max(MIN_BBS, math.ceil(min_fraction * M))
     base = dict(min_matched=n_min, gate_px=gate_px, missing=list(phantom.ids))
+    sym = symmetric_under(phantom)
+    if sym is not None:
+        return _fail_result(N, *_symmetric_reason(phantom, sym), **base)
     if N < n_min:
         return _fail_result(
             N,
@@ -946,13 +912,7 @@ def _match_once(
         dc[: dv.size] = dv
         x = cv2.undistortPoints(x.reshape(-1, 1, 2), K, dc, P=K).reshape(-1, 2)
 
-    if max_tilt_deg is None:
-        beams = None
-        tilt = math.pi
-    else:
-        beams = np.stack([_BEAM[v] for v in ((view_hint,) if view_hint else ("AP", "LAT"))])
-        tilt = math.radians(max_tilt_deg)
-    scene = _Scene(x, phantom.xyz_mm, phantom.diameters_mm, d, K, beams, tilt, image_shape)
+    scene = _Scene(x, phantom.xyz_mm, phantom.diameters_mm, d, K, image_shape)
     rng = np.random.default_rng(rng_seed)
 
     mus: list[float | None] = _size_votes(d, scene.D) if d is not None else [None]
@@ -988,10 +948,6 @@ def _match_once(
             jb = np.concatenate(queue_j)
             queue_X, queue_j, queued = [], [], 0
             R, t, _ = p3p(Xb, jb)
-            if R.shape[0] == 0:
-                return None
-            keep = scene.beam_ok(R)
-            R, t = R[keep], t[keep]
             if R.shape[0] == 0:
                 return None
             if R.shape[0] > 256:
@@ -1079,9 +1035,8 @@ def _match_once(
             tried += run(compat, chunk, budget - tried)
             if pool and pool[0][1] >= max(MIN_BBS, n_min // 2):
                 fits = refine_pool(compat, limit=1)
-                # an acceptable fit of half the phantom or more is the answer (a wrong pose of an
-                # asymmetric phantom does not line up 16 BBs to a pixel; the ambiguity check
-                # below looks for the symmetric alternatives); a fit explaining most of the
+                # an acceptable fit of half the phantom or more is a candidate answer (the
+                # verification below looks for every alternative); a fit explaining most of the
                 # detections with too large a residual will not get better either
                 if fits and fits[0].n >= n_min and (fits[0].rms <= max_rms_px or fits[0].n >= early_count):
                     early = fits[0]
@@ -1099,14 +1054,14 @@ def _match_once(
             N,
             f"no pose of phantom {phantom.name!r} explains the {N} detections "
             f"(need {n_min} of its {M} BBs)",
-            "is this the right phantom file and view? check the detections (carmcheck detect --overlay)",
+            "is this the right phantom file? check the detections (carmcheck detect --overlay)",
             hypotheses=tried,
             **base,
         )
 
-    # ambiguity: enumerate two more triples made of matched detections (every size-compatible
-    # pairing, so a symmetric alternative of the phantom cannot hide), then refine the best
-    # hypotheses that disagree with the winner
+    # the search's rivals: enumerate one more triple made of matched detections (every
+    # size-compatible pairing, so that an alternative explaining those three cannot hide), then
+    # refine the best hypotheses that disagree with the answer
     compat = best_compat
     if acceptable(best):
         inv = {int(j): int(i) for i, j in best.pairs}
@@ -1119,65 +1074,113 @@ def _match_once(
                     break
         tried += run(compat, extra, 10 * max_hypotheses)
     rivals = refine_pool(compat, limit=3, exclude=best, min_count=max(4, int(0.5 * ambiguity_ratio * best.n)))
-    runner = None
-    for fit in rivals:
-        if len(fit.key() & best.key()) >= 0.5 * fit.n:
-            continue
-        if fit.rms <= max_rms_px and (runner is None or fit.n > runner.n):
-            runner = fit
-    return _result(scene, phantom, perm, K, best, runner, tried, n_min, max_rms_px, gate_px, ambiguity_ratio)
-
-
-@single_threaded
-def match_bbs(
-    points_px: np.ndarray,
-    phantom: Phantom,
-    K_guess: np.ndarray,
-    *,
-    diameters_px: np.ndarray | None = None,
-    view_hint: Literal["AP", "LAT"] | None = None,
-    image_shape: tuple[int, int] | None = None,
-    rng_seed: int = 0,
-    dist_coeffs: np.ndarray | None = None,
-    max_tilt_deg: float | None = DEFAULT_MAX_TILT_DEG,
-    min_matched: int | None = None,
-    min_fraction: float = DEFAULT_MIN_FRACTION,
-    max_rms_px: float = DEFAULT_MAX_RMS_PX,
-    gate_px: float = DEFAULT_GATE_PX,
-    min_gate_px: float = DEFAULT_MIN_GATE_PX,
-    ambiguity_ratio: float = DEFAULT_AMBIGUITY_RATIO,
-    max_hypotheses: int = _MAX_HYPOTHESES,
-) -> MatchResult:
-    kw = dict(
-        diameters_px=diameters_px, image_shape=image_shape, rng_seed=rng_seed, dist_coeffs=dist_coeffs,
-        max_tilt_deg=max_tilt_deg, min_matched=min_matched, min_fraction=min_fraction,
-        max_rms_px=max_rms_px, gate_px=gate_px, min_gate_px=min_gate_px,
-        ambiguity_ratio=ambiguity_ratio,
+    rivals = [f for f in rivals if len(f.key() & best.key()) < 0.5 * f.n and f.rms <= max_rms_px]
+    best, others, n_twins, n_refuted = _verify(
+        scene, compat, best, rivals, phantom, gate_px, min_gate_px, ambiguity_ratio, max_rms_px, acceptable
     )
-    res = _match_once(points_px, phantom, K_guess, view_hint=view_hint, max_hypotheses=max_hypotheses, **kw)
-    if res.ok or view_hint is None or max_tilt_deg is None:
-        return res
-    if res.reason.startswith(("ambiguous", "residual")) or "BB-like blobs" in res.reason:
-        return res
-    # nothing in the view given: a mislabelled view (positioner angle, --view) is a common cause,
-    # and saying so helps more than "no pose"; the other view's match is not returned as ok
-    other = "LAT" if view_hint == "AP" else "AP"
-    alt = _match_once(points_px, phantom, K_guess, view_hint=other, max_hypotheses=max_hypotheses // 2, **kw)
-    if alt.ok:
-        return res.model_copy(
-            update=dict(
-                reason=f"the detections match phantom {phantom.name!r} in a {other} view, not the {view_hint} view given",
-                hint=f"check the view (--view) or the image's positioner angle; {alt.matched} BBs matched as {other}",
-                hypotheses=res.hypotheses + alt.hypotheses,
-            )
-        )
-    return res
+    return _result(
+        scene, phantom, perm, K, best, others, tried, n_min, max_rms_px, gate_px, ambiguity_ratio,
+        view_hint, n_twins, n_refuted,
+    )
 
 
-match_bbs.__doc__ = _match_once.__doc__
+# --------------------------------------------------------------------------------------------
+# Verification: the answer against the search's rivals and its twins under the phantom's motions
+# --------------------------------------------------------------------------------------------
 
 
-def _result(scene, phantom, perm, K, fit, runner, tried, n_min, max_rms_px, gate_px, ratio) -> MatchResult:
+def symmetric_under(phantom: Phantom) -> Motion | None:
+    """A motion other than the identity putting every BB on a BB of its own size within
+    SYMMETRY_TOL_MM, if the phantom has one (then no image can tell its twins apart)."""
+    for g in near_symmetries(phantom.xyz_mm, tol_mm=SYMMETRY_TOL_MM, min_support=len(phantom.bbs)):
+        if g.size_breaks(phantom.diameters_mm) == 0:
+            return g
+    return None
+
+
+def _symmetric_reason(phantom: Phantom, g: Motion) -> tuple[str, str]:
+    sym = describe_motion(g, phantom.xyz_mm, phantom.diameters_mm, phantom.ids)
+    a, b = sym.moves[0]
+    return (
+        f"phantom {phantom.name!r} is symmetric: a {sym.label()} puts every BB on a BB of its size "
+        f"({a} on {b}, ...), so no image can tell the two assignments apart",
+        "use a phantom without this symmetry, or give its BBs different sizes (carmcheck phantom validate FILE)",
+    )
+
+
+def _twin_motions(phantom: Phantom) -> list[Motion]:
+    M = len(phantom.bbs)
+    # within SYMMETRY_TOL_MM: a twin whose BBs land further off leaves residuals above
+    # max_rms_px at a C-arm's 5-10 px per mm, and is no rival
+    return near_symmetries(phantom.xyz_mm, tol_mm=SYMMETRY_TOL_MM, min_support=max(MIN_BBS, math.ceil(TWIN_FRACTION * M)))
+
+
+def _refuted(fit: _Fit, by: _Fit, ratio: float) -> bool:
+    """``fit`` explains far fewer detections than ``by``, or puts BBs of another size on at least
+    SIZE_REFUTES more detections than ``by`` does."""
+    return fit.n < ratio * by.n or fit.k - by.k >= SIZE_REFUTES
+
+
+def _verify(scene, compat, best, rivals, phantom, gate_px, min_gate_px, ratio, max_rms_px, acceptable):
+    """The answer and every hypothesis not refuted by it (empty: unambiguous).
+
+    The twins of the answer under the phantom's motions are evaluated as well; a twin (or a
+    rival) that explains the detections better becomes the answer, and its own twins are
+    evaluated in turn.
+    """
+    n_like = int(compat.any(axis=1).sum())
+    motions = _twin_motions(phantom) if acceptable(best) else []
+    cands = [best, *rivals]
+    for f in cands:
+        f.k = _contradictions(scene, compat, f, gate_px)
+    n_twins = n_refuted = 0
+    seen: set[int] = set()
+    for _ in range(3):
+        best = max(cands, key=lambda f: (acceptable(f), f.n - f.k, -f.rms))
+        if id(best) in seen or not motions:
+            break
+        seen.add(id(best))
+        for g in motions:
+            n_twins += 1
+            n_up, k_in = _twin_screen(best, g, compat, n_like)
+            if n_up < ratio * best.n or k_in - best.k >= SIZE_REFUTES:
+                n_refuted += k_in - best.k >= SIZE_REFUTES and n_up >= ratio * best.n
+                continue
+            R = best.R @ g.R
+            t = best.R @ g.t + best.t
+            twin = _refine_hypothesis(scene, compat, R, t, gate_px, min_gate_px, f=best.f)
+            if twin is None or twin.rms > max_rms_px:
+                continue
+            if len(twin.key() & best.key()) >= 0.5 * twin.n:
+                continue  # the same assignment (the motion moved only BBs it does not explain)
+            twin.k = _contradictions(scene, compat, twin, gate_px)
+            twin.motion = g
+            cands.append(twin)
+    best = max(cands, key=lambda f: (acceptable(f), f.n - f.k, -f.rms))
+    others = []
+    for f in cands:
+        if f is best or len(f.key() & best.key()) >= 0.5 * f.n:
+            continue
+        if _refuted(f, best, ratio):
+            n_refuted += f.n >= ratio * best.n
+            continue
+        others.append(f)
+    others.sort(key=lambda f: (f.n - f.k, -f.rms), reverse=True)
+    return best, others, n_twins, n_refuted
+
+
+def _nearest_view(phantom: Phantom, R: np.ndarray) -> tuple[str | None, float]:
+    """The declared view whose beam axis is nearest the pose's beam, and the angle (deg)."""
+    if phantom.views is None:
+        return None, math.nan
+    beam = R[2]  # the camera's z axis (source to detector) in the phantom frame
+    cos = {v: abs(float(beam @ phantom.beam(v))) for v in ("AP", "LAT")}
+    view = max(cos, key=cos.get)
+    return view, math.degrees(math.acos(min(1.0, cos[view])))
+
+
+def _result(scene, phantom, perm, K, fit, others, tried, n_min, max_rms_px, gate_px, ratio,
+            view_hint, n_twins, n_refuted) -> MatchResult:
     M, N = scene.M, scene.N
     ids_sorted: list[str | None] = [None] * N
     res_sorted: list[float | None] = [None] * N
@@ -1201,10 +1204,9 @@ def _result(scene, phantom, perm, K, fit, runner, tried, n_min, max_rms_px, gate
     else:
         _, _, _, r0 = _refine(fit.R, fit.t, scene.f0, scene.c, X, x, free_f=False)
         rms_fixed = float(np.sqrt(np.mean(np.sum(r0 * r0, axis=1))))
-    beam = fit.R[2]
-    cos = {v: float(beam @ b) for v, b in _BEAM.items()}
-    view = max(cos, key=cos.get)
+    view, tilt = _nearest_view(phantom, fit.R)
     uv, _ = scene.project(fit.R, fit.t, fit.f)
+    runner = others[0] if others else None
     common = dict(
         missing=missing,
         rms_px=fit.rms,
@@ -1214,7 +1216,7 @@ def _result(scene, phantom, perm, K, fit, runner, tried, n_min, max_rms_px, gate
         R=fit.R.tolist(),
         t=fit.t.tolist(),
         view=view,
-        tilt_deg=math.degrees(math.acos(min(1.0, max(-1.0, cos[view])))),
+        tilt_deg=tilt,
         source_distance_mm=float(np.linalg.norm(fit.R.T @ fit.t)),
         projected_px=[[float(a), float(b)] for a, b in uv],
         conflicts=[phantom.bbs[i].id for i in fit.conflicts],
@@ -1222,6 +1224,8 @@ def _result(scene, phantom, perm, K, fit, runner, tried, n_min, max_rms_px, gate
         min_matched=n_min,
         gate_px=fit.gate,
         hypotheses=tried,
+        twins=n_twins,
+        size_refuted=n_refuted,
         runner_up_matched=runner.n if runner else 0,
         runner_up_rms_px=runner.rms if runner else None,
     )
@@ -1232,12 +1236,26 @@ def _result(scene, phantom, perm, K, fit, runner, tried, n_min, max_rms_px, gate
     elif fit.rms > max_rms_px:
         reason = f"residual {fit.rms:.2f} px RMS exceeds {max_rms_px:g} px"
         hint = "the image may be distorted (pass distortion coefficients) or the phantom file wrong"
-    elif runner is not None and runner.n >= ratio * fit.n:
+    elif runner is not None and runner.motion is not None:
+        sym = describe_motion(runner.motion, phantom.xyz_mm, phantom.diameters_mm, phantom.ids)
+        reason = (
+            f"ambiguous: a {sym.label()} puts {sym.mapped} of the {M} BBs on BBs (within "
+            f"{SYMMETRY_TOL_MM:g} mm), and the twin it gives explains the detections about as well "
+            f"({fit.n} and {runner.n} BBs, {fit.rms:.2f} and {runner.rms:.2f} px RMS)"
+        )
+        hint = (
+            "the BBs that would tell the twins apart are hidden or do not differ in size in this "
+            "view: tilt the phantom, check the detection sizes (carmcheck detect --overlay)"
+        )
+    elif runner is not None:
         reason = (
             f"ambiguous: two different assignments explain the detections ({fit.n} and "
             f"{runner.n} BBs, {fit.rms:.2f} and {runner.rms:.2f} px RMS)"
         )
         hint = "the phantom looks symmetric in this view: check the phantom file or tilt the phantom"
+    elif view_hint is not None and view is not None and view != view_hint:
+        reason = f"the detections match phantom {phantom.name!r} in a {view} view, not the {view_hint} view given"
+        hint = f"check the view (--view) or the image's positioner angle; {fit.n} BBs matched as {view}"
     if reason is not None:
         return MatchResult(ok=False, reason=reason, hint=hint, ids=[None] * N, matched=0, **common)
     return MatchResult(ok=True, ids=ids, matched=fit.n, residuals_px=residuals, **common)

@@ -8,8 +8,11 @@ A phantom file (JSON or YAML) looks like::
       - {id: B01, xyz_mm: [0.0, 0.0, 0.0], diameter_mm: 2.0}
       ...
     body: {shape: box, size_mm: [120, 120, 120], center_mm: [0, 0, 0], material: acrylic}
+    views: {AP: {beam: [0, 0, 1]}, LAT: {beam: [1, 0, 0]}}     # optional
 
-Coordinates are the phantom frame in millimetres; the body is used only for rendering.
+Coordinates are the phantom frame in millimetres, in any orientation; the body is used only for
+rendering; ``views`` declares the nominal beam directions (source to detector, phantom frame)
+against which the matcher checks an image's view label.
 """
 
 from __future__ import annotations
@@ -32,7 +35,9 @@ from carmcheck.geometry.pnp import MIN_POINTS
 __all__ = [
     "BB",
     "Body",
+    "ViewBeam",
     "Phantom",
+    "PhantomWarning",
     "CoplanarPhantomWarning",
     "MIN_BBS",
     "load_phantom",
@@ -44,10 +49,16 @@ __all__ = [
 MIN_BBS = MIN_POINTS  # PnP and DLT need at least six points in general position
 MAX_COORD_MM = 10_000.0  # a phantom is not ten metres across: larger values are typos
 MAX_DIAMETER_MM = 100.0
+#: declared AP and LAT beams closer than this cannot tell the two views apart
+MIN_VIEW_SEPARATION_DEG = 45.0
 
 
-class CoplanarPhantomWarning(UserWarning):
-    """All BBs lie in one plane: one view of such a phantom cannot give the intrinsics."""
+class PhantomWarning(UserWarning):
+    """A phantom file that loads but limits what can be done with it (the CLI prints one line)."""
+
+
+class CoplanarPhantomWarning(PhantomWarning):
+    """All BBs lie in one plane: one image of such a phantom cannot give the intrinsics."""
 
 
 class BB(BaseModel):
@@ -105,8 +116,23 @@ class Body(BaseModel):
         return v
 
 
+class ViewBeam(BaseModel):
+    """A nominal view of the phantom: the beam direction, source to detector, phantom frame."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    beam: tuple[float, float, float]
+
+    @field_validator("beam")
+    @classmethod
+    def _direction(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if not all(math.isfinite(c) for c in v) or math.hypot(*v) < 1e-9:
+            raise ValueError("must be a finite, non-zero direction [x, y, z]")
+        return v
+
+
 class Phantom(BaseModel):
-    """A calibration phantom: at least six BBs with unique ids."""
+    """A calibration phantom: at least six BBs with unique ids, none overlapping another."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -114,6 +140,9 @@ class Phantom(BaseModel):
     description: str = ""
     bbs: list[BB]
     body: Body | None = None
+    #: nominal beams of the AP and LAT views (both or none); without them the matcher cannot
+    #: tell an AP image from a LAT one and takes the view from the image's tags or --view
+    views: dict[Literal["AP", "LAT"], ViewBeam] | None = None
 
     @model_validator(mode="after")
     def _check(self) -> Phantom:
@@ -124,14 +153,21 @@ class Phantom(BaseModel):
             seen.add(bb.id)
         if len(self.bbs) < MIN_BBS:
             raise ValueError(f"has {len(self.bbs)} BBs; at least {MIN_BBS} are needed")
+        problem = _overlap(self.bbs)
+        if problem is not None:
+            raise ValueError(problem)
+        if self.views is not None:
+            problem = _views_problem(self.views)
+            if problem is not None:
+                raise ValueError(problem)
         return self
 
     def __eq__(self, other: object) -> bool:
         # the cached arrays live in __dict__, where pydantic's own __eq__ would compare them
         if not isinstance(other, Phantom):
             return NotImplemented
-        return (self.name, self.description, self.bbs, self.body) == (
-            other.name, other.description, other.bbs, other.body
+        return (self.name, self.description, self.bbs, self.body, self.views) == (
+            other.name, other.description, other.bbs, other.body, other.views
         )
 
     __hash__ = None  # type: ignore[assignment]  # bbs is a list: phantoms are not hashable
@@ -164,10 +200,52 @@ class Phantom(BaseModel):
         X = self.xyz_mm - self.xyz_mm.mean(axis=0)
         return bool(np.linalg.svd(X, compute_uv=False)[-1] / math.sqrt(len(X)) <= tol_mm)
 
+    def beam(self, view: str) -> np.ndarray | None:
+        """Unit nominal beam of ``view`` (phantom frame), or None when the file declares none."""
+        if self.views is None or view not in self.views:
+            return None
+        b = np.asarray(self.views[view].beam, dtype=float)  # type: ignore[index]
+        return b / np.linalg.norm(b)
+
     def sha256(self) -> str:
-        """Hash of the canonical JSON of the model (identifies the geometry in the registry)."""
-        canon = json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+        """Hash of the canonical JSON of the model (identifies the geometry in the registry).
+
+        ``views`` is left out: it labels views of the same BBs, it does not change the geometry,
+        so declaring the beams in a file keeps the calibrations made with it valid.
+        """
+        data = self.model_dump(mode="json", exclude={"views"})
+        canon = json.dumps(data, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(canon.encode()).hexdigest()
+
+
+def _overlap(bbs: list[BB]) -> str | None:
+    """The first pair of BBs whose spheres overlap (centres closer than their radii), named."""
+    X = np.array([bb.xyz_mm for bb in bbs], dtype=float)
+    r = np.array([bb.diameter_mm for bb in bbs], dtype=float) / 2
+    D = np.sqrt(((X[:, None, :] - X[None, :, :]) ** 2).sum(axis=2))
+    lim = r[:, None] + r[None, :]
+    bad = np.argwhere(np.triu(D < lim, k=1))
+    if bad.size == 0:
+        return None
+    i, j = (int(v) for v in bad[np.lexsort((bad[:, 0], bad[:, 1]))[0]])
+    return (
+        f"BB #{j + 1} (id {bbs[j].id!r}) is {D[i, j]:.2f} mm from BB #{i + 1} (id {bbs[i].id!r}), "
+        f"closer than their radii ({lim[i, j]:.2f} mm): two steel balls cannot overlap"
+    )
+
+
+def _views_problem(views: dict) -> str | None:
+    if set(views) != {"AP", "LAT"}:
+        return f"field 'views': declares {', '.join(sorted(views)) or 'nothing'}; declare the beams of both AP and LAT"
+    a, b = (np.asarray(views[v].beam, float) for v in ("AP", "LAT"))
+    cos = abs(float(a @ b)) / (np.linalg.norm(a) * np.linalg.norm(b))
+    angle = math.degrees(math.acos(min(1.0, cos)))
+    if angle < MIN_VIEW_SEPARATION_DEG:
+        return (
+            f"field 'views': the AP and LAT beams are {angle:.0f} degrees apart; at least "
+            f"{MIN_VIEW_SEPARATION_DEG:.0f} are needed to tell the views apart"
+        )
+    return None
 
 
 def _describe(err: ValidationError, data: object) -> str:
@@ -246,7 +324,8 @@ def parse_phantom(text: str, *, fmt: Literal["json", "yaml"], source: str = "<ph
         ) from exc
     if ph.is_coplanar():
         warnings.warn(
-            f"phantom {ph.name!r}: all BBs are coplanar; one view of it cannot give intrinsics",
+            f"phantom {ph.name!r}: all BBs are coplanar; calibration needs depth, which one image "
+            "of a plane cannot give: calibrate needs several images per view at different tilts",
             CoplanarPhantomWarning,
             stacklevel=2,
         )
