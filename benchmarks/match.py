@@ -2,8 +2,17 @@
 
 Run from the repository root::
 
-    python benchmarks/match.py            # 500 cases per main scenario (several minutes loaded)
-    python benchmarks/match.py --quick    # 100 cases per main scenario
+    python benchmarks/match.py                 # 500 cases per main scenario (several minutes loaded)
+    python benchmarks/match.py --quick         # 100 cases per main scenario
+    python benchmarks/match.py --designs 120   # phantom designs, 120 cases per design and frame
+
+The design benchmark (``--designs N``) images the default phantom, an exact helix with size coding,
+a two-plane phantom, a CBCT-style two-ring phantom and random clouds, each handed to the matcher in
+3 random frames (the file's coordinates rotated at random), no view hint, with up to 10
+distractors of which as many as fit go where a twin of the true pose (under a symmetry or
+near-symmetry of the phantom) projects a BB, with that BB's shadow size. A case is *decidable*
+when, given the true pose, the matcher's own verification would accept it: at least
+``min_matched`` BBs explained and no twin of the truth left unrefuted.
 
 Detections are synthetic projections with ground truth (``tests/test_match.py:make_case``): random
 pose with in-plane rotation 0-360 deg, tilts up to +-20 deg about two axes (beam up to 28 deg off
@@ -33,7 +42,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from test_match import IMAGE, make_case, random_phantom, wrong_ids  # noqa: E402
+from match_cases import IMAGE, make_case, random_phantom, wrong_ids  # noqa: E402
 
 from carmcheck.match.matcher import match_bbs  # noqa: E402
 from carmcheck.match.phantom import default_phantom  # noqa: E402
@@ -162,11 +171,111 @@ def rendered(n_images: int, seed: int = 8) -> None:
           f"- | RMS p50 {np.median(rms):.3f} px, max {max(rms):.3f} px; detect + match CPU p50 {1000 * np.median(tot):.0f} ms, max {1000 * max(tot):.0f} ms |")
 
 
+def _decidable(case, phantom_file, Q) -> tuple[bool, str]:
+    """Whether the truth passes the matcher's own verification (given the true pose)."""
+    import math
+
+    from carmcheck.match import matcher as mm
+
+    M = len(phantom_file.bbs)
+    n_min = max(mm.MIN_BBS, math.ceil(mm.DEFAULT_MIN_FRACTION * M))
+    x, d = case["points"], case["diameters"]
+    order = np.lexsort((x[:, 1], x[:, 0]))
+    scene = mm._Scene(x[order], phantom_file.xyz_mm, phantom_file.diameters_mm, d[order], case["K_guess"], IMAGE)
+    votes = mm._size_votes(d[order], scene.D)
+    compat = mm._compat(scene, votes[0])
+    # the true pose in the file's frame (X_design = Q^T X_file), fitted to the true pairs in the
+    # matching model (K_guess's principal point), then assigned and gated as the matcher does
+    ids = [case["truth"][k] for k in order]
+    pairs = np.array([(phantom_file.index(b), j) for j, b in enumerate(ids) if b is not None])
+    R, t, f, _ = mm._refine(case["R"] @ Q.T, case["t"], float(case["K_true"][0, 0]), scene.c,
+                            scene.X[pairs[:, 0]], scene.x[pairs[:, 1]], free_f=True)
+    truth = mm._refine_hypothesis(scene, compat, R, t, mm.DEFAULT_GATE_PX, mm.DEFAULT_MIN_GATE_PX, f=f)
+    if truth is None or truth.n < n_min:
+        return False, "too few BBs"
+
+    def acceptable(f):
+        return f is not None and f.n >= n_min and f.rms <= mm.DEFAULT_MAX_RMS_PX
+
+    best, others, _, _ = mm._verify(scene, compat, truth, [], phantom_file, mm.DEFAULT_GATE_PX,
+                                    mm.DEFAULT_MIN_GATE_PX, mm.DEFAULT_AMBIGUITY_RATIO, mm.DEFAULT_MAX_RMS_PX,
+                                    acceptable)
+    if others or best is not truth:
+        return False, "a twin as good"
+    return True, ""
+
+
+def designs(n: int, seed: int = 16) -> None:
+    """The phantom-design benchmark: per design and frame, n seeded cases (module docstring)."""
+    import math
+
+    import phantom_designs as pd
+
+    from carmcheck.match.matcher import _twin_motions
+    from carmcheck.match.symmetry import SYMMETRY_TOL_MM, near_symmetries
+
+    rng0 = np.random.default_rng(seed)
+    cases_of = [
+        ("default phantom (36 BBs, 12 large)", default_phantom()),
+        ("exact helix, size-coded (32 BBs, 12 large, PDS-2 code)", pd.coded_helix()),
+        ("two-plane (2 x 22 BBs, 10 large)", pd.two_plane()),
+        ("CBCT two rings (2 x 12 BBs, 8 large)", pd.two_rings()),
+    ] + [(f"random cloud {k + 1} (32 BBs, 8 large)", random_phantom(np.random.default_rng(300 + k), name=f"cloud-{k + 1}"))
+         for k in range(3)]
+    print("| design | frame | cases | decidable | matched (of decidable) | refused: reasons | wrong ids | "
+          "CPU ms p50 / p90 / max | one-off symmetry search ms |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    total = dict(cases=0, dec=0, dec_ok=0, wrong=0, cpu=[])
+    for name, design in cases_of:
+        # the twins used to place distractors: every near-symmetry with at least a fifth of the BBs
+        M = len(design.bbs)
+        twins = near_symmetries(design.xyz_mm, tol_mm=SYMMETRY_TOL_MM, min_support=max(4, math.ceil(M / 5)))
+        for frame in range(3):
+            Q = pd.random_rotation(rng0)
+            ph = pd.in_frame(design, Q, name=design.name)
+            c0 = time.process_time()
+            _twin_motions(ph)  # the phantom's motions, once per phantom (cached)
+            one_off = 1000 * (time.process_time() - c0)
+            rng = np.random.default_rng([seed, len(name), frame])
+            cpu, reasons = [], {}
+            ok = wrong = dec = dec_ok = 0
+            for _ in range(n):
+                case = make_case(rng, design, twins=twins)
+                c0 = time.process_time()
+                res = match_bbs(case["points"], ph, case["K_guess"], diameters_px=case["diameters"], image_shape=IMAGE)
+                cpu.append(time.process_time() - c0)
+                wrong += wrong_ids(res, case["truth"])
+                ok += res.ok
+                is_dec, _ = _decidable(case, ph, Q)
+                dec += is_dec
+                dec_ok += is_dec and res.ok
+                if not res.ok:
+                    r = res.reason
+                    key = ("ambiguous (twin)" if "twin it gives" in r else "ambiguous (rival)") if r.startswith("ambiguous") \
+                        else "too few matched" if r.startswith(("only", "no pose")) else r.split(":")[0][:30]
+                    key += "" if not is_dec else " [decidable]"
+                    reasons[key] = reasons.get(key, 0) + 1
+            total["cases"] += n
+            total["dec"] += dec
+            total["dec_ok"] += dec_ok
+            total["wrong"] += wrong
+            total["cpu"] += cpu
+            ms = "%.0f / %.0f / %.0f" % tuple(1000 * np.percentile(cpu, [50, 90, 100]))
+            why = ", ".join(f"{v} {k}" for k, v in sorted(reasons.items(), key=lambda kv: -kv[1])) or "-"
+            print(f"| {name} | {frame + 1} | {n} | {dec} | {dec_ok} ({100 * dec_ok / max(dec, 1):.1f} %) | "
+                  f"{n - ok}: {why} | {wrong} | {ms} | {one_off:.0f} |", flush=True)
+    ms = "%.0f / %.0f / %.0f" % tuple(1000 * np.percentile(total["cpu"], [50, 90, 100]))
+    print(f"| all | | {total['cases']} | {total['dec']} | {total['dec_ok']} "
+          f"({100 * total['dec_ok'] / max(total['dec'], 1):.2f} %) | | {total['wrong']} | {ms} | |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="100 cases per main scenario")
     ap.add_argument("--fleet", type=int, default=0, metavar="N",
                     help="also render N sample-fleet images and run the real detector before matching")
+    ap.add_argument("--designs", type=int, default=0, metavar="N",
+                    help="only the phantom-design benchmark, N cases per design and frame")
     ap.add_argument("--rendered", type=int, default=0, metavar="N",
                     help="also render N tilted, distorted images with distractors and detect before matching")
     args = ap.parse_args()
@@ -179,6 +288,10 @@ def main() -> None:
     match_bbs(warm["points"], default, warm["K_guess"], diameters_px=warm["diameters"], image_shape=IMAGE)
     print(f"numpy {np.__version__}, python {sys.version.split()[0]}, load {os.getloadavg()[0]:.1f}")
     print()
+    if args.designs:
+        designs(args.designs)
+        print(f"\nload {os.getloadavg()[0]:.1f} at the end")
+        return
     print("| scenario | cases | ok | refused | wrong ids | BBs matched | CPU ms p50/p90/max | wall ms p50/p90/max | hypotheses p50/max |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     scenario("default phantom, full difficulty", default, n, 1)

@@ -144,12 +144,13 @@ def random_rotation(rng) -> np.ndarray:
     ])
 
 
-def in_frame(ph: Phantom, Q: np.ndarray, *, views: bool = True, name: str | None = None) -> Phantom:
-    """The same phantom in another file frame: coordinates (and declared beams) rotated by Q;
-    ``views`` declares the conventions' AP/LAT beams as seen in the new frame."""
+def in_frame(ph: Phantom, Q: np.ndarray, *, shift_mm=(0.0, 0.0, 0.0), views: bool = True,
+             name: str | None = None) -> Phantom:
+    """The same phantom in another file frame: coordinates ``Q X + shift_mm`` (and the declared
+    beams ``Q b``); ``views`` declares the conventions' AP/LAT beams as seen in the new frame."""
     bbs = [
-        BB(id=b.id, xyz_mm=tuple(float(v) for v in Q @ np.array(b.xyz_mm)), diameter_mm=b.diameter_mm,
-           material=b.material)
+        BB(id=b.id, xyz_mm=tuple(float(v) for v in Q @ np.array(b.xyz_mm) + np.asarray(shift_mm, float)),
+           diameter_mm=b.diameter_mm, material=b.material)
         for b in ph.bbs
     ]
     vw = {v: ViewBeam(beam=tuple(float(c) for c in Q @ np.array(b))) for v, b in BEAMS.items()} if views else None

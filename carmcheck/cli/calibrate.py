@@ -200,10 +200,11 @@ def calibrate_command(
     from carmcheck.geometry.calibrate import calibrate_view
     from carmcheck.cli.output import notice, progress
     from carmcheck.qa.ingest import ingest_image
-    from carmcheck.match.phantom import default_phantom, load_phantom
+    from carmcheck.cli.phantom import load_phantom_file
     from carmcheck.store.registry import Registry
 
-    phantom = load_phantom(phantom_file) if phantom_file is not None else default_phantom()
+    # a coplanar phantom is handled below: several tilted images per view, or a refusal
+    phantom = load_phantom_file(phantom_file, notices=False)
     jobs: list[tuple[Path, str | None]] = []
     for p in expand_inputs(list(files or [])):
         jobs.append((p, None))

@@ -75,7 +75,7 @@ def detect_command(
     from carmcheck.cli.detect_models import DetectedBB, DetectOutput, MatchSummary, RejectedBlob
     from carmcheck.cli.output import console, emit_json, notice
     from carmcheck.errors import AnalysisError
-    from carmcheck.match.phantom import MIN_BBS, default_phantom, load_phantom
+    from carmcheck.match.phantom import MIN_BBS
 
     if polarity not in ("auto", "dark", "bright"):
         raise _bad("--polarity", f"{polarity!r} is not allowed; valid: auto, dark, bright")
@@ -92,7 +92,9 @@ def detect_command(
     from carmcheck.image.load import DEFAULT_SID_MM, approximate_K, load_image
     from carmcheck.qa.ingest import diameter_range_px
 
-    ph = load_phantom(phantom_file) if phantom_file is not None else default_phantom()
+    from carmcheck.cli.phantom import load_phantom_file
+
+    ph = load_phantom_file(phantom_file)
     loaded = load_image(image, frame=frame)
     meta = loaded.meta
     K = approximate_K(meta, pixel_spacing_mm=pixel_spacing)

@@ -647,7 +647,8 @@ def calibrate_view(
     coplanar = [p[2] < 1e-3 for p in planes]
     if len(obs) == 1 and coplanar[0]:
         raise InputError(
-            f"the {label}view has one image of coplanar BBs: the intrinsics are not observable",
+            f"the {label}view has one image of coplanar BBs: the intrinsics are not observable "
+            "(calibration needs depth)",
             hint="take several images at different tilts, or use a 3D phantom",
         )
 

@@ -73,8 +73,13 @@ TWIN_FRACTION = 0.5
 #: half-width (natural log) of the magnification window a size class may take: BB depth spread
 #: across the phantom (about +-12 % at 650 mm), f error and diameter measurement error
 _SIZE_LOG_TOL = math.log(1.3)
+#: a pose must put each BB of its minimal set within this factor of the depth at which the BB
+#: casts a shadow of its detection's size (f D / d): detector bias and f_guess error cancel in
+#: part (both scale the P3P depths too); the factor leaves room for a diameter bias of 50 %
+_DEPTH_LOG_TOL = math.log(1.6)
 _MAX_HYPOTHESES = 60_000  # phantom-triple pairings tried before giving up
 _BATCH = 4000
+_ALTERNATION_LM_ITERS = 6
 
 
 class MatchResult(BaseModel):
@@ -702,8 +707,11 @@ def _refine_hypothesis(scene, compat, R, t, gate_px, min_gate_px, *, iters: int 
         pairs, dist, valid = _assign(scene, compat, R, t, f, gate, size_scale)
         if pairs.shape[0] < 4:
             return None
+        # a few LM steps per assignment: the next assignment changes the problem anyway, and the
+        # final pose below is iterated to convergence
         R, t, f, r = _refine(
-            R, t, f, scene.c, scene.X[pairs[:, 0]], scene.x[pairs[:, 1]], free_f=pairs.shape[0] >= 8
+            R, t, f, scene.c, scene.X[pairs[:, 0]], scene.x[pairs[:, 1]], free_f=pairs.shape[0] >= 8,
+            iters=_ALTERNATION_LM_ITERS,
         )
         if not (math.isfinite(f) and f > 0):
             return None
@@ -778,6 +786,20 @@ def _contradictions(scene, compat, fit: _Fit, gate_px: float) -> int:
     d = np.hypot(uv[bi, 0][:, None] - scene.x[dj, 0][None], uv[bi, 1][:, None] - scene.x[dj, 1][None])
     clash = (d <= gate_px) & ~compat[dj][:, bi].T
     return int(clash.any(axis=0).sum())
+
+
+def _coarse_clashes(scene, compat, R, t, fit: _Fit) -> int:
+    """Detections explained by ``fit`` on which pose (R, t) puts, within the coarse gate, a BB
+    of a size they cannot be (a cheap test before refining a rival)."""
+    uv, _ = scene.project(R, t)
+    near = scene.nearest(uv)
+    has = near >= 0
+    d = np.hypot(*(uv[has] - scene.x[near[has]]).T)
+    bb, det = np.nonzero(has)[0][d <= scene.g_coarse], near[has][d <= scene.g_coarse]
+    mine = np.zeros(scene.N, bool)
+    mine[fit.pairs[:, 1]] = True
+    clash = mine[det] & ~compat[det, bb]
+    return int(np.unique(det[clash]).size)
 
 
 def _twin_screen(fit: _Fit, g: Motion, compat: np.ndarray, n_like: int) -> tuple[int, int]:
@@ -937,17 +959,24 @@ def match_bbs(
         """P3P + scoring over the triples' phantom pairings; returns the hypotheses tried."""
         nonlocal pool
         used = 0
-        queue_X, queue_j = [], []
+        queue_X, queue_j, queue_z = [], [], []
         queued = 0
 
         def flush():
-            nonlocal pool, queue_X, queue_j, queued
+            nonlocal pool, queue_X, queue_j, queue_z, queued
             if not queued:
                 return None
             Xb = np.concatenate(queue_X)
             jb = np.concatenate(queue_j)
-            queue_X, queue_j, queued = [], [], 0
-            R, t, _ = p3p(Xb, jb)
+            zb = np.concatenate(queue_z) if scene.d is not None else None
+            queue_X, queue_j, queue_z, queued = [], [], [], 0
+            R, t, prob = p3p(Xb, jb)
+            if zb is not None and R.shape[0]:
+                # the depth each of the three BBs must have to cast a shadow of its detection's size
+                z = np.einsum("sj,skj->sk", R[:, 2, :], Xb[prob]) + t[:, 2:3]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    keep = np.all(np.abs(np.log(z / zb[prob])) <= _DEPTH_LOG_TOL, axis=1)
+                R, t = R[keep], t[keep]
             if R.shape[0] == 0:
                 return None
             if R.shape[0] > 256:
@@ -973,6 +1002,8 @@ def match_bbs(
             enumerated.add(tri)
             queue_X.append(scene.X[ph])
             queue_j.append(np.broadcast_to(scene.rays[list(tri)], (ph.shape[0], 3, 3)))
+            if scene.d is not None:
+                queue_z.append(scene.f0 * scene.D[ph] / scene.d[list(tri)])
             queued += ph.shape[0]
             used += ph.shape[0]
             if queued >= _BATCH:
@@ -983,10 +1014,15 @@ def match_bbs(
     refined: dict[int, _Fit | None] = {}
 
     def refine_pool(compat, limit=4, exclude=None, min_count=4):
-        """Refine the best distinct hypotheses of the pool (cached); returns the fits."""
+        """Refine the best distinct hypotheses of the pool (cached); returns the fits.
+
+        With ``exclude`` (the answer), the first ``limit`` hypotheses distinct from it are the
+        rivals; those whose sizes the answer's detections refute are not refined.
+        """
         fits: list[_Fit] = []
+        examined = 0
         for score, count, R, t, serial in list(pool):
-            if len(fits) >= limit or count < min_count:
+            if len(fits) >= limit or examined >= limit or count < min_count:
                 break
             if serial not in refined:
                 _, _, near = _score(scene, compat, R[None], t[None], scene.g_coarse)
@@ -995,6 +1031,10 @@ def match_bbs(
                     continue
                 if exclude is not None and len(key & exclude.key()) >= 0.5 * len(key):
                     continue
+                if exclude is not None:
+                    examined += 1
+                    if _coarse_clashes(scene, compat, R, t, exclude) > SIZE_REFUTES:
+                        continue  # puts BBs of another size on the answer's detections: refuted
                 refined[serial] = _refine_hypothesis(scene, compat, R, t, gate_px, min_gate_px)
             fit = refined[serial]
             if fit is None:
@@ -1092,10 +1132,10 @@ def match_bbs(
 def symmetric_under(phantom: Phantom) -> Motion | None:
     """A motion other than the identity putting every BB on a BB of its own size within
     SYMMETRY_TOL_MM, if the phantom has one (then no image can tell its twins apart)."""
-    for g in near_symmetries(phantom.xyz_mm, tol_mm=SYMMETRY_TOL_MM, min_support=len(phantom.bbs)):
-        if g.size_breaks(phantom.diameters_mm) == 0:
-            return g
-    return None
+    keep = [g for g in near_symmetries(phantom.xyz_mm, tol_mm=SYMMETRY_TOL_MM, min_support=len(phantom.bbs))
+            if g.size_breaks(phantom.diameters_mm) == 0]
+    # the smallest rotation names the symmetry best (a 4-fold axis, not its 2-fold subgroup)
+    return min(keep, key=lambda g: float(np.trace(-g.R)), default=None)
 
 
 def _symmetric_reason(phantom: Phantom, g: Motion) -> tuple[str, str]:
@@ -1104,7 +1144,7 @@ def _symmetric_reason(phantom: Phantom, g: Motion) -> tuple[str, str]:
     return (
         f"phantom {phantom.name!r} is symmetric: a {sym.label()} puts every BB on a BB of its size "
         f"({a} on {b}, ...), so no image can tell the two assignments apart",
-        "use a phantom without this symmetry, or give its BBs different sizes (carmcheck phantom validate FILE)",
+        "use a phantom without this symmetry, or give its BBs different sizes (docs/phantom.md)",
     )
 
 
@@ -1166,7 +1206,24 @@ def _verify(scene, compat, best, rivals, phantom, gate_px, min_gate_px, ratio, m
             continue
         others.append(f)
     others.sort(key=lambda f: (f.n - f.k, -f.rms), reverse=True)
+    for f in others:
+        if f.motion is None:
+            f.motion = _which_motion(best, f, motions)
     return best, others, n_twins, n_refuted
+
+
+def _which_motion(best: _Fit, rival: _Fit, motions: list[Motion]) -> Motion | None:
+    """The phantom motion relating a rival found by the search to the answer, if one does: on
+    the detections both explain, the motion puts the rival's BB on the answer's."""
+    mine = {int(j): int(i) for i, j in best.pairs}
+    shared = [(int(i), mine[int(j)]) for i, j in rival.pairs if int(j) in mine]
+    if not shared:
+        return None
+    src, dst = np.array(shared).T
+    for g in motions:
+        if np.mean(g.perm[src] == dst) >= 0.8:
+            return g
+    return None
 
 
 def _nearest_view(phantom: Phantom, R: np.ndarray) -> tuple[str | None, float]:
@@ -1254,7 +1311,8 @@ def _result(scene, phantom, perm, K, fit, others, tried, n_min, max_rms_px, gate
         )
         hint = "the phantom looks symmetric in this view: check the phantom file or tilt the phantom"
     elif view_hint is not None and view is not None and view != view_hint:
-        reason = f"the detections match phantom {phantom.name!r} in a {view} view, not the {view_hint} view given"
+        article = "an" if view == "AP" else "a"
+        reason = f"the detections match phantom {phantom.name!r} in {article} {view} view, not the {view_hint} view given"
         hint = f"check the view (--view) or the image's positioner angle; {fit.n} BBs matched as {view}"
     if reason is not None:
         return MatchResult(ok=False, reason=reason, hint=hint, ids=[None] * N, matched=0, **common)

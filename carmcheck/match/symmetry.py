@@ -191,10 +191,18 @@ def near_symmetries(X_mm: np.ndarray, *, tol_mm: float = SYMMETRY_TOL_MM, min_su
         per ``(X_mm, tol_mm, min_support)``.
     """
     X = np.ascontiguousarray(X_mm, dtype=float)
-    key = (X.tobytes(), X.shape, float(tol_mm), int(min_support))
+    # the motions are a property of the BBs' distances: the same phantom in another file frame
+    # (X' = Q X + s) has the same ones, conjugated, so the cache is keyed on the distances
+    D = np.sqrt(((X[:, None, :] - X[None, :, :]) ** 2).sum(axis=2))
+    key = (np.round(D, 4).tobytes(), X.shape, float(tol_mm), int(min_support))
     hit = _CACHE.get(key)
     if hit is not None:
-        return hit
+        X0, motions = hit
+        if np.array_equal(X0, X):
+            return motions
+        Q, s = kabsch(X0, X)
+        if np.abs(X0 @ Q.T + s - X).max() <= 1e-6:
+            return [_conjugate(g, Q, s) for g in motions]
     k_min = max(3, int(min_support))
     M = len(X)
     found: list[Motion] = []
@@ -203,8 +211,14 @@ def near_symmetries(X_mm: np.ndarray, *, tol_mm: float = SYMMETRY_TOL_MM, min_su
     out = sorted(found, key=lambda g: (-g.support, float(np.sum(g.err_mm[g.perm >= 0]))))
     if len(_CACHE) > 16:
         _CACHE.clear()
-    _CACHE[key] = out
+    _CACHE[key] = (X.copy(), out)
     return out
+
+
+def _conjugate(g: Motion, Q: np.ndarray, s: np.ndarray) -> Motion:
+    """The motion ``g`` seen in the frame ``X' = Q X + s``: ``X' -> Q (R Q^T (X' - s) + t) + s``."""
+    R = Q @ g.R @ Q.T
+    return Motion(R, Q @ g.t + s - R @ s, g.perm, g.err_mm)
 
 
 def _search(X: np.ndarray, tol: float, k_min: int) -> list[Motion]:
