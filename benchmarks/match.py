@@ -5,6 +5,7 @@ Run from the repository root::
     python benchmarks/match.py                 # 500 cases per main scenario (several minutes loaded)
     python benchmarks/match.py --quick         # 100 cases per main scenario
     python benchmarks/match.py --designs 120   # phantom designs, 120 cases per design and frame
+    python benchmarks/match.py --residuals     # residuals of correct matches (the 1.5 px limit)
 
 The design benchmark (``--designs N``) images the default phantom, an exact helix with size coding,
 a two-plane phantom, a CBCT-style two-ring phantom and random clouds, each handed to the matcher in
@@ -211,6 +212,7 @@ def designs(n: int, seed: int = 16) -> None:
 
     import phantom_designs as pd
 
+    from carmcheck.match import symmetry
     from carmcheck.match.matcher import _twin_motions
     from carmcheck.match.symmetry import SYMMETRY_TOL_MM, near_symmetries
 
@@ -233,6 +235,7 @@ def designs(n: int, seed: int = 16) -> None:
         for frame in range(3):
             Q = pd.random_rotation(rng0)
             ph = pd.in_frame(design, Q, name=design.name)
+            symmetry._CACHE.clear()  # time the one-off search afresh (a new frame reuses it)
             c0 = time.process_time()
             _twin_motions(ph)  # the phantom's motions, once per phantom (cached)
             one_off = 1000 * (time.process_time() - c0)
@@ -269,11 +272,40 @@ def designs(n: int, seed: int = 16) -> None:
           f"({100 * total['dec_ok'] / max(total['dec'], 1):.2f} %) | | {total['wrong']} | {ms} | |")
 
 
+def residuals(n: int = 30, seed: int = 21) -> None:
+    """RMS residual (pose and f fitted, and with K_guess held) of correct matches, n seeded cases
+    per condition: the figures behind the 1.5 px limit (docs/matching.md)."""
+    ph = default_phantom()
+    print("| condition | cases | accepted | wrong ids | rms_px p50 / max | rms_px_fixed_k p50 / max |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    conditions = [
+        ("full difficulty", {}),
+        ("pincushion ~8 px at the corner (k1 = 0.5)", dict(k1=0.5)),
+        ("pincushion ~16 px (k1 = 1.0)", dict(k1=1.0)),
+        ("pincushion ~30 px (k1 = 1.9)", dict(k1=1.9)),
+        ("f_guess 10 % off", dict(f_err=0.10)),
+    ]
+    for name, kw in conditions:
+        rng = np.random.default_rng(seed)
+        rms, fixed, ok, wrong = [], [], 0, 0
+        for _ in range(n):
+            case = make_case(rng, ph, **kw)
+            res = match_bbs(case["points"], ph, case["K_guess"], diameters_px=case["diameters"], image_shape=IMAGE)
+            wrong += wrong_ids(res, case["truth"])
+            if res.ok:
+                ok += 1
+                rms.append(res.rms_px)
+                fixed.append(res.rms_px_fixed_k)
+        pm = lambda v: f"{np.median(v):.2f} / {max(v):.2f}" if v else "-"  # noqa: E731
+        print(f"| {name} | {n} | {ok} | {wrong} | {pm(rms)} | {pm(fixed)} |", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="100 cases per main scenario")
     ap.add_argument("--fleet", type=int, default=0, metavar="N",
                     help="also render N sample-fleet images and run the real detector before matching")
+    ap.add_argument("--residuals", action="store_true", help="only the residuals of correct matches")
     ap.add_argument("--designs", type=int, default=0, metavar="N",
                     help="only the phantom-design benchmark, N cases per design and frame")
     ap.add_argument("--rendered", type=int, default=0, metavar="N",
@@ -288,6 +320,9 @@ def main() -> None:
     match_bbs(warm["points"], default, warm["K_guess"], diameters_px=warm["diameters"], image_shape=IMAGE)
     print(f"numpy {np.__version__}, python {sys.version.split()[0]}, load {os.getloadavg()[0]:.1f}")
     print()
+    if args.residuals:
+        residuals()
+        return
     if args.designs:
         designs(args.designs)
         print(f"\nload {os.getloadavg()[0]:.1f} at the end")

@@ -337,7 +337,54 @@ def build_bad_files(root: Path) -> dict[str, Path]:
         prev = k
     laughs += f"name: bomb\nbbs: *{prev}\n"
     f["ph_bomb"] = ph_file("phantom_bomb.yaml", laughs)
+    # two BBs closer than their radii (4 mm balls 0.52 mm apart)
+    overlap = json.loads(json.dumps(d))
+    overlap["bbs"][7]["xyz_mm"] = [v + 0.3 for v in overlap["bbs"][2]["xyz_mm"]]
+    f["ph_overlap"] = ph_file("phantom_overlap.json", overlap)
+    # symmetric with its sizes: a random half and its copy turned 180 deg about z
+    half = d["bbs"][::2]
+    sym = {"name": "symmetric", "bbs": [
+        {"id": f"{b['id']}{side}", "xyz_mm": [s * b["xyz_mm"][0], s * b["xyz_mm"][1], b["xyz_mm"][2]],
+         "diameter_mm": b["diameter_mm"]}
+        for b in half for side, s in (("a", 1), ("b", -1))]}
+    f["ph_symmetric"] = ph_file("phantom_symmetric.json", sym)
+    f.update(planar_pair(root))
     return f
+
+
+def planar_pair(root: Path) -> dict[str, Path]:
+    """A coplanar phantom (30 BBs on a plate turned 45 deg about y, no declared views) and one
+    rendered AP and one LAT image of it (serial PLN0001), 1024 x 1024 DICOM."""
+    from datetime import datetime
+
+    from carmcheck.geometry.projection import intrinsics, rotation_y
+    from carmcheck.match.phantom import BB, Phantom
+    from carmcheck.synth.export import AcquisitionTags, write_image
+    from carmcheck.synth.fleet import NOMINAL_F_PX, view_pose
+    from carmcheck.synth.render import RenderSettings, render
+
+    rng = np.random.default_rng(45)
+    pts: list[np.ndarray] = []
+    while len(pts) < 30:
+        p = np.array([*rng.uniform(-45, 45, 2), 0.0])
+        if np.hypot(*p[:2]) <= 50 and all(np.linalg.norm(p - q) >= 13 for q in pts):
+            pts.append(p)
+    plate = rotation_y(np.pi / 4)
+    ph = Phantom(name="plate", bbs=[
+        BB(id=f"P{k + 1:02d}", xyz_mm=tuple(float(v) for v in plate @ p), diameter_mm=4.0 if k % 4 == 0 else 2.0)
+        for k, p in enumerate(pts)])
+    out = {"ph_coplanar": root / "phantom_plate.json"}
+    out["ph_coplanar"].write_text(ph.model_dump_json())
+    for k, view in enumerate(("AP", "LAT")):
+        K = intrinsics(NOMINAL_F_PX[view], 511.5, 511.5)
+        R, t = view_pose(view, source_iso_mm=650.0)
+        r = render(ph, K, R, t, settings=RenderSettings(), rng=np.random.default_rng(46 + k))
+        meta = AcquisitionTags(serial="PLN0001", view=view, sid_mm=round(float(K[0, 0]) * 0.21, 2),
+                               source_patient_mm=650.0, acquired_at=datetime(2025, 6, 3, 9, 0, k),
+                               shutter_centre_px=r.truth.field_centre_px, shutter_radius_px=490.0,
+                               instance_number=k + 1)
+        out[f"planar_{view.lower()}"] = write_image(root / f"plate_{view}.dcm", r.image, fmt="dicom", meta=meta)
+    return out
 
 
 # ---- registries -----------------------------------------------------------------------------

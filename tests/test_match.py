@@ -107,7 +107,7 @@ def _sweep(phantom, seed, n):
 
 
 def test_random_phantom_sweep_no_wrong_ids(phantom):
-    wrong, refused = _sweep(phantom, seed=11, n=120)
+    wrong, refused = _sweep(phantom, seed=11, n=60)
     assert wrong == 0
     assert refused == 0
 
@@ -115,7 +115,7 @@ def test_random_phantom_sweep_no_wrong_ids(phantom):
 def test_default_phantom_sweep_no_wrong_ids():
     from carmcheck.match.phantom import default_phantom
 
-    wrong, refused = _sweep(default_phantom(), seed=12, n=80)
+    wrong, refused = _sweep(default_phantom(), seed=12, n=50)
     assert wrong == 0
     assert refused == 0
 

@@ -134,6 +134,14 @@ def _bad_cases():
     neg["bbs"][9]["diameter_mm"] = -2.0
     few = json.loads(json.dumps(d))
     few["bbs"] = few["bbs"][:5]
+    overlap = json.loads(json.dumps(d))
+    overlap["bbs"][7]["xyz_mm"] = [v + 0.3 for v in overlap["bbs"][2]["xyz_mm"]]
+    ap_only = json.loads(json.dumps(d))
+    ap_only["views"] = {"AP": {"beam": [0, 0, 1]}}
+    close = json.loads(json.dumps(d))
+    close["views"] = {"AP": {"beam": [0, 0, 1]}, "LAT": {"beam": [0, 0.17, 1]}}
+    zero_beam = json.loads(json.dumps(d))
+    zero_beam["views"] = {"AP": {"beam": [0, 0, 0]}, "LAT": {"beam": [1, 0, 0]}}
     return {
         "duplicate": (dup, "BB #6 (id 'L03'), field 'id': duplicate of the id of BB #3"),
         "nan": (nan, "BB #4 (id 'L04'), field 'xyz_mm': coordinates must be finite numbers"),
@@ -141,6 +149,12 @@ def _bad_cases():
         "zero": (zero, "BB #5 (id 'L05'), field 'diameter_mm': must be a positive number of millimetres"),
         "negative": (neg, "BB #10 (id 'L10'), field 'diameter_mm': must be a positive number of millimetres"),
         "few": (few, "field 'bbs': has 5 BBs; at least 6 are needed"),
+        "overlap": (overlap, "BB #8 (id 'L08'), field 'xyz_mm': 0.52 mm from BB #3 (id 'L03'), closer than "
+                             "their radii (4.00 mm together): the balls would overlap"),
+        "one view": (ap_only, "field 'views': declares AP; declare the beams of both AP and LAT"),
+        "views alike": (close, "field 'views': the AP and LAT beams are 10 degrees apart; at least 45 are "
+                               "needed to tell the views apart"),
+        "zero beam": (zero_beam, "field 'views.AP.beam': must be a finite, non-zero direction [x, y, z]"),
     }
 
 
@@ -162,6 +176,11 @@ def test_validate_default_phantom_and_yaml(tmp_path):
     res = runner.invoke(app, ["phantom", "validate", str(default_phantom_path())])
     assert res.exit_code == 0, res.stderr
     assert res.stdout.startswith("valid: 36 BBs (12 x 4 mm, 24 x 2 mm), non-coplanar, extent ")
+    assert res.stdout.splitlines()[1:] == [
+        "views: AP beam (0, 0, 1), LAT beam (1, 0, 0)",
+        "symmetries (every BB on a BB within 0.5 mm): none",
+        "near-symmetries (at least 75 % of the BBs on BBs within 0.5 mm): none",
+    ]
     assert res.stderr == ""
     import yaml
 
@@ -206,9 +225,82 @@ def test_show_table_and_json():
     for bb in default_phantom().bbs:
         assert f" {bb.id} " in res.stdout
     assert "carmcheck-default: 36 BBs (12 x 4 mm, 24 x 2 mm)" in res.stdout
+    assert "views: AP beam (0, 0, 1), LAT beam (1, 0, 0)" in res.stdout
+    assert "symmetries (every BB on a BB within 0.5 mm): none" in res.stdout
     res = runner.invoke(app, ["phantom", "show", "--json"])
     assert res.exit_code == 0
-    assert Phantom.model_validate_json(res.stdout) == default_phantom()
+    data = json.loads(res.stdout)
+    assert data.pop("symmetries") == {"tol_mm": 0.5, "with_sizes": [], "geometry_only": [], "near_fraction": 0.75,
+                                      "near": []}
+    assert Phantom.model_validate(data) == default_phantom()
+
+
+# --- views, symmetries ---------------------------------------------------------------------------
+
+
+def test_declared_views_and_the_hash():
+    d = _default_dict()
+    d["views"] = {"AP": {"beam": [0, 2, 0]}, "LAT": {"beam": [-1, 0, 0]}}
+    ph = parse_phantom(json.dumps(d), fmt="json")
+    assert np.allclose(ph.beam("AP"), [0, 1, 0]) and np.allclose(ph.beam("LAT"), [-1, 0, 0])
+    # the beams label the views of the same BBs: the registry's hash of the geometry stays
+    assert ph.sha256() == default_phantom().sha256() and ph != default_phantom()
+    del d["views"]
+    assert parse_phantom(json.dumps(d), fmt="json").beam("AP") is None
+
+
+def _designed(tmp_path, ph) -> Path:
+    p = tmp_path / f"{ph.name}.json"
+    p.write_text(ph.model_dump_json())
+    return p
+
+
+def test_validate_warns_when_only_the_sizes_break_a_symmetry(tmp_path):
+    import phantom_designs as pd
+
+    path = _designed(tmp_path, pd.helix_4_large())
+    res = runner.invoke(app, ["phantom", "validate", str(path)])
+    assert res.exit_code == 0, res.stderr
+    assert res.stdout.splitlines()[1:] == [
+        "views: not declared (the view of an image comes from its tags or --view)",
+        "symmetry of the positions within 0.5 mm, broken by the sizes: 2-fold axis (1.00, 0.00, 0.00) through "
+        "(0.0, 0.0, 0.0) mm (8 of 32 BBs land on a BB of another size)",
+        "near-symmetries (at least 75 % of the BBs on BBs within 0.5 mm): 32; the largest, a 22.5 deg screw about "
+        "(0.00, 0.00, -1.00) through (0.0, 0.0, 0.0) mm, 3.0 mm along it, puts 31 of 32 BBs on BBs, 8 of them "
+        "on a BB of another size",
+    ]
+    assert res.stderr.splitlines() == [
+        f"carmcheck: warning: {path}: phantom 'helix-4-large': only the BB sizes break its symmetry, a 2-fold "
+        "rotation (180 deg) about (1.00, 0.00, 0.00) through (0.0, 0.0, 0.0) mm: every view relies on the BBs "
+        "it moves onto a BB of another size being visible (8 of them: H03, H05, H10, H13, H20, H23, ...)",
+        f"carmcheck: warning: {path}: phantom 'helix-4-large': only the BB sizes break 32 near-symmetries, the "
+        "largest a 22.5 deg screw about (0.00, 0.00, -1.00) through (0.0, 0.0, 0.0) mm, 3.0 mm along it "
+        "putting 31 of its 32 BBs on BBs: every view relies on the BBs it moves onto a BB of another size being "
+        "visible (8 of them: H03, H04, H10, H11, H20, H21, ...)",
+    ]
+    res = runner.invoke(app, ["phantom", "validate", "--json", str(path)])
+    assert res.exit_code == 0
+    out = json.loads(res.stdout)
+    assert out["valid"] and out["bbs"] == 32 and out["views"] is None and len(out["warnings"]) == 2
+    sym = out["symmetries"]["geometry_only"]
+    assert [(s["kind"], s["order"], s["mapped"], s["size_breaks"]) for s in sym] == [("rotation", 2, 32, 8)]
+
+
+def test_a_phantom_symmetric_with_its_sizes_is_refused(tmp_path):
+    from match_cases import symmetric_phantom
+
+    path = _designed(tmp_path, symmetric_phantom(np.random.default_rng(5)))
+    for cmd in (["phantom", "validate", str(path)], ["phantom", "show", str(path)]):
+        res = runner.invoke(app, cmd)
+        assert res.exit_code == 3 and res.stdout == ""
+        assert res.stderr.startswith(
+            f"carmcheck: error: phantom file {path}: phantom 'symmetric-z' is symmetric: a 2-fold rotation (180 "
+            "deg) about (0.00, 0.00, 1.00) through (0.0, 0.0, "
+        )
+        assert res.stderr.endswith(
+            "mm puts every BB on a BB of its size (B01a on B01b, ...), so no image can tell the two assignments "
+            "apart; use a phantom without this symmetry, or give its BBs different sizes (docs/phantom.md)\n"
+        )
 
 
 # --- fuzz: only a Phantom or an InputError ------------------------------------------------------

@@ -229,8 +229,8 @@ def _overlap(bbs: list[BB]) -> str | None:
         return None
     i, j = (int(v) for v in bad[np.lexsort((bad[:, 0], bad[:, 1]))[0]])
     return (
-        f"BB #{j + 1} (id {bbs[j].id!r}) is {D[i, j]:.2f} mm from BB #{i + 1} (id {bbs[i].id!r}), "
-        f"closer than their radii ({lim[i, j]:.2f} mm): two steel balls cannot overlap"
+        f"BB #{j + 1} (id {bbs[j].id!r}), field 'xyz_mm': {D[i, j]:.2f} mm from BB #{i + 1} "
+        f"(id {bbs[i].id!r}), closer than their radii ({lim[i, j]:.2f} mm together): the balls would overlap"
     )
 
 
