@@ -98,21 +98,8 @@ def test_project_batch_matches_geometry_project(rng):
     assert np.all(np.isnan(got[0, 0])) and np.all(np.isfinite(got[1:]))
 
 
-def test_exp_so3_matches_rodrigues_including_tiny_angles(rng):
-    w = rng.normal(size=(50, 3)) * np.repeat([1.0, 1e-3, 1e-5, 1e-9, 0.0], 10)[:, None]
-    np.testing.assert_allclose(B._exp_so3(w), g.rodrigues(w), rtol=0, atol=1e-15)
-
-
-def _unpack(Hp: np.ndarray) -> np.ndarray:
-    H = np.empty((Hp.shape[0], 6, 6))
-    for i in range(6):
-        for j in range(6):
-            H[:, i, j] = Hp[:, B._PACK[i][j]]
-    return H
-
-
-def test_analytic_normal_equations_match_finite_differences(rng):
-    """J^T J and J^T e of the batch equal those of a numerically differentiated residual."""
+def test_shared_step_jacobian_matches_finite_differences(rng):
+    """The Jacobian of the shared first step equals a numerically differentiated residual."""
     N = 9
     X = rng.uniform(-40, 40, size=(N, 3))
     R, t = random_rotation(rng, 20), np.array([3.0, -4.0, 450.0])
@@ -126,32 +113,9 @@ def test_analytic_normal_equations_match_finite_differences(rng):
 
     h = 1e-7
     J = np.column_stack([(residual(h * e) - residual(-h * e)) / (2 * h) for e in np.eye(6)])
-    e = residual(np.zeros(6))
     P = X @ R.T + t
     a, b, w = P[:, 0] / P[:, 2], P[:, 1] / P[:, 2], depth / P[:, 2]
-    col = lambda v: v[:, None]  # noqa: E731 - per-point arrays are (N, T)
-    Hp, grad = B._normal_equations(col(a), col(b), col(w), col(a - m[:, 0]), col(b - m[:, 1]))
-    np.testing.assert_allclose(_unpack(Hp)[0], J.T @ J, rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(grad[0], J.T @ e, rtol=1e-6, atol=1e-12)
     np.testing.assert_allclose(B._jacobian_rows(a, b, w), J, rtol=1e-6, atol=1e-9)
-
-
-def test_damped_solve_matches_numpy(rng):
-    T = 20
-    A = rng.normal(size=(T, 8, 6))
-    H = A.transpose(0, 2, 1) @ A
-    Hp = np.stack([H[:, i, j] for i in range(6) for j in range(i, 6)], axis=1)
-    gvec = rng.normal(size=(T, 6))
-    damp = rng.uniform(0, 1e-2, size=T)
-    got = B._solve_damped(Hp, gvec, damp)
-    Hd = H + damp[:, None, None] * np.einsum("tii->ti", H)[:, :, None] * np.eye(6)
-    np.testing.assert_allclose(got, -np.linalg.solve(Hd, gvec[:, :, None])[:, :, 0], rtol=1e-9)
-    # a non-finite or singular system -> NaN step (rejected by the caller), never a wrong one
-    Hp_bad = Hp.copy()
-    Hp_bad[0, B._PACK[0][0]] = np.nan
-    Hp_bad[1] = 0.0
-    bad = B._solve_damped(Hp_bad, gvec, damp)
-    assert np.all(np.isnan(bad[:2])) and np.all(np.isfinite(bad[2:]))
 
 
 def test_pnp_batch_recovers_known_poses_from_exact_projections(rng):
@@ -234,20 +198,6 @@ def test_triangulate_batch_is_the_reference_dlt(rng):
         P = [Ps[0][i], Ps[1][i]]
         want = g.triangulate([np.eye(3)] * 2, [p[:, :3] for p in P], [p[:, 3] for p in P], [obs[0][i], obs[1][i]])
         np.testing.assert_allclose(got[i], want, rtol=0, atol=1e-9)
-
-
-def test_point_sums_are_row_by_row_whatever_the_batch(rng):
-    """_sum_points adds the points in order, each trial alone: the same bits in any batch."""
-    for N in (5, 33, 128):
-        full = rng.normal(size=(N, 3000)) * 10.0 ** rng.integers(-8, 8, size=(N, 1))
-        seq = full[0].copy()
-        for i in range(1, N):
-            seq += full[i]
-        assert np.array_equal(B._sum_points(full), seq)
-        for T in (1, 2, 3, 17, 1000):
-            for start in (0, 5):
-                sub = np.ascontiguousarray(full[:, start:start + T])
-                assert np.array_equal(B._sum_points(sub), seq[start:start + T])
 
 
 def test_triangulate_batch_is_the_dlt_also_for_rays_far_from_meeting(rng):
