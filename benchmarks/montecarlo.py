@@ -1,54 +1,82 @@
-"""Monte Carlo benchmark: the batched numpy engine beside the per-trial OpenCV reference.
+"""Monte Carlo benchmark: the whole ``simulate`` process beside the per-trial OpenCV loop, in one run.
 
-Run from the repository root::
+Run from the repository root (carmcheck installed in the active environment)::
 
-    python benchmarks/montecarlo.py            # full run (a few minutes on a loaded machine)
-    python benchmarks/montecarlo.py --quick    # smaller reference sample, shorter scaling sweeps
+    python benchmarks/montecarlo.py            # about a minute on a quiet machine
+    python benchmarks/montecarlo.py --quick    # fewer repetitions and reference trials
 
-Both engines run in this one process, single-threaded (OMP/OPENBLAS/MKL threads = 1, set below
-before numpy is imported), on the same inputs and the same random draws. Printed:
+Printed, with the load average before and after:
 
-1. side by side on the paper's simulation scene and on four "real-like" AP/LAT pairs (32 BBs per
-   view, noisy observations, so the PnP minimum is not exact): time per trial of each engine, the
-   ratio, and the largest difference in RMSE (mm) and reprojection (px) between them;
-2. the paper-scale study of one unit, batched: 7 focal levels x 4 principal-point levels x 1000
-   trials x 4 pairs = 112 000 trials, and the reference's time for it extrapolated from (1);
-3. how the batched time grows with trials, BB count and pairs.
+1. ``carmcheck simulate --json --trials 4000`` (the 28 default levels: 112 000 trials on the
+   82-point scene) as a whole process with the default options, ``--runs`` times: least and
+   median wall time, and CPU time;
+2. the per-trial OpenCV reference loop (``run_level(engine="opencv")``, one thread) on the same
+   scene and draws, in this process, and the ratio of its 112 000-trial time to (1);
+3. the engine alone in this process (112 000 trials, 1 and 2 threads), and where its time goes;
+4. the agreement of the two engines (largest RMSE and reprojection differences) on the
+   simulation scene and on four real-like pairs (32 noisy BBs per view);
+5. ``carmcheck perturb --serial E0284 --focal 500 --trials 1000 --json`` on the sample fleet (4
+   pairs x 20 levels x 1000 = 80 000 trials) as a whole process.
 
-``OPENBLAS_CORETYPE`` / ``OPENBLAS_L2_SIZE`` (set on some machines for old OpenBLAS builds) slow a
-current numpy; unset both for the benchmark command alone (see the environment notes).
+Timing is noisy on a shared machine: compare the least times, and read them with the load.
 """
 
 from __future__ import annotations
 
 import os
 
+#: the environment of the whole-process runs: the user's, untouched
+USER_ENV = dict(os.environ)
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"
+    os.environ[_var] = "1"  # the in-process reference loop runs on one thread
 
 import argparse  # noqa: E402
 import platform  # noqa: E402
+import resource  # noqa: E402
+import statistics  # noqa: E402
+import subprocess  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
+import fleet_registry  # noqa: E402
 from carmcheck.geometry.projection import intrinsics, project, rotation_x, rotation_y, rotation_z  # noqa: E402
-from carmcheck.study.montecarlo import (  # noqa: E402
-    PairData,
-    ViewData,
-    draw_perturbations,
-    run_level,
-    run_levels,
-    study_rngs,
-)
-from carmcheck.study.simulation import SimulationParams, build_scene  # noqa: E402
+from carmcheck.study import batched  # noqa: E402
+from carmcheck.study.montecarlo import PairData, ViewData, draw_perturbations, run_level, study_rngs  # noqa: E402
+from carmcheck.study.simulation import SimulationParams, build_scene, levels_of  # noqa: E402
 
-FOCAL_LEVELS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0)
-PP_LEVELS = (20.0, 50.0, 100.0, 200.0)
+TRIALS = 4000
+N_LEVELS = 28
+STUDY_TRIALS = TRIALS * N_LEVELS
+
+
+def load() -> str:
+    return f"load average {os.getloadavg()[0]:.2f} (1 min)"
+
+
+def whole_process(argv: list[str], runs: int) -> tuple[list[float], list[float]]:
+    """Wall and CPU (user + sys) seconds of ``runs`` runs of ``carmcheck argv``."""
+    walls, cpus = [], []
+    for _ in range(runs):
+        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        subprocess.run([*fleet_registry.entry(), *argv], env=USER_ENV, check=True,
+                       stdout=subprocess.DEVNULL)
+        walls.append(time.perf_counter() - t0)
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpus.append(r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime)
+    return walls, cpus
+
+
+def summary(walls: list[float], cpus: list[float]) -> str:
+    return (f"wall least {min(walls):.3f} s, median {statistics.median(walls):.3f} s; "
+            f"CPU least {min(cpus):.3f} s ({len(walls)} runs)")
 
 
 def real_like_pair(seed: int, n_bbs: int = 32, noise_px: float = 0.15) -> PairData:
@@ -75,120 +103,122 @@ def real_like_pair(seed: int, n_bbs: int = 32, noise_px: float = 0.15) -> PairDa
     return PairData.same_points(*views)
 
 
-def sim_pair() -> PairData:
-    return build_scene(SimulationParams()).pair()
-
-
-def _time(fn, repeat: int = 1) -> tuple[float, object]:
-    """Best CPU time (process_time: the machine may be shared) of ``repeat`` runs, and the result."""
-    best, out = np.inf, None
-    for _ in range(repeat):
-        t0 = time.process_time()
-        out = fn()
-        best = min(best, time.process_time() - t0)
-    return best, out
-
-
-def side_by_side(name: str, pair: PairData, trials: int, levels, seed: int = 0) -> dict:
-    draws = draw_perturbations(study_rngs(seed).perturbations, trials)
-    t_ref = t_bat = 0.0
-    d_rmse = d_rep = 0.0
-    n = 0
-    for focal_px, pp_px in levels:
-        tr, ref = _time(lambda: run_level(pair, focal_px, pp_px, draws, engine="opencv"))
-        tb, bat = _time(lambda: run_level(pair, focal_px, pp_px, draws, engine="batched"), repeat=3)
-        assert np.array_equal(ref.failed, bat.failed), "engines disagree on which trials failed"
-        ok = ~ref.failed
-        d_rmse = max(d_rmse, float(np.max(np.abs(ref.rmse_mm[ok] - bat.rmse_mm[ok]), initial=0)))
-        d_rep = max(
-            d_rep,
-            float(np.max(np.abs(ref.reproj_ap_px[ok] - bat.reproj_ap_px[ok]), initial=0)),
-            float(np.max(np.abs(ref.reproj_lat_px[ok] - bat.reproj_lat_px[ok]), initial=0)),
-        )
-        t_ref += tr
-        t_bat += tb
-        n += trials
-    row = {
-        "scene": name,
-        "points": pair.eval_X_mm.shape[0],
-        "trials": n,
-        "ref_us": 1e6 * t_ref / n,
-        "batched_us": 1e6 * t_bat / n,
-        "ratio": t_ref / t_bat,
-        "max_d_rmse_mm": d_rmse,
-        "max_d_reproj_px": d_rep,
-    }
-    print(
-        f"  {name:<14} {row['points']:>4} pts {n:>6} trials   reference {row['ref_us']:8.1f} us/trial"
-        f"   batched {row['batched_us']:6.2f} us/trial   ratio {row['ratio']:6.1f}x (CPU time)"
-        f"   max|dRMSE| {d_rmse:.1e} mm   max|dreproj| {d_rep:.1e} px",
-        flush=True,
-    )
-    return row
-
-
-def study_time(pairs, trials: int = 1000, focal=FOCAL_LEVELS, pp=PP_LEVELS, seed: int = 0) -> tuple[float, float]:
-    """(wall, CPU) seconds for every level of every pair, batched, as simulate/perturb run them."""
-    draws = draw_perturbations(study_rngs(seed).perturbations, trials)
-    levels = [(f, c) for c in pp for f in focal]
+def reference_loop(pair: PairData, draws: np.ndarray, levels) -> tuple[float, float, list]:
+    """Wall and CPU seconds per trial of the OpenCV loop over ``levels``, and its results."""
     w0, c0 = time.perf_counter(), time.process_time()
-    for pair in pairs:
-        for lv in run_levels(pair, levels, draws, engine="batched"):
-            assert lv.failed == 0
-    return time.perf_counter() - w0, time.process_time() - c0
+    out = [run_level(pair, f, c, draws, engine="opencv") for f, c in levels]
+    n = draws.shape[0] * len(levels)
+    return (time.perf_counter() - w0) / n, (time.process_time() - c0) / n, out
+
+
+def agreement(pair: PairData, draws: np.ndarray, levels, ref: list) -> tuple[float, float]:
+    """Largest |RMSE| (mm) and |reprojection| (px) difference between the engines."""
+    d_rmse = d_rep = 0.0
+    for (f, c), r in zip(levels, ref):
+        b = run_level(pair, f, c, draws, engine="batched")
+        assert np.array_equal(r.failed, b.failed), "the engines disagree on which trials failed"
+        ok = ~r.failed
+        d_rmse = max(d_rmse, float(np.max(np.abs(r.rmse_mm[ok] - b.rmse_mm[ok]), initial=0)))
+        d_rep = max(d_rep, float(np.max(np.abs(r.reproj_ap_px[ok] - b.reproj_ap_px[ok]), initial=0)),
+                    float(np.max(np.abs(r.reproj_lat_px[ok] - b.reproj_lat_px[ok]), initial=0)))
+    return d_rmse, d_rep
+
+
+def engine_alone(pair: PairData, draws: np.ndarray, levels, threads: int, repeat: int):
+    """Least wall and CPU seconds of the engine on every level (``threads`` threads)."""
+    best_w = best_c = np.inf
+    for _ in range(repeat):
+        w0, c0 = time.perf_counter(), time.process_time()
+        batched.run_levels_batched(pair, levels, draws, threads=threads)
+        best_w = min(best_w, time.perf_counter() - w0)
+        best_c = min(best_c, time.process_time() - c0)
+    return best_w, best_c
+
+
+def kernel_profile(pair: PairData, draws: np.ndarray, levels) -> dict[str, float]:
+    """CPU seconds in the kernel's PnP and scoring and in the Python around them (1 thread)."""
+    import cProfile
+    import pstats
+
+    prof = cProfile.Profile()
+    c0 = time.process_time()
+    prof.runcall(batched.run_levels_batched, pair, levels, draws, threads=1)
+    total = time.process_time() - c0
+    stats = pstats.Stats(prof).stats
+    kern = {name: 0.0 for name in ("pnp", "score")}
+    for (_, _, func), row in stats.items():
+        for name in kern:
+            if func == f"<built-in method carmcheck.study._kernel.{name}>":
+                kern[name] += row[2]
+    return {"total": total, **kern, "python": total - sum(kern.values())}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="smaller reference sample and sweeps")
+    ap.add_argument("--quick", action="store_true", help="fewer runs and reference trials")
+    ap.add_argument("--runs", type=int, default=None, help="whole-process runs (default 7, quick 3)")
     args = ap.parse_args()
-    ref_trials = 50 if args.quick else 200
+    runs = args.runs or (3 if args.quick else 7)
+    ref_trials = 50 if args.quick else 150
 
-    print(f"python {platform.python_version()}, numpy {np.__version__}, {platform.machine()}, "
-          f"{os.cpu_count()} cpus, load average {os.getloadavg()[0]:.2f} (1 min) at start")
-    for var in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE"):
-        if var in os.environ:
-            print(f"  note: {var}={os.environ[var]} is set; it slows numpy (unset it for this command)")
     import cv2
 
-    print(f"opencv {cv2.__version__}, threads: BLAS/OMP 1, cv2.setNumThreads(1)")
     cv2.setNumThreads(1)
+    print(f"python {platform.python_version()}, numpy {np.__version__}, opencv {cv2.__version__}, "
+          f"{platform.machine()}, {os.cpu_count()} cpus, engine threads {batched.engine_threads()}")
+    print(f"start: {load()}")
 
-    print("\n1. side by side, same draws (levels: focal 100 and 700 px x pp 20 and 200 px)")
-    levels = [(100.0, 20.0), (700.0, 200.0), (100.0, 200.0), (700.0, 20.0)]
-    pairs = [real_like_pair(s) for s in range(4)]
-    rows = [side_by_side("simulation", sim_pair(), ref_trials, levels)]
-    for i, p in enumerate(pairs):
-        rows.append(side_by_side(f"real-like #{i}", p, ref_trials, levels))
-    real = [r for r in rows if r["scene"].startswith("real")]
-    ref_us = float(np.mean([r["ref_us"] for r in real]))
-    bat_us = float(np.mean([r["batched_us"] for r in real]))
-    print(f"  real-like mean: reference {ref_us:.0f} us/trial, batched {bat_us:.2f} us/trial, "
-          f"ratio {ref_us / bat_us:.1f}x")
+    print(f"\n1. carmcheck simulate --json --trials {TRIALS} ({STUDY_TRIALS:,} trials, 82 points), "
+          "whole process, default options")
+    walls, cpus = whole_process(["simulate", "--json", "--trials", str(TRIALS)], runs)
+    print(f"   {summary(walls, cpus)}   [{load()}]", flush=True)
+    w1, c1 = whole_process(["simulate", "--json", "--trials", "1", "--focal-levels", "100",
+                            "--pp-levels", "20"], runs)
+    print(f"   start-up alone (1 trial of 1 level): wall least {min(w1):.3f} s, CPU least "
+          f"{min(c1):.3f} s", flush=True)
 
-    print("\n2. paper-scale study of one unit: 7 focal x 4 pp levels x 1000 trials x 4 pairs (32 BBs)")
-    runs = [study_time(pairs) for _ in range(1 if args.quick else 3)]
-    wall, cpu = min(r[0] for r in runs), min(r[1] for r in runs)
-    print(f"  batched: {wall:.2f} s wall, {cpu:.2f} s CPU for 112 000 trials "
-          f"({1e6 * cpu / 112000:.1f} us CPU/trial); reference extrapolated: "
-          f"{ref_us * 112000 / 1e6:.0f} s", flush=True)
+    params = SimulationParams(trials=TRIALS)
+    pair = build_scene(params).pair()
+    levels = levels_of(params)
+    draws = draw_perturbations(study_rngs(params.seed).perturbations, TRIALS)
+    side = [(100.0, 20.0), (700.0, 200.0), (100.0, 200.0), (700.0, 20.0)]
+    print(f"\n2. per-trial OpenCV loop, this process, one thread ({ref_trials} trials x {len(side)} "
+          "levels of the same scene and draws)")
+    ref_w, ref_c, ref = reference_loop(pair, draws[:ref_trials], side)
+    est = ref_w * STUDY_TRIALS
+    print(f"   {ref_w * 1e3:.3f} ms wall / {ref_c * 1e3:.3f} ms CPU per trial: {est:.0f} s for "
+          f"{STUDY_TRIALS:,} trials")
+    print(f"   ratio to (1): {est / min(walls):.0f}x (least wall), {est / statistics.median(walls):.0f}x "
+          f"(median wall)   [{load()}]", flush=True)
 
-    print("\n3. scaling of the batched engine (real-like pairs, focal 400 px, pp 100 px; CPU time)")
-    one = [pairs[0]]
-    for T in (100, 1000, 10000) if args.quick else (100, 1000, 10000, 50000):
-        _, s = study_time(one, T, (400.0,), (100.0,))
-        print(f"  trials {T:>6}: {s * 1e3:8.1f} ms  ({1e6 * s / T:6.2f} us/trial)", flush=True)
-    for n_bbs in (8, 16, 32, 64, 128):
-        p = [real_like_pair(7, n_bbs=n_bbs)]
-        _, s = study_time(p, 4000, (400.0,), (100.0,))
-        print(f"  BBs {n_bbs:>4}: {s * 1e3:8.1f} ms per 4000 trials ({1e6 * s / 4000:6.2f} us/trial)",
-              flush=True)
-    many = pairs + [real_like_pair(10 + s) for s in range(4)]
-    for k in (1, 2, 4, 8):
-        _, s = study_time(many[:k], 4000, (400.0,), (100.0,))
-        print(f"  pairs {k}: {s * 1e3:8.1f} ms per 4000 trials each ({s / k * 1e3:6.1f} ms/pair)",
-              flush=True)
-    print(f"\nload average at end: {os.getloadavg()[0]:.2f} (1 min)")
+    print(f"\n3. the engine alone, this process ({STUDY_TRIALS:,} trials)")
+    for threads in (1, 2):
+        w, c = engine_alone(pair, draws, levels, threads, 2 if args.quick else 3)
+        print(f"   {threads} thread(s): wall {w:.3f} s, CPU {c:.3f} s "
+              f"({1e6 * c / STUDY_TRIALS:.2f} us CPU per trial)", flush=True)
+    prof = kernel_profile(pair, draws, levels)
+    print(f"   1 thread, cProfile: PnP kernel {prof['pnp']:.3f} s, scoring kernel {prof['score']:.3f} s,"
+          f" Python around them {prof['python']:.3f} s (of {prof['total']:.3f} s CPU)")
+
+    print("\n4. agreement of the engines (same draws)")
+    d = agreement(pair, draws[:ref_trials], side, ref)
+    print(f"   simulation scene: max |dRMSE| {d[0]:.1e} mm, max |dreproj| {d[1]:.1e} px")
+    for seed in range(4):
+        real = real_like_pair(seed)
+        small = draws[:ref_trials // 2]
+        _, _, r = reference_loop(real, small, side)
+        d = agreement(real, small, side, r)
+        print(f"   real-like #{seed} (32 BBs, noisy): max |dRMSE| {d[0]:.1e} mm, "
+              f"max |dreproj| {d[1]:.1e} px", flush=True)
+
+    print("\n5. carmcheck perturb --serial E0284 --focal 500 --trials 1000 --json (sample fleet: "
+          "4 pairs x 20 levels x 1000 = 80,000 trials), whole process")
+    with tempfile.TemporaryDirectory() as tmp:
+        db = fleet_registry.registry(Path(tmp), study_trials=20)
+        walls, cpus = whole_process(["perturb", "--db", str(db), "--serial", fleet_registry.SERIAL,
+                                     "--focal", "500", "--trials", "1000", "--json"], runs)
+    print(f"   {summary(walls, cpus)}   [{load()}]")
+    print(f"\nend: {load()}")
 
 
 if __name__ == "__main__":

@@ -5,7 +5,8 @@
 whose result depends on its arguments alone -- never on the process it ran in -- so ``jobs=4``
 returns exactly what ``jobs=1`` returns. Workers are started with the ``spawn`` method (the same
 on Linux, macOS and Windows; no state leaks in from the parent by ``fork``), and each worker's
-numerical libraries run single-threaded so N workers use N cores, not N times the BLAS threads.
+numerical libraries and the batched Monte Carlo engine run single-threaded so N workers use N
+cores, not N times the threads.
 """
 
 from __future__ import annotations
@@ -20,8 +21,10 @@ __all__ = ["parallel_map", "effective_jobs"]
 T = TypeVar("T")
 R = TypeVar("R")
 
-#: thread-count variables of the BLAS / OpenMP runtimes numpy and OpenCV may use
-_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
+#: thread-count variables of the BLAS / OpenMP runtimes numpy and OpenCV may use, and of the
+#: batched Monte Carlo engine (carmcheck.study.batched.THREADS_VAR)
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS",
+                "CARMCHECK_THREADS")
 
 
 def effective_jobs(jobs: int, n_items: int) -> int:

@@ -60,3 +60,68 @@ def test_stage_imports_point_down_the_pipeline(stage):
 def test_every_stage_folder_is_known():
     folders = {p.name for p in PACKAGE.iterdir() if p.is_dir() and (p / "__init__.py").exists()}
     assert folders == set(ALLOWED), f"stage folders not in ALLOWED: {sorted(folders ^ set(ALLOWED))}"
+
+
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(PACKAGE.parent).with_suffix("")
+    parts = list(rel.parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _module_level_imports(path: Path, known: set[str]) -> set[str]:
+    """carmcheck modules one file imports when it is imported: the statements at its top level
+    (not inside functions, not under ``if TYPE_CHECKING``), resolved to modules of ``known``."""
+    out = set()
+
+    def add(name: str) -> None:
+        while name and name not in known:
+            name = name.rpartition(".")[0]
+        if name:
+            out.add(name)
+
+    def visit(body) -> None:
+        for node in body:
+            if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+                visit(node.orelse)
+                continue
+            if isinstance(node, (ast.If, ast.Try)):
+                visit(node.body)
+                visit(getattr(node, "orelse", []))
+                for h in getattr(node, "handlers", []):
+                    visit(h.body)
+                continue
+            if isinstance(node, ast.Import):
+                for a in node.names:
+                    if a.name.startswith("carmcheck"):
+                        add(a.name)
+            elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("carmcheck"):
+                for a in node.names:
+                    add(f"{node.module}.{a.name}")
+
+    visit(ast.parse(path.read_text()).body)
+    return out
+
+
+def test_no_import_cycle_at_module_level():
+    """Importing any module never needs a module that is itself still being imported."""
+    files = {_module_name(p): p for p in PACKAGE.rglob("*.py")}
+    known = set(files)
+    graph = {m: _module_level_imports(p, known) - {m} for m, p in files.items()}
+    state: dict[str, int] = {}  # 1 on the stack, 2 done
+    stack: list[str] = []
+
+    def visit(m: str) -> None:
+        state[m] = 1
+        stack.append(m)
+        for n in sorted(graph[m]):
+            if state.get(n) == 1:
+                raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(n):] + [n]))
+            if n not in state:
+                visit(n)
+        stack.pop()
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m)
+    assert graph["carmcheck.study.montecarlo"] >= {"carmcheck.study.batched", "carmcheck.study.trials"}

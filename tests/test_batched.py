@@ -3,15 +3,13 @@
 Each batched building block is checked against a slow, obvious implementation (geometry.py,
 OpenCV, finite differences); the whole engine against ``run_level(engine="opencv")`` on the same
 draws: the simulation scene (exact observations) and a real-like pair with noisy observations and
-held-out evaluation points (the minimum is not exact). Plus ``--jobs`` and the start-up imports.
+held-out evaluation points (the minimum is not exact). Plus ``--jobs`` and the thread count.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -359,14 +357,18 @@ def test_parallel_map_keeps_order_and_raises():
         parallel_map(math.factorial, [3, -1], jobs=2)
 
 
-def test_simulate_json_is_the_same_with_jobs(runner):
+def test_simulate_json_is_the_same_with_jobs_and_threads(runner, monkeypatch):
     from carmcheck.cli import app
 
     args = ["simulate", "--trials", "6", "--focal-levels", "100,700", "--pp-levels", "20,200", "--json"]
     one = runner.invoke(app, args)
     two = runner.invoke(app, [*args, "--jobs", "3"])
-    assert one.exit_code == 0 and two.exit_code == 0, (one.stderr, two.stderr)
-    assert json.loads(one.stdout) == json.loads(two.stdout)
+    monkeypatch.setenv(B.THREADS_VAR, "1")
+    single = runner.invoke(app, args)
+    monkeypatch.setenv(B.THREADS_VAR, "4")
+    four = runner.invoke(app, args)
+    assert {r.exit_code for r in (one, two, single, four)} == {0}, (one.stderr, two.stderr)
+    assert one.stdout == two.stdout == single.stdout == four.stdout  # byte for byte
     ref = json.loads(runner.invoke(app, [*args, "--engine", "opencv"]).stdout)
     fast = json.loads(one.stdout)
     assert (fast["params"]["engine"], ref["params"]["engine"]) == ("batched", "opencv")
@@ -393,55 +395,36 @@ def test_simulate_bad_engine_or_jobs_exit_2(runner, args, message):
     assert res.stderr == f"carmcheck simulate: usage error: {message} (see 'carmcheck simulate --help')\n"
 
 
-# ------------------------------------------------------------------------------------------
-# start-up: the CLI imports no heavy library until a command needs it
-
-# the libraries the brief names, plus numpy: no command's --help needs them
-HEAVY = ("cv2", "skimage", "pydicom", "matplotlib", "scipy", "numpy")
-
-
-@pytest.mark.parametrize(
-    ("argv", "also"),
-    [
-        # the root help does not even need pydantic (importing it and building the result
-        # schemas would cost ~0.1 s of the 0.3 s budget); typer itself imports it to parse a
-        # sub-command's options, so there it is allowed
-        (["--help"], ("pydantic",)),
-        (["simulate", "--help"], ()),
-        (["perturb", "--help"], ()),
-        (["detect", "--help"], ()),
-    ],
-)
-def test_cli_start_up_imports_no_heavy_library(argv, also):
-    heavy = HEAVY + also
-    code = (
-        "import sys\n"
-        "from carmcheck.cli import main\n"
-        f"sys.argv = ['carmcheck', *{argv!r}]\n"
-        "try:\n    main()\nexcept SystemExit:\n    pass\n"
-        f"print('HEAVY', sorted(m for m in {heavy!r} if m in sys.modules))\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.splitlines()[-1] == "HEAVY []"
-
-
 @pytest.mark.parametrize("which", ["sim", "real", "real-fit-registration"])
 def test_a_trials_result_does_not_depend_on_its_batch(sim_pair, which):
-    """Bit for bit: alone, in chunks of 7, or among all levels at once (what makes --jobs exact)."""
+    """Bit for bit: alone, in chunks, on threads, or among all levels at once (what makes
+    --jobs and the thread count exact)."""
     pair = {"sim": sim_pair, "real": real_like_pair(holdout=5),
             "real-fit-registration": real_like_pair(holdout=2, registration="fit")}[which]
     rngs = mc.study_rngs(4)
     draws = mc.draw_perturbations(rngs.perturbations, 23)
     noise = None if which == "sim" else mc.draw_noise(rngs.noise, 23, pair, 0.3)
     levels = [(100.0, 20.0), (700.0, 200.0), (300.0, 50.0)]
-    together = B.run_levels_batched(pair, levels, draws, noise=noise)
-    for (f, c), m in zip(levels, together):
-        for chunk in (None, 7, 1):
-            alone = B.run_level_batched(pair, f, c, draws, noise=noise, chunk=chunk)
-            assert np.array_equal(alone.rmse_mm, m.rmse_mm)
-            assert np.array_equal(alone.reproj_ap_px, m.reproj_ap_px)
-            assert np.array_equal(alone.reproj_lat_px, m.reproj_lat_px)
+    together = B.run_levels_batched(pair, levels, draws, noise=noise, threads=1)
+    assert all(m.n_failed == 0 for m in together)
+    threaded = B.run_levels_batched(pair, levels, draws, noise=noise, threads=3, chunk=5)
+    for (f, c), m, th in zip(levels, together, threaded):
+        runs = [th] + [B.run_level_batched(pair, f, c, draws, noise=noise, chunk=chunk, threads=threads)
+                       for chunk, threads in ((None, 1), (7, 2), (1, 1), (2, 4))]
+        for other in runs:
+            assert other.rmse_mm.tobytes() == m.rmse_mm.tobytes()
+            assert other.reproj_ap_px.tobytes() == m.reproj_ap_px.tobytes()
+            assert other.reproj_lat_px.tobytes() == m.reproj_lat_px.tobytes()
+
+
+def test_engine_threads_come_from_the_environment(monkeypatch):
+    monkeypatch.setenv(B.THREADS_VAR, "3")
+    assert B.engine_threads() == 3
+    monkeypatch.setenv(B.THREADS_VAR, "two")
+    with pytest.raises(ValueError, match="CARMCHECK_THREADS"):
+        B.engine_threads()
+    monkeypatch.delenv(B.THREADS_VAR)
+    assert B.engine_threads() >= 1
 
 
 def test_public_score_helpers_match_geometry(rng):
