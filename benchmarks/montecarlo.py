@@ -140,7 +140,7 @@ def kernel_profile(pair: PairData, draws: np.ndarray, levels) -> dict[str, float
     import cProfile
     import pstats
 
-    prof = cProfile.Profile()
+    prof = cProfile.Profile(time.process_time)
     c0 = time.process_time()
     prof.runcall(batched.run_levels_batched, pair, levels, draws, threads=1)
     total = time.process_time() - c0
@@ -189,7 +189,8 @@ def main() -> None:
     print(f"   {ref_w * 1e3:.3f} ms wall / {ref_c * 1e3:.3f} ms CPU per trial: {est:.0f} s for "
           f"{STUDY_TRIALS:,} trials")
     print(f"   ratio to (1): {est / min(walls):.0f}x (least wall), {est / statistics.median(walls):.0f}x "
-          f"(median wall)   [{load()}]", flush=True)
+          f"(median wall); CPU time to CPU time {ref_c * STUDY_TRIALS / min(cpus):.0f}x   [{load()}]",
+          flush=True)
 
     print(f"\n3. the engine alone, this process ({STUDY_TRIALS:,} trials)")
     for threads in (1, 2):

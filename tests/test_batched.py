@@ -131,7 +131,7 @@ def test_pnp_batch_recovers_known_poses_from_exact_projections(rng):
     np.testing.assert_allclose(res.R, R, atol=1e-9)
     np.testing.assert_allclose(res.t, t, atol=1e-6)
     assert res.rms_px.max() < 1e-5  # step_tol 1e-9 of a ~4500 px focal length: ~1e-5 px at most
-    assert res.iterations.max() <= 10
+    assert 2 <= res.iterations.min() and res.iterations.max() <= 10  # the shared step counts as one
 
 
 def test_pnp_batch_equals_opencv_lm_on_noisy_data(rng):
@@ -171,6 +171,13 @@ def test_pnp_batch_flags_what_it_cannot_vouch_for(rng):
     assert res.ok.tolist() == [True, False]
     assert res.reasons[0] is None
     assert res.reasons[1].startswith("reprojection residual too large (RMS ")
+    # a pose that puts points behind the source is refused, with how many
+    t_near = np.array([0.0, 0.0, 30.0])
+    x_near = np.nan_to_num(g.project(g.intrinsics(4500, 511.5, 511.5), R, t_near, X))
+    near = B.solve_pnp_batch(X, x_near, f, [511.5, 511.5], [511.5, 511.5], R, t_near)
+    n_behind = int(np.sum(X[:, 2] + 30.0 <= 0))
+    assert n_behind > 0 and not near.ok.any()
+    assert near.reasons[0] == f"{n_behind} of {N} points lie behind the source after the solve"
     # an iteration limit too small to converge is a failure with its reason, not a result
     x_far = np.stack([x, x]) + 30.0
     res = B.solve_pnp_batch(X, x_far, f, [511.5, 511.5], [511.5, 511.5], R, t, max_iter=0)

@@ -270,7 +270,11 @@ def simulate(
     ),
     jobs: str = typer.Option(
         "1", "--jobs", metavar="N",
-        help="Processes to run the levels in (integer 1-256); the result does not depend on it.",
+        help=(
+            "Processes to run the levels in (integer 1-256); the batched engine already uses "
+            "every core from one process (CARMCHECK_THREADS threads). The result does not depend "
+            "on either."
+        ),
     ),
     json_out: bool = typer.Option(False, "--json", help="Write the result as JSON to stdout (contract: docs/cli.md)."),
     plot: Path | None = typer.Option(

@@ -459,9 +459,9 @@ CLONES static void pnp_group(const pnp_args *A, Py_ssize_t first, int n, vd *wor
         for (int j = 0; j < 3; j++) A->t[3 * k + j] = st.pose.t[j][l];
         A->rms[k] = rms[l];
         A->mx[k] = mx[l];
-        A->its[k] = -st.its[l];
+        A->its[k] = st.its[l];
         A->conv[k] = st.conv[l] != 0;
-        A->behind[k] = -behind[l];
+        A->behind[k] = behind[l];
     }
 }
 

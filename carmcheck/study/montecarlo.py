@@ -39,8 +39,11 @@ The first ``k`` trials of a study with ``trials >= k`` are the same trials.
 Engines
 -------
 ``engine="opencv"`` is the reference loop here. ``engine="batched"`` dispatches to
-``carmcheck.study.batched.run_level_batched(pair, focal_px, pp_px, draws, *, noise=None, max_rms_px=...,
-max_err_px=...)`` which must return the same :class:`TrialMetrics` within 1e-4 from the same draws.
+:func:`carmcheck.study.batched.run_level_batched` (compiled loops over all trials at once), which
+returns the same :class:`TrialMetrics` within 1e-4 from the same draws. The inputs and the
+per-trial outcome both engines share (:class:`ViewData`, :class:`PairData`,
+:class:`ObservationNoise`, :class:`TrialMetrics`) live in :mod:`carmcheck.study.trials` and are
+re-exported here.
 """
 
 from __future__ import annotations
