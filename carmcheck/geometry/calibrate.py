@@ -631,6 +631,91 @@ def calibrate_view(
     """
     obs = list(observations)
     label = f"{view} " if view else ""
+    planes, coplanar = _check_inputs(obs, label, pixel_spacing_mm, f_init_px)
+    centre = None
+    if image_shape is not None:
+        centre = np.array([(image_shape[1] - 1) / 2.0, (image_shape[0] - 1) / 2.0])
+    start = _initial_intrinsics(obs, planes, coplanar, centre, f_init_px, label)
+    intr0 = np.array([start.f_px, start.cx_px, start.cy_px] + ([0.0, 0.0] if distortion else []))
+    rv, ts = _initial_poses(obs, start, planes, intr0, distortion)
+    fit = _fit_with_outliers(
+        obs, intr0, rv, ts, distortion=distortion, outlier_sigma=outlier_sigma,
+        outlier_floor_px=outlier_floor_px, max_dropped_fraction=max_dropped_fraction, label=label,
+    )
+    intr, rvecs, tvecs = fit.prob.unpack(fit.theta)
+    f, cx, cy = (float(v) for v in intr[:3])
+    _check_converged(fit, f, cx, cy, image_shape, label)
+    unc = _uncertainty(fit, label, max_rms_px)
+    std = unc.std
+    return ViewCalibration(
+        view=view,
+        f_px=f,
+        cx_px=cx,
+        cy_px=cy,
+        distortion=distortion,
+        k1=float(intr[3]) if distortion else None,
+        k2=float(intr[4]) if distortion else None,
+        pixel_spacing_mm=pixel_spacing_mm,
+        f_mm=f * pixel_spacing_mm if pixel_spacing_mm else None,
+        f_mm_std=float(std[0]) * pixel_spacing_mm if pixel_spacing_mm else None,
+        std=IntrinsicsStd(
+            f_px=float(std[0]),
+            cx_px=float(std[1]),
+            cy_px=float(std[2]),
+            k1=float(std[3]) if distortion else None,
+            k2=float(std[4]) if distortion else None,
+        ),
+        covariance=tuple(tuple(float(v) for v in row) for row in unc.cov_intr),
+        rms_px=unc.rms_px,
+        sigma_px=math.sqrt(unc.s2),
+        n_images=len(obs),
+        n_points=len(fit.e),
+        dof=unc.dof,
+        images=_image_poses(obs, fit, rvecs, tvecs),
+        dropped=fit.dropped,
+        init=start.init,
+        f_init_px=start.f_px,
+        image_shape=tuple(image_shape) if image_shape is not None else None,
+        nfev=int(fit.nfev),
+    )
+
+
+@dataclass
+class _Start:
+    """Stage 2's output: the starting intrinsics, how they were found, and the per-image starts."""
+
+    f_px: float
+    cx_px: float
+    cy_px: float
+    init: Literal["dlt", "homography", "sid"]
+    poses: list[tuple[np.ndarray, np.ndarray] | None]  # per image, from its DLT (3D point sets)
+    homographies: dict[int, np.ndarray]  # image index -> plane-to-image homography (coplanar sets)
+
+
+@dataclass
+class _JointFit:
+    """Stage 4's output: the last joint problem, its solution and residuals, what was dropped."""
+
+    prob: _Problem
+    theta: np.ndarray
+    r: np.ndarray  # (2 N,) residuals, x and y interleaved
+    e: np.ndarray  # (N,) residual distances, px
+    keep: list[np.ndarray]  # per image, (n_i,) bool: BBs still in the fit
+    dropped: list[DroppedBB]
+    nfev: int
+
+
+@dataclass
+class _Uncertainty:
+    cov_intr: np.ndarray  # (n_intr, n_intr)
+    std: np.ndarray  # (n_intr,)
+    rms_px: float
+    s2: float
+    dof: int
+
+
+def _check_inputs(obs, label, pixel_spacing_mm, f_init_px):
+    """Stage 1: refuse what cannot be calibrated; each image's best-fit plane and coplanarity."""
     if not obs:
         raise InputError(f"no images for the {label}view", hint="give at least one image")
     if pixel_spacing_mm is not None and not (pixel_spacing_mm > 0 and math.isfinite(pixel_spacing_mm)):
@@ -650,14 +735,13 @@ def calibrate_view(
             f"the {label}view has one image of coplanar BBs: the intrinsics are not observable",
             hint="take several images at different tilts, or use a 3D phantom",
         )
+    return planes, coplanar
 
-    centre = None
-    if image_shape is not None:
-        centre = np.array([(image_shape[1] - 1) / 2.0, (image_shape[0] - 1) / 2.0])
 
-    # per-image initial intrinsics and poses
-    Ks: list[np.ndarray | None] = [None] * len(obs)
+def _initial_intrinsics(obs, planes, coplanar, centre, f_init_px, label) -> _Start:
+    """Stage 2: f, cx, cy to start from: DLT per 3D image, else Zhang's homographies, or SID."""
     poses0: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(obs)
+    Ks: list[np.ndarray | None] = [None] * len(obs)
     Hs: dict[int, np.ndarray] = {}
     for i, o in enumerate(obs):
         if coplanar[i]:
@@ -695,23 +779,32 @@ def calibrate_view(
             f"cannot initialise the {label}intrinsics: the images of the coplanar BBs are too alike",
             hint="give the SID and pixel spacing, take images at different tilts, or use a 3D phantom",
         )
-    intr0 = np.array([f0, cx0, cy0] + ([0.0, 0.0] if distortion else []))
-    K0 = np.array([[f0, 0, cx0], [0, f0, cy0], [0, 0, 1.0]])
+    return _Start(f0, cx0, cy0, init, poses0, Hs)
+
+
+def _initial_poses(obs, start: _Start, planes, intr0, distortion):
+    """Stage 3: each image's pose under the starting intrinsics, refined alone."""
+    K0 = np.array([[start.f_px, 0, start.cx_px], [0, start.f_px, start.cy_px], [0, 0, 1.0]])
     rv, ts = [], []
     for i, o in enumerate(obs):
-        if poses0[i] is None:
-            if i in Hs:
-                c, B, _ = planes[i]
-                poses0[i] = _pose_from_homography(Hs[i], K0, c, B)
+        pose = start.poses[i]
+        if pose is None:
+            c, B, _ = planes[i]
+            if i in start.homographies:
+                pose = _pose_from_homography(start.homographies[i], K0, c, B)
             else:  # a 3D point set whose DLT failed: homography of its best-fit plane is a start
-                c, B, _ = planes[i]
                 H = _homography((o.X_mm - c) @ B[:2].T, o.points_px)
-                poses0[i] = _pose_from_homography(H, K0, c, B)
-        R, t = _refine_pose(intr0, *poses0[i], o.X_mm, o.points_px, distortion)
+                pose = _pose_from_homography(H, K0, c, B)
+        R, t = _refine_pose(intr0, *pose, o.X_mm, o.points_px, distortion)
         rv.append(_rvec(R))
         ts.append(t)
+    return rv, ts
 
-    # joint refinement with outlier rejection, one BB at a time
+
+def _fit_with_outliers(
+    obs, intr0, rv, ts, *, distortion, outlier_sigma, outlier_floor_px, max_dropped_fraction, label
+) -> _JointFit:
+    """Stage 4: one K and a pose per image refined jointly; outliers dropped one BB at a time."""
     keep = [np.ones(len(o), dtype=bool) for o in obs]
     n_total = sum(len(o) for o in obs)
     dropped: list[DroppedBB] = []
@@ -739,7 +832,7 @@ def calibrate_view(
         thr = max(outlier_sigma * sigma_robust, outlier_floor_px)
         worst = int(np.argmax(e))
         if e[worst] <= thr:
-            break
+            return _JointFit(prob, theta, r, e, keep, dropped, int(res.nfev))
         i_img = int(prob.img[worst])
         local = worst - int(np.sum(prob.img < i_img))
         idx = np.flatnonzero(keep[i_img])[local]
@@ -763,9 +856,10 @@ def calibrate_view(
                 hint="check the detection and matching of that image",
             )
 
-    intr, rvecs, tvecs = prob.unpack(theta)
-    f, cx, cy = (float(v) for v in intr[:3])
-    _, xc = prob.camera_points(theta)
+
+def _check_converged(fit: _JointFit, f, cx, cy, image_shape, label) -> None:
+    """Stage 5: a positive f, every BB in front of the source, the principal point near the image."""
+    _, xc = fit.prob.camera_points(fit.theta)
     if not (f > 0) or np.any(xc[:, 2] <= 0):
         raise AnalysisError(
             f"the {label}calibration diverged (f = {f:.1f} px or BBs behind the source)",
@@ -779,9 +873,13 @@ def calibrate_view(
                 f"outside the {w} x {h} image",
                 hint="check the matched BBs, or give the SID and pixel spacing",
             )
-    J = prob.jacobian(theta)
+
+
+def _uncertainty(fit: _JointFit, label, max_rms_px) -> _Uncertainty:
+    """Stage 6: the intrinsics' covariance (J^T J)^-1 s^2 and the RMS limit."""
+    J = fit.prob.jacobian(fit.theta)
     m, p = J.shape
-    rss = float(r @ r)
+    rss = float(fit.r @ fit.r)
     dof = m - p
     s2 = rss / dof
     col = np.linalg.norm(J, axis=0)
@@ -795,22 +893,25 @@ def calibrate_view(
             hint="use a 3D phantom or images at different tilts",
         )
     cov = np.linalg.inv(Js.T @ Js) / np.outer(col, col) * s2
-    ni = prob.n_intr
+    ni = fit.prob.n_intr
     cov_i = cov[:ni, :ni]
-    std = np.sqrt(np.diag(cov_i))
-    rms = math.sqrt(rss / len(e))
+    rms = math.sqrt(rss / len(fit.e))
     if not math.isfinite(rms) or rms > max_rms_px:
         raise AnalysisError(
             f"the {label}calibration leaves an RMS reprojection error of {rms:.2f} px "
             f"(limit {max_rms_px:g} px)",
             hint="check the matching; image-intensifier systems need --distortion",
         )
+    return _Uncertainty(cov_i, np.sqrt(np.diag(cov_i)), rms, s2, dof)
 
+
+def _image_poses(obs, fit: _JointFit, rvecs, tvecs) -> list[ImagePose]:
+    """Stage 7: each image's pose, residuals and the BBs it kept."""
     images = []
     start = 0
     for i, o in enumerate(obs):
-        n_i = int(keep[i].sum())
-        e_i = e[start : start + n_i]
+        n_i = int(fit.keep[i].sum())
+        e_i = fit.e[start : start + n_i]
         start += n_i
         R = rodrigues(rvecs[i])
         C = camera_centre_mm(R, tvecs[i])
@@ -826,41 +927,11 @@ def calibrate_view(
                 camera_centre_mm=tuple(float(v) for v in C),
                 source_to_phantom_mm=float(np.linalg.norm(C)),
                 rms_px=float(np.sqrt(np.mean(e_i**2))),
-                ids_used=tuple(np.array(o.ids)[keep[i]].tolist()),
+                ids_used=tuple(np.array(o.ids)[fit.keep[i]].tolist()),
                 residuals_px=tuple(float(v) for v in e_i),
             )
         )
-    return ViewCalibration(
-        view=view,
-        f_px=f,
-        cx_px=cx,
-        cy_px=cy,
-        distortion=distortion,
-        k1=float(intr[3]) if distortion else None,
-        k2=float(intr[4]) if distortion else None,
-        pixel_spacing_mm=pixel_spacing_mm,
-        f_mm=f * pixel_spacing_mm if pixel_spacing_mm else None,
-        f_mm_std=float(std[0]) * pixel_spacing_mm if pixel_spacing_mm else None,
-        std=IntrinsicsStd(
-            f_px=float(std[0]),
-            cx_px=float(std[1]),
-            cy_px=float(std[2]),
-            k1=float(std[3]) if distortion else None,
-            k2=float(std[4]) if distortion else None,
-        ),
-        covariance=tuple(tuple(float(v) for v in row) for row in cov_i),
-        rms_px=rms,
-        sigma_px=math.sqrt(s2),
-        n_images=len(obs),
-        n_points=len(e),
-        dof=dof,
-        images=images,
-        dropped=dropped,
-        init=init,
-        f_init_px=f0,
-        image_shape=tuple(image_shape) if image_shape is not None else None,
-        nfev=int(res.nfev),
-    )
+    return images
 
 
 def _name(o: ViewObservation, i: int) -> str:

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import datetime as dt
 import math
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -309,6 +310,54 @@ def run_check(
         :data:`MIN_COMMON_BBS` BBs.
     """
     criteria = criteria or CheckCriteria()
+    pair = _pair_points(ap, lat, phantom)
+    fits, poses = _fit_views(pair, baseline)
+    recon = _reconstruct(pair, poses, baseline)
+    drift, notes = _drifts(pair, baseline, bound)
+    verdict, reasons, drift = verdict_for(
+        fits=fits, rmse_mm=recon.rmse_mm, drift=drift, bound=bound, criteria=criteria
+    )
+    return CheckResult(
+        serial=serial,
+        acquired_at=ap.acquired_at or lat.acquired_at,
+        images={
+            v: {
+                "sha256": o.sha256,
+                "acquired_at": o.acquired_at.isoformat() if o.acquired_at else None,
+            }
+            for v, o in pair.obs.items()
+        },
+        criteria=criteria,
+        bound=bound,
+        points=len(pair.common),
+        rmse_mm=recon.rmse_mm,
+        max_error_mm=recon.max_error_mm,
+        fits=fits,
+        drift=drift,
+        verdict=verdict,
+        reasons=reasons,
+        notes=notes,
+    )
+
+
+@dataclass(frozen=True)
+class _Pair:
+    """A validated AP/LAT pair: the observations, each view's phantom points, the common ids."""
+
+    obs: dict[str, ViewObservation]
+    X_mm: dict[str, np.ndarray]  # view -> (N_view, 3) phantom positions of the view's ids
+    common: list[str]  # ids matched in both views, in AP order
+    X_common_mm: np.ndarray  # (N_common, 3)
+
+
+@dataclass(frozen=True)
+class _Reconstruction:
+    rmse_mm: float | None = None
+    max_error_mm: float | None = None
+
+
+def _pair_points(ap: ViewObservation, lat: ViewObservation, phantom: Phantom) -> _Pair:
+    """Stage 1: the observations are an AP and a LAT view of ``phantom``'s BBs."""
     if ap.view != "AP" or lat.view != "LAT":
         raise AnalysisError(
             f"expected an AP and a LAT image, got {ap.view} and {lat.view}",
@@ -326,13 +375,24 @@ def run_check(
             )
         if len(o.ids) != len(o.points_px):
             raise AnalysisError(f"{v} observation has {len(o.ids)} ids but {len(o.points_px)} points")
+    common = [i for i in ap.ids if i in set(lat.ids)]
+    return _Pair(
+        obs=obs,
+        X_mm={v: phantom.xyz_mm[[index[i] for i in o.ids]] for v, o in obs.items()},
+        common=common,
+        X_common_mm=phantom.xyz_mm[[index[i] for i in common]],
+    )
 
+
+def _fit_views(
+    pair: _Pair, baseline: dict[str, BaselineView]
+) -> tuple[dict[str, ViewFit], dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """Stage 2: PnP of each view with the baseline intrinsics; the poses of the trustworthy ones."""
     fits: dict[str, ViewFit] = {}
     poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for v in VIEWS:
-        o = obs[v]
-        X = phantom.xyz_mm[[index[i] for i in o.ids]]
-        res = _pnp(baseline[v].K(), _dist_coeffs(baseline[v].dist_k), X, np.asarray(o.points_px))
+        res = _pnp(baseline[v].K(), _dist_coeffs(baseline[v].dist_k), pair.X_mm[v],
+                   np.asarray(pair.obs[v].points_px))
         if res.ok:
             poses[v] = (res.R, res.t)
             dist = float(np.linalg.norm(projection.camera_centre_mm(res.R, res.t)))
@@ -346,47 +406,58 @@ def run_check(
             n_points=int(res.n_points),
             source_phantom_mm=dist,
         )
+    return fits, poses
 
-    common = [i for i in ap.ids if i in set(lat.ids)]
-    if len(common) < MIN_COMMON_BBS:
+
+def _reconstruct(
+    pair: _Pair, poses: dict[str, tuple[np.ndarray, np.ndarray]], baseline: dict[str, BaselineView]
+) -> _Reconstruction:
+    """Stage 3: triangulate the common BBs, align rigidly to the phantom, RMSE (both poses needed)."""
+    if len(pair.common) < MIN_COMMON_BBS:
         raise AnalysisError(
-            f"the AP and LAT images share only {len(common)} matched BBs; at least "
+            f"the AP and LAT images share only {len(pair.common)} matched BBs; at least "
             f"{MIN_COMMON_BBS} are needed to reconstruct",
             hint="retake the pair with the whole phantom inside both fields",
         )
-    rmse = max_err = None
-    if len(poses) == 2:
-        beams = [poses[v][0].T @ np.array([0.0, 0.0, 1.0]) for v in VIEWS]
-        angle = float(np.degrees(np.arccos(np.clip(beams[0] @ beams[1], -1.0, 1.0))))
-        if angle < MIN_VIEW_ANGLE_DEG:
-            raise AnalysisError(
-                f"the AP and LAT images look at the phantom from the same direction (beams "
-                f"{angle:.0f} degrees apart): the same view twice",
-                hint="give the AP image and the LAT image of one pair",
-            )
-        pts = {
-            v: undistort_points(
-                np.array([obs[v].points_px[obs[v].ids.index(i)] for i in common]), baseline[v]
-            )
-            for v in VIEWS
-        }
-        X_true = phantom.xyz_mm[[index[i] for i in common]]
-        X_hat = projection.triangulate(
-            [baseline[v].K() for v in VIEWS],
-            [poses[v][0] for v in VIEWS],
-            [poses[v][1] for v in VIEWS],
-            [pts[v] for v in VIEWS],
+    if len(poses) < 2:
+        return _Reconstruction()
+    beams = [poses[v][0].T @ np.array([0.0, 0.0, 1.0]) for v in VIEWS]
+    angle = float(np.degrees(np.arccos(np.clip(beams[0] @ beams[1], -1.0, 1.0))))
+    if angle < MIN_VIEW_ANGLE_DEG:
+        raise AnalysisError(
+            f"the AP and LAT images look at the phantom from the same direction (beams "
+            f"{angle:.0f} degrees apart): the same view twice",
+            hint="give the AP image and the LAT image of one pair",
         )
-        aligned = projection.procrustes_align(X_hat, X_true)
-        rmse = projection.rmse_mm(aligned, X_true)
-        max_err = float(np.max(np.linalg.norm(aligned - X_true, axis=1)))
+    obs = pair.obs
+    pts = {
+        v: undistort_points(
+            np.array([obs[v].points_px[obs[v].ids.index(i)] for i in pair.common]), baseline[v]
+        )
+        for v in VIEWS
+    }
+    X_hat = projection.triangulate(
+        [baseline[v].K() for v in VIEWS],
+        [poses[v][0] for v in VIEWS],
+        [poses[v][1] for v in VIEWS],
+        [pts[v] for v in VIEWS],
+    )
+    aligned = projection.procrustes_align(X_hat, pair.X_common_mm)
+    return _Reconstruction(
+        rmse_mm=projection.rmse_mm(aligned, pair.X_common_mm),
+        max_error_mm=float(np.max(np.linalg.norm(aligned - pair.X_common_mm, axis=1))),
+    )
 
+
+def _drifts(
+    pair: _Pair, baseline: dict[str, BaselineView], bound: StudyBound
+) -> tuple[dict[str, ViewDrift], list[str]]:
+    """Stage 4: today's intrinsics of each view against the baseline; notes near the bound."""
     drift: dict[str, ViewDrift] = {}
     notes: list[str] = []
     for v in VIEWS:
-        o = obs[v]
-        X = phantom.xyz_mm[[index[i] for i in o.ids]]
-        d = _reestimate(o, X, baseline[v])
+        o = pair.obs[v]
+        d = _reestimate(o, pair.X_mm[v], baseline[v])
         if d.ok:
             spacing = o.pixel_spacing_mm or baseline[v].pixel_spacing_mm
             df = d.f_px - baseline[v].f_px
@@ -408,31 +479,7 @@ def run_check(
                     f"3 sigma of the bound ±{bound.bound_focal_px:g} px"
                 )
         drift[v] = d
-
-    verdict, reasons, drift = verdict_for(
-        fits=fits, rmse_mm=rmse, drift=drift, bound=bound, criteria=criteria
-    )
-    return CheckResult(
-        serial=serial,
-        acquired_at=ap.acquired_at or lat.acquired_at,
-        images={
-            v: {
-                "sha256": obs[v].sha256,
-                "acquired_at": obs[v].acquired_at.isoformat() if obs[v].acquired_at else None,
-            }
-            for v in VIEWS
-        },
-        criteria=criteria,
-        bound=bound,
-        points=len(common),
-        rmse_mm=rmse,
-        max_error_mm=max_err,
-        fits=fits,
-        drift=drift,
-        verdict=verdict,
-        reasons=reasons,
-        notes=notes,
-    )
+    return drift, notes
 
 
 def undistort_points(points_px: np.ndarray, base: BaselineView) -> np.ndarray:
