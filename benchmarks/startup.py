@@ -7,7 +7,7 @@ Run from the repository root (carmcheck installed in the active environment)::
 
 Printed, with the load average (nothing fails; it prints):
 
-1. the whole-process wall time (least and median) of ``python -c pass``, ``carmcheck --help``,
+1. the whole-process wall time (least and median) and CPU time of ``python -c pass``, ``carmcheck --help``,
    ``carmcheck detect IMAGE --json`` (an image of the sample fleet) and ``carmcheck check AP LAT``
    (a sample-fleet pair, on a registry holding the serial's baseline and a tolerance study);
 2. for every command, run once with ``python -X importtime``: the time its imports took, the
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -37,16 +38,20 @@ def load() -> str:
     return f"load average {os.getloadavg()[0]:.2f} (1 min)"
 
 
-def timed(cmd: list[str], runs: int, env: dict[str, str]) -> tuple[float, float]:
-    """Least and median wall seconds of ``runs`` runs (exit 0 or 1: a FAIL verdict is a result)."""
-    times = []
+def timed(cmd: list[str], runs: int, env: dict[str, str]) -> tuple[float, float, float]:
+    """Least and median wall seconds and least CPU seconds (user + sys) of ``runs`` runs (exit 0
+    or 1: a FAIL verdict is a result)."""
+    times, cpus = [], []
     for _ in range(runs):
+        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         res = subprocess.run(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         times.append(time.perf_counter() - t0)
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpus.append(r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime)
         if res.returncode not in (0, 1):
             raise SystemExit(f"{' '.join(cmd)} exited {res.returncode}")
-    return min(times), statistics.median(times)
+    return min(times), statistics.median(times), min(cpus)
 
 
 def import_profile(argv: list[str], env: dict[str, str]) -> tuple[float, list[str], list[tuple[int, str]]]:
@@ -95,8 +100,9 @@ def main() -> None:
             ("carmcheck detect IMAGE --json", [*entry, "detect", str(ap_img), "--json"]),
             ("carmcheck check AP LAT", [*entry, "check", str(ap_img), str(lat_img)]),
         ):
-            least, med = timed(cmd, args.runs, env)
-            print(f"   {label:<32} least {least:6.3f} s   median {med:6.3f} s   [{load()}]", flush=True)
+            least, med, cpu = timed(cmd, args.runs, env)
+            print(f"   {label:<32} wall least {least:6.3f} s, median {med:6.3f} s; CPU least "
+                  f"{cpu:6.3f} s   [{load()}]", flush=True)
 
         print("\n2. imports per command (one -X importtime run each)")
         commands = {
