@@ -152,3 +152,28 @@ def test_plot_writes_a_png(runner, tmp_path):
     missing = tmp_path / "nope" / "fig.png"
     res = runner.invoke(app, ["simulate", "--plot", str(missing), *FAST])
     assert res.exit_code == 2 and "does not exist" in res.stderr
+
+
+def test_without_the_compiled_kernel_the_study_runs_on_the_opencv_engine(runner, monkeypatch):
+    """An installation without a C compiler has no kernel: the default engine says so and falls back."""
+    import carmcheck.cli.simulate as sim
+
+    monkeypatch.setattr(sim, "kernel_built", lambda: False)
+    res = runner.invoke(app, ["simulate", "--json", *FAST])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["params"]["engine"] == "opencv"
+    assert res.stderr == (
+        "carmcheck: the batched engine was not built (no C compiler when carmcheck was installed); "
+        "the study runs on the per-trial OpenCV engine, about 100x slower: reinstall with a C "
+        "compiler for the fast engine\n"
+    )
+    res = runner.invoke(app, ["simulate", "--engine", "batched", *FAST])
+    assert res.exit_code == 2
+    assert "the batched engine is not available in this build" in res.stderr
+
+
+def test_the_kernel_is_built_here():
+    """CI builds the package with a compiler: the fast engine must be the one the tests exercise."""
+    import carmcheck.cli.simulate as sim
+
+    assert sim.kernel_built()

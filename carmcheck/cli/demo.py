@@ -227,7 +227,7 @@ def demo(
     import tempfile
 
     from carmcheck.cli.output import console, notice
-    from carmcheck.cli.perturb import default_engine
+    from carmcheck.cli.simulate import default_engine
     from carmcheck.errors import InputError
 
     t_start = time.perf_counter()

@@ -10,14 +10,6 @@ import typer
 from carmcheck.cli.app import app
 from carmcheck.cli.history import db_option
 
-ENGINES = ("batched", "opencv")
-
-
-def default_engine() -> str:
-    """The batched engine when this build has it, else the OpenCV reference loop."""
-    import importlib.util
-
-    return "batched" if importlib.util.find_spec("carmcheck.study.batched") else "opencv"
 
 
 def parallel_map(jobs: int):
@@ -170,7 +162,7 @@ def perturb_command(
     The tolerance bound is the largest focal level up to which every level passes. The result is
     stored in the registry; exit 1 when the verdict is FAIL.
     """
-    from carmcheck.cli.simulate import check_plot_path, parse_levels, parse_number
+    from carmcheck.cli.simulate import check_plot_path, parse_engine, parse_levels, parse_number
     from carmcheck.qa.tolerance import default_focal_levels, default_pp_levels
 
     if focal is None and focal_levels is None:
@@ -185,19 +177,13 @@ def perturb_command(
     reproj_crit = parse_number("--max-reproj-px", max_reproj_px, minimum=0, exclusive=True, unit="px")
     k_hold = parse_number("--holdout", holdout, integer=True, minimum=0, maximum=10_000)
     n_jobs = parse_number("--jobs", jobs, integer=True, minimum=1, maximum=256)
-    eng = engine or default_engine()
-    if eng not in ENGINES:
-        raise typer.BadParameter(f"{eng!r} is not an engine; valid: batched or opencv",
-                                 param_hint="'--engine'")
+    eng = parse_engine(engine)
     f_levels = (list(parse_levels("--focal-levels", focal_levels)) if focal_levels
                 else default_focal_levels(focal_px))
     p_levels = list(parse_levels("--pp-levels", pp_levels)) if pp_levels else default_pp_levels(pp_px)
     if not any(f > 0 for f in f_levels):
         raise typer.BadParameter("needs a level above 0 px", param_hint="'--focal-levels'")
     check_plot_path(plot)
-    if eng == "batched" and default_engine() != "batched":
-        raise typer.BadParameter("the batched engine is not available in this build; valid: opencv",
-                                 param_hint="'--engine'")
 
     from carmcheck.cli.output import emit_json, notice, progress
     from carmcheck.cli.qa_records import baseline_views, load_phantom_for, require_baselines

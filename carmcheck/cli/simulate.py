@@ -261,11 +261,12 @@ def simulate(
             "for the noise alone."
         ),
     ),
-    engine: str = typer.Option(
-        "batched", "--engine", metavar="batched|opencv",
+    engine: str | None = typer.Option(
+        None, "--engine", metavar="batched|opencv",
         help=(
-            "Monte Carlo engine: batched (numpy, all trials of a level at once) or opencv (the "
-            "per-trial cv2 reference); they agree within 1e-4 mm / 1e-4 px."
+            "Monte Carlo engine: batched (compiled, all trials of a level at once; the default "
+            "when this build has it) or opencv (the per-trial cv2 reference); they agree within "
+            "1e-4 mm / 1e-4 px."
         ),
     ),
     jobs: str = typer.Option(
@@ -318,8 +319,34 @@ def simulate(
     run_and_show(SimulationParams(**values), json_out=json_out, plot=plot, jobs=n_jobs)
 
 
-def parse_engine(text: str) -> str:
-    """``batched`` or ``opencv``, or a usage error naming ``--engine``."""
+def kernel_built() -> bool:
+    """Whether this installation has the batched engine's compiled kernel (needs a C compiler)."""
+    import importlib.util
+
+    return importlib.util.find_spec("carmcheck.study._kernel") is not None
+
+
+def default_engine() -> str:
+    """The batched engine when this build has it, else the OpenCV reference loop (with a notice)."""
+    if kernel_built():
+        return "batched"
+    from carmcheck.cli.output import notice
+
+    notice(
+        "carmcheck: the batched engine was not built (no C compiler when carmcheck was installed); "
+        "the study runs on the per-trial OpenCV engine, about 100x slower: reinstall with a C "
+        "compiler for the fast engine"
+    )
+    return "opencv"
+
+
+def parse_engine(text: str | None) -> str:
+    """``batched`` or ``opencv`` (None: :func:`default_engine`), or a usage error naming ``--engine``."""
+    if text is None:
+        return default_engine()
     if text not in ("batched", "opencv"):
         raise _bad("--engine", f"{text!r} is not an engine; valid: batched or opencv")
+    if text == "batched" and not kernel_built():
+        raise _bad("--engine", "the batched engine is not available in this build (no C compiler "
+                   "when carmcheck was installed); valid: opencv")
     return text
