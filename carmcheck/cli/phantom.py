@@ -72,12 +72,11 @@ def _examine(ph, path):
         A symmetry keeps every BB's size: no image of the phantom can be matched.
     """
     from carmcheck.errors import InputError
-    from carmcheck.match.matcher import _symmetric_reason, symmetric_under
-    from carmcheck.match.symmetry import symmetry_report
+    from carmcheck.match.symmetry import symmetric_reason, symmetric_under, symmetry_report
 
-    g = symmetric_under(ph)
+    g = symmetric_under(ph.xyz_mm, ph.diameters_mm)
     if g is not None:
-        reason, hint = _symmetric_reason(ph, g)
+        reason, hint = symmetric_reason(ph.name, g, ph.xyz_mm, ph.diameters_mm, ph.ids)
         raise InputError(f"phantom file {path}: {reason}", hint=hint)
     rep = symmetry_report(ph.xyz_mm, ph.diameters_mm, ph.ids)
     size_of = {bb.id: bb.diameter_mm for bb in ph.bbs}

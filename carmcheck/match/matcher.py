@@ -37,7 +37,17 @@ from pydantic import BaseModel, ConfigDict, Field
 from carmcheck.errors import AnalysisError
 from carmcheck.image.detection.classify import TOUCH_GAP_PX
 from carmcheck.match.phantom import MIN_BBS, Phantom
-from carmcheck.match.symmetry import SYMMETRY_TOL_MM, Motion, describe_motion, near_symmetries, spread_order
+from carmcheck.match.symmetry import (
+    SYMMETRY_TOL_MM,
+    Motion,
+    _cross,
+    _frames,
+    describe_motion,
+    near_symmetries,
+    spread_order,
+    symmetric_reason,
+    symmetric_under,
+)
 from carmcheck.threads import single_threaded
 
 __all__ = [
@@ -154,18 +164,6 @@ def _polymul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
         for j in range(q.shape[1]):
             out[:, i + j] += p[:, i] * q[:, j]
     return out
-
-
-def _frames(P: np.ndarray) -> np.ndarray:
-    """Orthonormal frames (B, 3, 3) (columns) built on triangles P (B, 3, 3)."""
-    # cross products and norms written out (np.cross and np.linalg.norm are slow on small
-    # arrays); the same operations in the same order, so the same bits
-    e1 = P[:, 1] - P[:, 0]
-    e1 /= np.sqrt(e1[:, 0] * e1[:, 0] + e1[:, 1] * e1[:, 1] + e1[:, 2] * e1[:, 2])[:, None]
-    e3 = _cross(e1, P[:, 2] - P[:, 0])
-    e3 /= np.sqrt(e3[:, 0] * e3[:, 0] + e3[:, 1] * e3[:, 1] + e3[:, 2] * e3[:, 2])[:, None]
-    e2 = _cross(e3, e1)
-    return np.stack([e1, e2, e3], axis=2)
 
 
 def _triangle_pose(Xw: np.ndarray, Pc: np.ndarray, Fw: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -340,18 +338,6 @@ def _so3_exp(w: np.ndarray) -> np.ndarray:
     if th < 1e-12:
         return np.eye(3) + Kx
     return np.eye(3) + math.sin(th) / th * Kx + (1 - math.cos(th)) / th**2 * (Kx @ Kx)
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (n, 3) arrays (np.cross is slow on small arrays)."""
-    return np.stack(
-        [
-            a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
-            a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0],
-        ],
-        axis=1,
-    )
 
 
 def _project(R, t, f, c, X):
@@ -911,9 +897,9 @@ def match_bbs(
     M = len(phantom.bbs)
     n_min = int(min_matched) if min_matched is not None else max(MIN_BBS, math.ceil(min_fraction * M))
     base = dict(min_matched=n_min, gate_px=gate_px, missing=list(phantom.ids))
-    sym = symmetric_under(phantom)
+    sym = symmetric_under(phantom.xyz_mm, phantom.diameters_mm)
     if sym is not None:
-        return _fail_result(N, *_symmetric_reason(phantom, sym), **base)
+        return _fail_result(N, *symmetric_reason(phantom.name, sym, phantom.xyz_mm, phantom.diameters_mm, phantom.ids), **base)
     if N < n_min:
         return _fail_result(
             N,
@@ -1127,25 +1113,6 @@ def match_bbs(
 # --------------------------------------------------------------------------------------------
 # Verification: the answer against the search's rivals and its twins under the phantom's motions
 # --------------------------------------------------------------------------------------------
-
-
-def symmetric_under(phantom: Phantom) -> Motion | None:
-    """A motion other than the identity putting every BB on a BB of its own size within
-    SYMMETRY_TOL_MM, if the phantom has one (then no image can tell its twins apart)."""
-    keep = [g for g in near_symmetries(phantom.xyz_mm, tol_mm=SYMMETRY_TOL_MM, min_support=len(phantom.bbs))
-            if g.size_breaks(phantom.diameters_mm) == 0]
-    # the smallest rotation names the symmetry best (a 4-fold axis, not its 2-fold subgroup)
-    return min(keep, key=lambda g: float(np.trace(-g.R)), default=None)
-
-
-def _symmetric_reason(phantom: Phantom, g: Motion) -> tuple[str, str]:
-    sym = describe_motion(g, phantom.xyz_mm, phantom.diameters_mm, phantom.ids)
-    a, b = sym.moves[0]
-    return (
-        f"phantom {phantom.name!r} is symmetric: a {sym.label()} puts every BB on a BB of its size "
-        f"({a} on {b}, ...), so no image can tell the two assignments apart",
-        "use a phantom without this symmetry, or give its BBs different sizes (docs/phantom.md)",
-    )
 
 
 def _twin_motions(phantom: Phantom) -> list[Motion]:

@@ -9,7 +9,8 @@ matcher evaluates the twin of its answer under every motion listed here (docs/ma
 
 Every motion with a support of at least ``min_support`` BBs is found: it maps three BBs of any
 ``M - min_support + 3`` of them onto BBs, so all congruent triangle pairs with a corner triple
-among those are tried. Pure numpy; results are cached per phantom geometry.
+among those are tried. Pure numpy (no scipy: ``phantom show`` stays light); results are cached
+per phantom geometry. The triangle frames here serve the matcher's P3P too.
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ __all__ = [
     "symmetry_report",
     "describe_motion",
     "spread_order",
+    "symmetric_reason",
+    "symmetric_under",
 ]
 
 #: a BB "lands on" another when the motion puts its centre within this distance (mm)
@@ -42,6 +45,30 @@ NEAR_FRACTION = 0.75
 #: triangles thinner than this (mm, smallest height) do not fix a rotation well enough to try
 _MIN_HEIGHT_MM = 3.0
 _CHUNK = 2048
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (n, 3) arrays (np.cross is slow on small arrays)."""
+    return np.stack(
+        [
+            a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+            a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0],
+        ],
+        axis=1,
+    )
+
+
+def _frames(P: np.ndarray) -> np.ndarray:
+    """Orthonormal frames (B, 3, 3) (columns) built on triangles P (B, 3, 3)."""
+    # cross products and norms written out (np.cross and np.linalg.norm are slow on small
+    # arrays); the same operations in the same order, so the same bits
+    e1 = P[:, 1] - P[:, 0]
+    e1 /= np.sqrt(e1[:, 0] * e1[:, 0] + e1[:, 1] * e1[:, 1] + e1[:, 2] * e1[:, 2])[:, None]
+    e3 = _cross(e1, P[:, 2] - P[:, 0])
+    e3 /= np.sqrt(e3[:, 0] * e3[:, 0] + e3[:, 1] * e3[:, 1] + e3[:, 2] * e3[:, 2])[:, None]
+    e2 = _cross(e3, e1)
+    return np.stack([e1, e2, e3], axis=2)
 
 
 @dataclass(frozen=True, eq=False)
@@ -208,7 +235,8 @@ def near_symmetries(X_mm: np.ndarray, *, tol_mm: float = SYMMETRY_TOL_MM, min_su
     found: list[Motion] = []
     if M >= k_min:
         found = _search(X, float(tol_mm), k_min)
-    out = sorted(found, key=lambda g: (-g.support, float(np.sum(g.err_mm[g.perm >= 0]))))
+    # largest support first, then by the permutation: an order that depends on no frame
+    out = sorted(found, key=lambda g: (-g.support, tuple(g.perm.tolist())))
     if len(_CACHE) > 16:
         _CACHE.clear()
     _CACHE[key] = (X.copy(), out)
@@ -231,10 +259,6 @@ def _search(X: np.ndarray, tol: float, k_min: int) -> list[Motion]:
     triangles of its support is tried once), counted, and the large ones refitted.
     """
     from itertools import combinations
-
-    from scipy.spatial import cKDTree
-
-    from carmcheck.match.matcher import _frames
 
     M = len(X)
     D = np.linalg.norm(X[:, None, :] - X[None, :, :], axis=2)
@@ -283,14 +307,15 @@ def _search(X: np.ndarray, tol: float, k_min: int) -> list[Motion]:
     key = sig @ np.array([1, 1_000_003, 998_244_353, 1_000_000_007, 7_919, 104_729, 1_299_709, 15_485_863, 179_424_673], np.int64)
     _, rep = np.unique(key, return_index=True)
     R, t = R[rep], t[rep]
-    tree = cKDTree(X)
     found: list[Motion] = []
     idx = np.arange(M)
+    X2 = (X * X).sum(axis=1)
     for s in range(0, R.shape[0], _CHUNK):
         Rs, ts = R[s : s + _CHUNK], t[s : s + _CHUNK]
         Y = np.einsum("bij,mj->bmi", Rs, X) + ts[:, None, :]
-        dist, _ = tree.query(Y.reshape(-1, 3), distance_upper_bound=2.0 * tol)
-        support = np.isfinite(dist.reshape(Rs.shape[0], M)).sum(axis=1)
+        # squared distances of every moved BB to every BB: |y|^2 + |x|^2 - 2 y.x
+        d2 = (Y * Y).sum(axis=2)[:, :, None] + X2[None, None, :] - 2.0 * (Y @ X.T)
+        support = (d2.min(axis=2) <= (2.0 * tol) ** 2).sum(axis=1)
         for kk in np.nonzero(support >= k_min)[0]:
             Rk, tk, perm, err = _refit(X, Rs[kk], ts[kk], tol)
             if (perm >= 0).sum() < k_min or np.array_equal(perm, idx):
@@ -301,6 +326,26 @@ def _search(X: np.ndarray, tol: float, k_min: int) -> list[Motion]:
             elif err[perm >= 0].max() < found[dup].err_mm[perm >= 0].max():
                 found[dup] = Motion(Rk, tk, perm, err)
     return found
+
+
+def symmetric_under(X_mm: np.ndarray, diameters_mm: np.ndarray) -> Motion | None:
+    """A motion other than the identity putting every BB on a BB of its own size within
+    SYMMETRY_TOL_MM, if there is one (then no image can tell the phantom from its twin)."""
+    keep = [g for g in near_symmetries(X_mm, tol_mm=SYMMETRY_TOL_MM, min_support=len(X_mm))
+            if g.size_breaks(diameters_mm) == 0]
+    # the smallest rotation names the symmetry best (a 4-fold axis, not its 2-fold subgroup)
+    return min(keep, key=lambda g: float(np.trace(-g.R)), default=None)
+
+
+def symmetric_reason(name: str, g: Motion, X_mm: np.ndarray, diameters_mm: np.ndarray, ids: list[str]) -> tuple[str, str]:
+    """The refusal (reason, hint) of phantom ``name``, symmetric under ``g`` sizes included."""
+    sym = describe_motion(g, X_mm, diameters_mm, ids)
+    a, b = sym.moves[0]
+    return (
+        f"phantom {name!r} is symmetric: a {sym.label()} puts every BB on a BB of its size "
+        f"({a} on {b}, ...), so no image can tell the two assignments apart",
+        "use a phantom without this symmetry, or give its BBs different sizes (docs/phantom.md)",
+    )
 
 
 def describe_motion(g: Motion, X_mm: np.ndarray, diameters_mm: np.ndarray, ids: list[str]) -> Symmetry:
