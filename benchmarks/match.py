@@ -284,6 +284,12 @@ def residuals(n: int = 30, seed: int = 21) -> None:
         ("pincushion ~16 px (k1 = 1.0)", dict(k1=1.0)),
         ("pincushion ~30 px (k1 = 1.9)", dict(k1=1.9)),
         ("f_guess 10 % off", dict(f_err=0.10)),
+        ("beyond the envelope: f_guess 20 % off", dict(f_err=0.20)),
+        ("beyond: principal point 100 px off", dict(pp_err_px=100.0)),
+        ("beyond: source 380-450 mm", dict(d_range=(380.0, 450.0))),
+        ("beyond: source 900-1100 mm", dict(d_range=(900.0, 1100.0))),
+        ("beyond: tilts +-30 deg", dict(max_tilt_deg=30.0)),
+        ("beyond: point noise 0.5-1 px", dict(noise_px=(0.5, 1.0))),
     ]
     for name, kw in conditions:
         rng = np.random.default_rng(seed)

@@ -60,6 +60,7 @@ __all__ = [
     "DEFAULT_MIN_FRACTION",
     "DEFAULT_AMBIGUITY_RATIO",
     "SIZE_REFUTES",
+    "EARLY_SHARE",
     "TWIN_FRACTION",
 ]
 
@@ -77,9 +78,14 @@ DEFAULT_AMBIGUITY_RATIO = 0.7
 #: is refuted by the sizes: under it such a detection would be a blob of BB size sitting, to a
 #: few pixels, where one of its BBs should be and is not seen
 SIZE_REFUTES = 1
+#: the search stops at a fit that accounts for at least this fraction of the BB-sized detections
+#: (and contradicts none); the truth accounts for 70 % or more in the benchmark's envelope
+EARLY_SHARE = 0.6
 #: the twin of the answer is evaluated under every motion mapping at least this fraction of
-#: the phantom's BBs onto BBs (a twin of fewer reaches half the detections only on distractors)
-TWIN_FRACTION = 0.5
+#: the phantom's BBs onto BBs: a twin of fewer, even with 10 distractors where its other BBs
+#: project, accounts for less than EARLY_SHARE of the detections when 24 or more BBs show, so
+#: the search goes on to the truth
+TWIN_FRACTION = 0.25
 #: half-width (natural log) of the magnification window a size class may take: BB depth spread
 #: across the phantom (about +-12 % at 650 mm), f error and diameter measurement error
 _SIZE_LOG_TOL = math.log(1.3)
@@ -1042,6 +1048,7 @@ def match_bbs(
             continue
         pool = []
         early = None
+        n_like = int(compat.any(axis=1).sum())
         triples, cost_bits, width = _detection_triples(scene, compat, rng)
         # without size classes one triple has M (M-1) (M-2) pairings: allow a few of them
         per_triple = max((phantom_triples(compat, tuple(int(v) for v in t)).shape[0] for t in triples[:3]), default=0)
@@ -1063,14 +1070,22 @@ def match_bbs(
                 fits = refine_pool(compat, limit=1)
                 # an acceptable fit of half the phantom or more is a candidate answer (the
                 # verification below looks for every alternative); a fit explaining most of the
-                # detections with too large a residual will not get better either
+                # detections with too large a residual will not get better either. Only a fit
+                # that accounts for most of the BB-sized detections and contradicts none ends
+                # the search: a twin of the truth fed by distractors where its BBs project
+                # explains half the phantom too, and the truth must still be found
                 if fits and fits[0].n >= n_min and (fits[0].rms <= max_rms_px or fits[0].n >= early_count):
-                    early = fits[0]
-                    break
+                    f0 = fits[0]
+                    f0.k = _contradictions(scene, compat, f0, gate_px)
+                    accounted = f0.n + len(f0.touching) + len(f0.conflicts)
+                    if f0.k == 0 and accounted >= EARLY_SHARE * n_like:
+                        early = f0
+                        break
             np.add.at(failures, triples[chunk_idx].ravel(), 1.0)
         fits = [early] if early is not None else refine_pool(compat, limit=4)
         for fit in fits:
-            if best is None or (acceptable(fit), fit.n, -fit.rms) > (acceptable(best), best.n, -best.rms):
+            fit.k = _contradictions(scene, compat, fit, gate_px)
+            if best is None or (acceptable(fit), fit.n - fit.k, -fit.rms) > (acceptable(best), best.n - best.k, -best.rms):
                 best, best_compat, best_triples = fit, compat, triples
         if acceptable(best):
             break
