@@ -40,6 +40,11 @@ class InputError(CarmcheckError):
     """A file or value handed to carmcheck cannot be used (bad image, bad phantom, bad option)."""
 
 
+class NotAnImageError(InputError):
+    """The file is no image at all (a text file, a sidecar, a DICOMDIR, a DICOM report): a folder
+    check lists it as skipped rather than as an image it could not read."""
+
+
 class AnalysisError(CarmcheckError):
     """The analysis ran but cannot give a trustworthy answer (no phantom found, ambiguous match)."""
 

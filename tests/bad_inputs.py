@@ -247,15 +247,15 @@ def build_bad_files(root: Path) -> dict[str, Path]:
     f["no_pixels_dcm"] = root / "no_pixels.dcm"
     f["no_pixels_dcm"].write_bytes(dicom_bytes(nopix))
 
-    # claims JPEG-LS Lossless (no decoder installed in carmcheck's environment)
-    jls = pydicom.dcmread(good)
-    jls.PixelData = encapsulate([b"\xff\xd8\xff\xf7" + b"\x00" * 64 + b"\xff\xd9"])
-    jls["PixelData"].VR = "OB"
-    jls.file_meta.TransferSyntaxUID = pydicom.uid.JPEGLSLossless
-    f["jpegls_dcm"] = root / "jpegls.dcm"
+    # claims High-Throughput JPEG 2000 (its decoder, pylibjpeg-openjpeg, is not a dependency)
+    htj = pydicom.dcmread(good)
+    htj.PixelData = encapsulate([b"\xff\x4f\xff\x51" + b"\x00" * 64 + b"\xff\xd9"])
+    htj["PixelData"].VR = "OB"
+    htj.file_meta.TransferSyntaxUID = pydicom.uid.HTJ2KLossless
+    f["htj2k_dcm"] = root / "htj2k.dcm"
     buf = io.BytesIO()
-    jls.save_as(buf, enforce_file_format=True)
-    f["jpegls_dcm"].write_bytes(buf.getvalue())
+    htj.save_as(buf, enforce_file_format=True)
+    f["htj2k_dcm"].write_bytes(buf.getvalue())
 
     # JPEG 2000 (a decoder is installed: pillow) whose fragment is garbage
     j2k = pydicom.dcmread(good)

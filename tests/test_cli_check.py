@@ -124,26 +124,29 @@ def test_dir_mode_lines_unpaired_files_and_exit_codes(db, tmp_path):
     assert lines[0].startswith(f"PASS E0284 2026-02-02 {a1} {l1} RMSE ")
     assert lines[1].startswith(f"FAIL E1272 2026-02-03 {a2} {l2} RMSE ")
     assert "AP focal drift -1" in lines[1]
-    assert f"UNPAIRED {folder / 'README.txt'}: " in res.stdout
-    assert (f"UNPAIRED {folder / lone.name}: no LAT image of serial E0284 on 2026-02-05 left to "
-            "pair with") in res.stdout
-    assert lines[-1] == "1 PASS, 1 FAIL, 0 not checked, 2 files unpaired"
+    assert lines[2] == (f"UNPAIRED {folder / lone.name}: no LAT image of serial E0284 on "
+                        "2026-02-05 left to pair with")
+    assert lines[3] == (f"SKIPPED {folder / 'README.txt'}: {folder / 'README.txt'} is not an "
+                        "image carmcheck can read; pass a DICOM, PNG, TIFF or BMP file")
+    assert lines[-1] == "1 PASS, 1 FAIL, 0 not checked, 1 files unpaired, 1 files skipped"
+    assert "4 pairs" not in res.stderr and "2 pairs in " in res.stderr
 
     res = _check(db, folder, extra=["--json"])
     doc = json.loads(res.stdout)
-    assert [e["verdict"] for e in doc] == ["PASS", "FAIL", "UNPAIRED", "UNPAIRED"]
-    assert doc[0]["result"]["kind"] == "check" and doc[2]["reason"]
+    assert [e["verdict"] for e in doc] == ["PASS", "FAIL", "UNPAIRED", "SKIPPED"]
+    assert doc[0]["result"]["kind"] == "check" and doc[2]["reason"] and doc[3]["reason"]
+    assert res.stderr == ""
 
-    # without the failing pair the leftovers still make the run incomplete: exit 3
+    # without the failing pair the unpaired image still makes the run incomplete: exit 3
     for p in (a2, l2):
         p.unlink()
     res = _check(db, folder)
     assert res.exit_code == 3
-    (folder / "README.txt").unlink()
+    # files that are no images do not change the exit code
     (folder / lone.name).unlink()
     res = _check(db, folder)
     assert res.exit_code == 0, res.output
-    assert res.stdout.splitlines()[-1] == "1 PASS, 0 FAIL, 0 not checked, 0 files unpaired"
+    assert res.stdout.splitlines()[-1] == "1 PASS, 0 FAIL, 0 not checked, 0 files unpaired, 1 files skipped"
 
 
 def test_dir_mode_pair_of_unknown_serial_is_an_error_line(db, tmp_path):

@@ -123,7 +123,7 @@ def test_wrong_phantom_file(runner, scene, tmp_path):
 def test_non_image_and_broken_dicoms(runner, tmp_path):
     from test_imaging import make_dicom  # the DICOM writer of the loader tests
     from pydicom.encaps import encapsulate
-    from pydicom.uid import JPEGLSLossless
+    from pydicom.uid import HTJ2KLossless
 
     txt = tmp_path / "notes.txt"
     txt.write_text("not an image")
@@ -152,11 +152,12 @@ def test_non_image_and_broken_dicoms(runner, tmp_path):
         "document or a header-only export); export the image itself")
     from pydicom.pixels import get_decoder
 
-    if not get_decoder(JPEGLSLossless).is_available:
-        comp = make_dicom(tmp_path / "jls.dcm", a, ts=JPEGLSLossless, pixel_data=encapsulate([b"\xff\xd8" + b"\0" * 64]))
+    # JPEG and JPEG-LS decode with pylibjpeg-libjpeg (a dependency); HTJ2K needs an optional plugin
+    if not get_decoder(HTJ2KLossless).is_available:
+        comp = make_dicom(tmp_path / "htj2k.dcm", a, ts=HTJ2KLossless, pixel_data=encapsulate([b"\xff\x4f" + b"\0" * 64]))
         assert _one_error_line(*_run(runner, ["detect", comp])) == (
-            f"carmcheck: error: DICOM file {comp} is compressed as {JPEGLSLossless.name} and no decoder "
-            "for it is installed; install one: pip install pyjpegls (or pylibjpeg pylibjpeg-libjpeg, or python-gdcm)")
+            f"carmcheck: error: DICOM file {comp} is compressed as {HTJ2KLossless.name} and no decoder "
+            "for it is installed; install one: pip install pylibjpeg pylibjpeg-openjpeg")
 
 
 @pytest.mark.parametrize(

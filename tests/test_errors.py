@@ -218,7 +218,7 @@ def test_row(row, world, tmp_path, monkeypatch):
     elif row["stdout"] == "json":
         json.loads(out)
     elif row["stdout"] == "listing":
-        assert out.strip() and "UNPAIRED" in out
+        assert out.strip() and ("UNPAIRED" in out or "SKIPPED" in out)
     if before is not None:
         assert bi.registry_state(db) == before
     if row["registry"] == "written":

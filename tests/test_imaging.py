@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.encaps import encapsulate
-from pydicom.uid import ExplicitVRLittleEndian, JPEGLosslessSV1, JPEGLSLossless, generate_uid
+from pydicom.uid import ExplicitVRLittleEndian, HTJ2KLossless, generate_uid
 
 from carmcheck.errors import InputError
 from carmcheck.image.load import (
@@ -251,8 +251,8 @@ def test_dicom_without_pixel_data(tmp_path):
 
 @pytest.mark.parametrize(
     "ts, pkgs",
-    [(JPEGLosslessSV1, "pylibjpeg pylibjpeg-libjpeg (or python-gdcm)"),
-     (JPEGLSLossless, "pyjpegls (or pylibjpeg pylibjpeg-libjpeg, or python-gdcm)")],
+    # JPEG and JPEG-LS decode with pylibjpeg-libjpeg (a dependency); HTJ2K's plugin is optional
+    [(HTJ2KLossless, "pylibjpeg pylibjpeg-openjpeg")],
 )
 def test_compressed_without_decoder_names_the_package(tmp_path, ramp, ts, pkgs):
     from pydicom.pixels import get_decoder

@@ -10,149 +10,10 @@ import typer
 from carmcheck.cli.app import app
 from carmcheck.cli.history import db_option
 
-def ingest_pair(ap_path: Path, lat_path: Path, *, phantom: Any, serial: str | None,
-                pixel_spacing: float | None):
-    """Ingest both images and decide which is AP and which LAT; refuse swaps and twins (exit 3).
-
-    Returns
-    -------
-    serial : str
-    acquisitions : dict
-        ``{"AP": Acquisition, "LAT": Acquisition}`` (matched).
-    """
-    from carmcheck.errors import InputError
-    from carmcheck.qa.ingest import ingest_image
-
-    given = {"AP": ap_path, "LAT": lat_path}
-    acq = {v: ingest_image(p, phantom=phantom, pixel_spacing_mm=pixel_spacing) for v, p in given.items()}
-    if acq["AP"].sha256 == acq["LAT"].sha256:
-        raise InputError(
-            f"{ap_path} and {lat_path} are the same image (same sha256)",
-            hint="give the AP image and the LAT image of one pair",
-        )
-    tagged = {v: a.meta.view for v, a in acq.items()}
-    if tagged["AP"] == "LAT" and tagged["LAT"] == "AP":
-        raise InputError(
-            f"AP and LAT are swapped: {ap_path} is a LAT image and {lat_path} an AP image "
-            "(PositionerPrimaryAngle)",
-            hint="give the AP image first and the LAT image second",
-        )
-    for v, other in (("AP", "LAT"), ("LAT", "AP")):
-        if tagged[v] == other and tagged[other] in (other, None):
-            raise InputError(
-                f"both images are {other} views: {given[v]} is tagged {other} "
-                f"(PositionerPrimaryAngle), and {given[other]} is "
-                + ("tagged " + other if tagged[other] else "not tagged"),
-                hint="give the AP image first and the LAT image second",
-            )
-    for v in ("AP", "LAT"):
-        acq[v].require_matched()
-    serials = {a.meta.serial for a in acq.values() if a.meta.serial}
-    if serial is None:
-        if len(serials) > 1:
-            raise InputError(
-                f"the AP and LAT images come from two serials ({', '.join(sorted(serials))})",
-                hint="give a pair of one C-arm",
-            )
-        if not serials:
-            raise InputError("the images have no DeviceSerialNumber", hint="pass --serial")
-        serial = serials.pop()
-    else:
-        other = [a for a in acq.values() if a.meta.serial and a.meta.serial != serial]
-        if other:
-            raise InputError(
-                f"{other[0].path} has DeviceSerialNumber {other[0].meta.serial}, not {serial}",
-                hint="give the images of one C-arm, or drop --serial",
-            )
-    return serial, acq
-
-
-def check_pair(reg: Any, serial: str, acq: dict, *, phantom_file: Path | None,
-               max_rmse_mm: float):
-    """Check one ingested pair against the registry's baseline and study, and store the result.
-
-    Returns
-    -------
-    (CheckResult, int)
-        The result and its check id.
-    """
-    from carmcheck.qa.check import CheckCriteria, run_check
-    from carmcheck.cli.qa_records import (
-        baseline_views,
-        load_phantom_for,
-        observation_from_acquisition,
-        require_baselines,
-        study_bound,
-    )
-    from carmcheck.errors import AnalysisError
-
-    recs = require_baselines(reg, serial)
-    phantom = load_phantom_for(phantom_file, recs)
-    study = reg.latest_study(serial)
-    if study is None:
-        raise AnalysisError(
-            f"serial {serial} has no tolerance study, so the drift of its intrinsics cannot be "
-            "judged",
-            hint=f"run carmcheck perturb --serial {serial} --focal 500 first",
-        )
-    bound = study_bound(study)
-    import logging
-
-    logging.getLogger("carmcheck.qa.check").debug(
-        "check %s: baseline calibrations %s, tolerance study %d (bound %s px), images %s",
-        serial, [recs[v].id for v in ("AP", "LAT")], study.id, bound.bound_focal_px,
-        [acq[v].sha256[:12] for v in ("AP", "LAT")],
-    )
-    obs = {v: observation_from_acquisition(acq[v], v) for v in ("AP", "LAT")}
-    result = run_check(serial, obs["AP"], obs["LAT"], phantom, baseline_views(recs), bound,
-                       criteria=CheckCriteria(max_rmse_mm=max_rmse_mm))
-    base_at = max(r.created_at for r in recs.values())
-    if study.created_at < base_at:
-        result = result.model_copy(update={"notes": result.notes + [
-            f"the tolerance study {study.id} predates the current baseline; rerun carmcheck "
-            f"perturb --serial {serial}"]})
-    drift_f = [abs(d.df_px) for d in result.drift.values() if d.df_px is not None]
-    drift_pp = [max(abs(d.dcx_px), abs(d.dcy_px)) for d in result.drift.values()
-                if d.dcx_px is not None]
-    reproj = [f.rms_px for f in result.fits.values() if f.rms_px is not None]
-    with reg.transaction():
-        acq_ids = []
-        for v in ("AP", "LAT"):
-            a = acq[v]
-            aid, _ = reg.add_acquisition(
-                serial, a.path, a.sha256, view=v, tags=a.registry_tags(),
-                detections=a.registry_detections(),
-                acquired_at=a.meta.acquired_at.isoformat() if a.meta.acquired_at else None,
-                pixel_spacing_mm=a.pixel_spacing_mm,
-            )
-            acq_ids.append(aid)
-        check_id = reg.add_check(
-            serial, result, verdict=result.verdict, rmse_mm=result.rmse_mm,
-            acquisition_ids=acq_ids, calibration_ids=[recs[v].id for v in ("AP", "LAT")],
-            study_id=study.id, reprojection_px=max(reproj) if reproj else None,
-            drift_f_px=max(drift_f) if drift_f else None,
-            drift_pp_px=max(drift_pp) if drift_pp else None,
-        )
-    return result, check_id
-
-
-def _f(v: float | None, d: int = 1, sign: bool = True) -> str:
-    return "n/a" if v is None else (f"{v:+.{d}f}" if sign else f"{v:.{d}f}")
-
-
-def one_line(result: Any, ap: str, lat: str) -> str:
-    """``VERDICT serial date AP LAT RMSE ... drift ...`` (the DIR mode line)."""
-    d = result.drift
-    when = result.acquired_at.date().isoformat() if result.acquired_at else "date?"
-    return (
-        f"{result.verdict} {result.serial} {when} {ap} {lat} RMSE {_f(result.rmse_mm, 3, False)} mm "
-        f"Δf AP {_f(d['AP'].df_px)} px LAT {_f(d['LAT'].df_px)} px"
-        + (f": {'; '.join(result.reasons)}" if result.reasons else "")
-    )
-
 
 def print_check(result: Any, check_id: int) -> None:
     from carmcheck.cli.output import console
+    from carmcheck.qa.routine import fmt as _f
     from carmcheck.reports.text import table
 
     out = console()
@@ -188,61 +49,80 @@ def print_check(result: Any, check_id: int) -> None:
     out.print(f"stored as check {check_id}", markup=False)
 
 
-def _list_dir(folder: Path) -> list[Path]:
-    return sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
+def list_tree(folder: Path) -> list[Path]:
+    """Every file under ``folder`` (subfolders too; hidden files and folders left out), sorted."""
+    out = []
+    for p in sorted(folder.rglob("*")):
+        rel = p.relative_to(folder).parts
+        if p.is_file() and not any(part.startswith(".") for part in rel):
+            out.append(p)
+    return out
 
 
 def _check_dir(folder: Path, *, serial: str | None, phantom_file: Path | None,
                max_rmse_mm: float, pixel_spacing: float | None, db: Path | None,
-               as_json: bool) -> int:
+               as_json: bool, jobs: int) -> int:
+    import functools
+    import time
+
     from carmcheck.cli.output import console, emit_json, notice, progress
-    from carmcheck.errors import CarmcheckError
-    from carmcheck.qa.ingest import ingest_image
+    from carmcheck.parallel import effective_jobs, parallel_map
     from carmcheck.qa.pairing import FileInfo, pair_files
-    from carmcheck.match.phantom import default_phantom, load_phantom
+    from carmcheck.qa.routine import CheckRefused, check_ingested, ingest_file, one_line, phantom_of
     from carmcheck.store.registry import Registry
 
-    phantom = load_phantom(phantom_file) if phantom_file is not None else default_phantom()
-    files = _list_dir(folder)
-    infos, acqs = [], {}
+    t0 = time.perf_counter()
+    phantom_of(phantom_file)  # a phantom file that cannot be read stops here, before any image
+    files = list_tree(folder)
+    n_jobs = effective_jobs(jobs, len(files))
+    with progress(len(files), "reading images", enabled=not as_json) as advance:
+        ingested = parallel_map(
+            functools.partial(ingest_file, phantom_file=phantom_file,
+                              pixel_spacing_mm=pixel_spacing),
+            files, jobs=n_jobs, on_result=lambda _: advance(),
+        )
+    skipped = [f for f in ingested if f.not_an_image]
+    by_path = {f.path: f for f in ingested if not f.not_an_image}
+    infos = []
+    for f in by_path.values():
+        meta = f.header
+        if meta is None:
+            infos.append(FileInfo(path=f.path, error=f.error))
+        else:
+            infos.append(FileInfo(path=f.path, serial=meta.serial, view=meta.view,
+                                  acquired_at=meta.acquired_at, sha256=meta.sha256))
+    pairing = pair_files(infos, serial=serial)
+    entries: list[dict] = []
+    lines: list[str] = []
     with Registry.open(db) as reg:
-        with progress(len(files), "reading images", enabled=not as_json) as advance:
-            for p in files:
-                try:
-                    a = ingest_image(p, phantom=phantom, pixel_spacing_mm=pixel_spacing)
-                except CarmcheckError as exc:
-                    infos.append(FileInfo(path=str(p), error=str(exc)))
-                else:
-                    acqs[str(p)] = a
-                    infos.append(FileInfo(
-                        path=str(p), serial=a.meta.serial, view=a.meta.view,
-                        acquired_at=a.meta.acquired_at, sha256=a.sha256,
-                    ))
-                advance()
-        pairing = pair_files(infos, serial=serial)
-        entries: list[dict] = []
-        lines: list[str] = []
         for pair in pairing.pairs:
-            ap, lat = acqs[pair.ap.path], acqs[pair.lat.path]
+            ap, lat = by_path[pair.ap.path], by_path[pair.lat.path]
             entry = {"serial": pair.serial, "date": pair.date.isoformat(), "ap": pair.ap.path,
                      "lat": pair.lat.path}
-            try:
-                for a in (ap, lat):
-                    a.require_matched()
-                result, check_id = check_pair(reg, pair.serial, {"AP": ap, "LAT": lat},
-                                              phantom_file=phantom_file, max_rmse_mm=max_rmse_mm)
-            except CarmcheckError as exc:
-                entry.update(verdict="ERROR", error=str(exc), check_id=None, result=None)
-                lines.append(f"ERROR {pair.serial} {pair.date.isoformat()} {pair.ap.path} "
-                             f"{pair.lat.path}: {exc}")
+            broken = next((f for f in (ap, lat) if f.acquisition is None), None)
+            if broken is not None:
+                outcome = CheckRefused(serial=pair.serial, error=broken.error or "not readable")
             else:
-                entry.update(verdict=result.verdict, error=None, check_id=check_id,
-                             result=result.model_dump(mode="json"))
-                lines.append(one_line(result, pair.ap.path, pair.lat.path))
+                outcome = check_ingested(
+                    reg, {"AP": ap.acquisition, "LAT": lat.acquisition}, serial=pair.serial,
+                    phantom_file=phantom_file, max_rmse_mm=max_rmse_mm,
+                )
+            if isinstance(outcome, CheckRefused):
+                entry.update(verdict="ERROR", error=outcome.error, check_id=None, result=None)
+                lines.append(f"ERROR {pair.serial} {pair.date.isoformat()} {pair.ap.path} "
+                             f"{pair.lat.path}: {outcome.error}")
+            else:
+                entry.update(verdict=outcome.result.verdict, error=None,
+                             check_id=outcome.check_id,
+                             result=outcome.result.model_dump(mode="json"))
+                lines.append(one_line(outcome.result, pair.ap.path, pair.lat.path))
             entries.append(entry)
     for u in pairing.unpaired:
         entries.append({"file": u.path, "verdict": "UNPAIRED", "reason": u.reason})
         lines.append(f"UNPAIRED {u.path}: {u.reason}")
+    for f in skipped:
+        entries.append({"file": f.path, "verdict": "SKIPPED", "reason": f.error})
+        lines.append(f"SKIPPED {f.path}: {f.error}")
     verdicts = [e["verdict"] for e in entries]
     if as_json:
         emit_json(entries)
@@ -252,13 +132,19 @@ def _check_dir(folder: Path, *, serial: str | None, phantom_file: Path | None,
             out.print(line, markup=False, soft_wrap=True)
         out.print(
             f"{verdicts.count('PASS')} PASS, {verdicts.count('FAIL')} FAIL, "
-            f"{verdicts.count('ERROR')} not checked, {verdicts.count('UNPAIRED')} files unpaired",
+            f"{verdicts.count('ERROR')} not checked, {verdicts.count('UNPAIRED')} files unpaired, "
+            f"{verdicts.count('SKIPPED')} files skipped",
             markup=False,
         )
+        n = len(pairing.pairs)
+        if n:
+            took = time.perf_counter() - t0
+            notice(f"carmcheck check: {len(files)} files, {n} pairs in {took:.1f} s "
+                   f"({took / n:.2f} s a pair, {n_jobs} job{'s' if n_jobs > 1 else ''})")
     if "FAIL" in verdicts:
         return 1
     if not pairing.pairs:
-        notice(f"carmcheck: error: no AP/LAT pair found in {folder}; see the unpaired files above")
+        notice(f"carmcheck: error: no AP/LAT pair found in {folder}; see the files listed above")
         return 3
     if "ERROR" in verdicts or "UNPAIRED" in verdicts:
         notice("carmcheck check: some files were not checked (ERROR/UNPAIRED above); exit 3")
@@ -285,6 +171,8 @@ def check_command(
         None, "--pixel-spacing", metavar="MM",
         help="Detector pixel pitch when ImagerPixelSpacing is missing (for Δf in mm).",
     ),
+    jobs: str = typer.Option("1", "--jobs", metavar="N",
+                             help="DIR: processes reading the images (results do not depend on it)."),
     db: Optional[Path] = db_option(),
     as_json: bool = typer.Option(False, "--json", help="Write the result as JSON to stdout."),
 ) -> None:
@@ -294,13 +182,15 @@ def check_command(
     phantom; today's intrinsics re-estimated from the pair and their drift from the baseline.
     PASS when the RMSE meets --max-rmse-mm and, in each view, |Δf| lies inside the latest
     tolerance study's bound and |Δcx|, |Δcy| inside its largest principal-point level. No study
-    yet: exit 3. With DIR, files are grouped by serial and acquisition date into AP/LAT pairs,
-    one line per pair; files that cannot be paired are listed. Exit 1 if any pair FAILs, 3 if
-    anything could not be checked.
+    yet: exit 3. With DIR, the files of the folder and its subfolders are grouped by serial and
+    acquisition date into AP/LAT pairs, one line per pair; images that cannot be paired are
+    listed, and files that are no images (sidecars, DICOMDIR, notes) are listed as skipped.
+    Exit 1 if any pair FAILs, 3 if any image could not be checked.
     """
     from carmcheck.cli.simulate import parse_number
 
     crit = parse_number("--max-rmse-mm", max_rmse_mm, minimum=0, exclusive=True, unit="mm")
+    n_jobs = parse_number("--jobs", jobs, integer=True, minimum=1, maximum=256)
     if pixel_spacing is not None and not (0.01 <= pixel_spacing <= 5.0):
         raise typer.BadParameter(f"{pixel_spacing:g} is outside the valid range 0.01 to 5 mm",
                                  param_hint="'--pixel-spacing'")
@@ -311,7 +201,7 @@ def check_command(
                 param_hint="'AP LAT | DIR'",
             )
         code = _check_dir(paths[0], serial=serial, phantom_file=phantom_file, max_rmse_mm=crit,
-                          pixel_spacing=pixel_spacing, db=db, as_json=as_json)
+                          pixel_spacing=pixel_spacing, db=db, as_json=as_json, jobs=n_jobs)
         if code:
             raise typer.Exit(code)
         return
@@ -319,18 +209,17 @@ def check_command(
         raise typer.BadParameter(f"got {len(paths)} paths; give AP LAT (two images) or one DIR",
                                  param_hint="'AP LAT | DIR'")
     from carmcheck.cli.output import emit_json
-    from carmcheck.match.phantom import default_phantom, load_phantom
+    from carmcheck.qa.routine import CheckRefused, check_files
     from carmcheck.store.registry import Registry
 
-    phantom = load_phantom(phantom_file) if phantom_file is not None else default_phantom()
     with Registry.open(db) as reg:
-        the_serial, acq = ingest_pair(paths[0], paths[1], phantom=phantom, serial=serial,
-                                      pixel_spacing=pixel_spacing)
-        result, check_id = check_pair(reg, the_serial, acq, phantom_file=phantom_file,
-                                      max_rmse_mm=crit)
+        outcome = check_files(reg, paths[0], paths[1], serial=serial, phantom_file=phantom_file,
+                              max_rmse_mm=crit, pixel_spacing_mm=pixel_spacing)
+    if isinstance(outcome, CheckRefused):
+        raise outcome.exception()
     if as_json:
-        emit_json(result)
+        emit_json(outcome.result)
     else:
-        print_check(result, check_id)
-    if result.verdict == "FAIL":
-        raise typer.Exit(1)
+        print_check(outcome.result, outcome.check_id)
+    if outcome.status:
+        raise typer.Exit(outcome.status)

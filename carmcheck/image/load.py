@@ -36,7 +36,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from carmcheck.errors import InputError
+from carmcheck.errors import InputError, NotAnImageError
 
 __all__ = [
     "ImageMeta",
@@ -49,6 +49,8 @@ __all__ = [
     "DEFAULT_PIXEL_SPACING_MM",
     "DEFAULT_SID_MM",
     "MIN_IMAGE_SIDE_PX",
+    "IMAGE_SUFFIXES",
+    "NotAnImageError",
 ]
 
 #: 9-inch GE OEC 9900 Elite, 1024 x 1024 at 0.21 mm/px (seed paper's baseline AP focal length)
@@ -56,6 +58,8 @@ DEFAULT_F_PX = 4800.0
 DEFAULT_PIXEL_SPACING_MM = 0.21
 DEFAULT_SID_MM = DEFAULT_F_PX * DEFAULT_PIXEL_SPACING_MM  # 1008 mm
 _DEFAULT_SIDE_PX = 1024
+#: the names image files carry (a file with another name and no image signature is no image)
+IMAGE_SUFFIXES = {".dcm", ".dicom", ".dic", ".ima", ".png", ".tif", ".tiff", ".bmp"}
 #: a smaller image cannot hold a BB phantom
 MIN_IMAGE_SIDE_PX = 64
 #: a larger frame is no radiograph; refusing it before decoding keeps a small file that claims
@@ -282,7 +286,9 @@ def load_image(path: str | Path, *, frame: int | None = None) -> LoadedImage:
                 f"{p} is named like a DICOM file but is not DICOM (no 'DICM' marker)",
                 hint="export the image again as DICOM, PNG or TIFF",
             )
-        raise InputError(
+        # a file named like an image is a damaged image; anything else is no image at all
+        error = InputError if p.suffix.lower() in IMAGE_SUFFIXES else NotAnImageError
+        raise error(
             f"{p} is not an image carmcheck can read",
             hint="pass a DICOM, PNG, TIFF or BMP file",
         )
@@ -531,7 +537,7 @@ def _decode_dicom(ds, raw: bytes, p: Path, digest: str, frame: int | None):
             want = getattr(el, "length", None)
             if want not in (None, 0xFFFFFFFF) and el.value is not None and len(el.value) < want:
                 raise _corrupt(p, f"element {el.tag} announces {want} bytes, the file holds {len(el.value)}")
-        raise InputError(
+        raise NotAnImageError(
             f"DICOM file {p} has no pixel data (it may be a report, a structured document or a header-only export)",
             hint="export the image itself",
         )
