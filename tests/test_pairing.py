@@ -7,7 +7,7 @@ import datetime as dt
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from carmcheck.qa.pairing import FileInfo, pair_files
+from carmcheck.qa.pairing import FileInfo, pair_files, pairing_problem, partner_for
 
 
 def _f(path, serial="E0284", view="AP", when="2026-03-01T10:00:00", sha=None, error=None):
@@ -121,3 +121,61 @@ def test_every_file_is_accounted_for_exactly_once(specs):
         assert p.ap.view == "AP" and p.lat.view == "LAT"
         assert p.ap.serial == p.lat.serial
         assert p.ap.acquired_at.date() == p.lat.acquired_at.date() == p.date
+
+
+def test_an_arrival_pairs_with_the_nearest_waiting_image_of_the_other_view():
+    waiting = [
+        _f("ap_a.dcm", view="AP", when="2026-03-01T08:00:00"),
+        _f("ap_b.dcm", view="AP", when="2026-03-01T14:00:00"),
+        _f("ap_c.dcm", serial="E1272", view="AP", when="2026-03-01T14:00:00"),
+        _f("ap_d.dcm", view="AP", when="2026-03-02T14:00:00"),
+        _f("lat_x.dcm", view="LAT", when="2026-03-01T14:00:00"),
+    ]
+    assert partner_for(_f("lat_b.dcm", view="LAT", when="2026-03-01T14:01:00"), waiting).path == "ap_b.dcm"
+    assert partner_for(_f("lat_a.dcm", view="LAT", when="2026-03-01T08:00:50"), waiting).path == "ap_a.dcm"
+    assert partner_for(_f("ap_e.dcm", view="AP", when="2026-03-01T13:00:00"), waiting).path == "lat_x.dcm"
+    assert partner_for(_f("lat_y.dcm", view="LAT", when="2026-03-03T14:00:00"), waiting) is None
+    assert partner_for(_f("lat_z.dcm", serial="E2706", view="LAT"), waiting) is None
+
+
+def test_what_can_never_pair_says_why():
+    assert pairing_problem(_f("a.dcm")) is None
+    assert pairing_problem(_f("a.dcm", serial=None)) == "no DeviceSerialNumber"
+    assert pairing_problem(_f("a.dcm", view=None)).startswith("view unknown")
+    assert pairing_problem(_f("a.dcm", when=None)).startswith("no acquisition date")
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.sampled_from(["E0284", "E1272", "E1938"]),
+            st.integers(0, 2),  # day
+            st.integers(0, 20),  # slot of the day (an hour apart)
+            st.integers(20, 120),  # LAT after AP, seconds
+            st.booleans(),  # the LAT arrives first
+        ),
+        max_size=10, unique_by=lambda t: (t[0], t[1], t[2]),
+    )
+)
+def test_pairing_on_arrival_finds_the_pairs_of_a_folder(specs):
+    """Pairs taken an hour or more apart, sent pair after pair (either view first): pairing each
+    image as it arrives gives exactly the pairs ``pair_files`` finds in the folder."""
+    arrivals = []
+    for i, (serial, day, slot, delay, lat_first) in enumerate(specs):
+        t = dt.datetime(2026, 1, 1 + day, 6) + dt.timedelta(hours=slot)
+        ap = FileInfo(path=f"p{i}_AP.dcm", serial=serial, view="AP", acquired_at=t, sha256=f"a{i}")
+        lat = FileInfo(path=f"p{i}_LAT.dcm", serial=serial, view="LAT",
+                       acquired_at=t + dt.timedelta(seconds=delay), sha256=f"l{i}")
+        arrivals += [lat, ap] if lat_first else [ap, lat]
+    waiting, pairs = [], set()
+    for new in arrivals:
+        partner = partner_for(new, waiting)
+        if partner is None:
+            waiting.append(new)
+        else:
+            waiting.remove(partner)
+            ap, lat = (new, partner) if new.view == "AP" else (partner, new)
+            pairs.add((ap.path, lat.path))
+    assert waiting == []
+    assert pairs == {(p.ap.path, p.lat.path) for p in pair_files(arrivals).pairs}

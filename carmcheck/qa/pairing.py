@@ -14,6 +14,9 @@ Rules
 - A file whose content (sha256) repeats an earlier file is a duplicate and is listed, not
   checked twice.
 - A file without a serial, a view or an acquisition time cannot be paired and is listed.
+
+:func:`pair_files` pairs a whole folder at once (``carmcheck check DIR``); :func:`partner_for`
+pairs one image as it arrives with the images still waiting (the DICOM node), by the same rules.
 """
 
 from __future__ import annotations
@@ -24,7 +27,10 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict
 
-__all__ = ["FileInfo", "ImagePair", "Unpaired", "Pairing", "pair_files"]
+__all__ = [
+    "FileInfo", "ImagePair", "Unpaired", "Pairing", "pair_files", "pairing_problem", "pair_key",
+    "partner_for",
+]
 
 View = Literal["AP", "LAT"]
 
@@ -88,6 +94,57 @@ def _seconds_apart(a: dt.datetime, b: dt.datetime) -> float:
     return abs((a - b).total_seconds())
 
 
+def pairing_problem(info: FileInfo) -> str | None:
+    """Why ``info`` can never be paired (no serial, no view, no acquisition time), or None."""
+    if not info.serial:
+        return "no DeviceSerialNumber"
+    if info.view is None:
+        return "view unknown (no PositionerPrimaryAngle); check AP LAT by hand"
+    if info.acquired_at is None:
+        return "no acquisition date; check AP LAT by hand"
+    return None
+
+
+def pair_key(info: FileInfo) -> tuple[str, dt.date]:
+    """``(serial, acquisition date)``: the images that may pair share it."""
+    assert info.serial and info.acquired_at is not None
+    return info.serial, info.acquired_at.date()
+
+
+def _candidates(aps: list[FileInfo], lats: list[FileInfo]) -> list[tuple]:
+    """AP x LAT combinations, best first: nearest acquisition times, then file names."""
+    return sorted(
+        (_seconds_apart(a.acquired_at, b.acquired_at), _name(a), _name(b), i, j)
+        for i, a in enumerate(aps)
+        for j, b in enumerate(lats)
+    )
+
+
+def partner_for(new: FileInfo, waiting: Iterable[FileInfo]) -> FileInfo | None:
+    """The waiting image a newly arrived one pairs with, or None.
+
+    Parameters
+    ----------
+    new : FileInfo
+        The arrival (serial, view and acquisition time set: :func:`pairing_problem` is None).
+    waiting : iterable of FileInfo
+        Images that arrived before and are not paired yet.
+
+    Returns
+    -------
+    FileInfo or None
+        Of the waiting images with the same serial and acquisition date and the other view, the
+        one nearest in acquisition time (ties broken by file name).
+    """
+    others = [w for w in waiting if w.view not in (None, new.view) and w.serial == new.serial
+              and w.acquired_at is not None and w.acquired_at.date() == new.acquired_at.date()]
+    if not others:
+        return None
+    aps, lats = ([new], others) if new.view == "AP" else (others, [new])
+    _, _, _, i, j = _candidates(aps, lats)[0]
+    return lats[j] if new.view == "AP" else aps[i]
+
+
 def pair_files(files: Iterable[FileInfo], *, serial: str | None = None) -> Pairing:
     """Pair AP and LAT images by serial and acquisition date.
 
@@ -122,43 +179,19 @@ def pair_files(files: Iterable[FileInfo], *, serial: str | None = None) -> Pairi
             continue
         if info.sha256:
             seen_hash[info.sha256] = info.path
-        unit = info.serial or serial
-        if not unit:
-            unpaired.append(
-                Unpaired(path=info.path, reason="no DeviceSerialNumber; give --serial")
-            )
+        info = info.model_copy(update={"serial": info.serial or serial})
+        problem = pairing_problem(info)
+        if problem is not None:
+            hint = "; give --serial" if not info.serial else ""
+            unpaired.append(Unpaired(path=info.path, reason=problem + hint))
             continue
-        if info.view is None:
-            unpaired.append(
-                Unpaired(
-                    path=info.path,
-                    reason="view unknown (no PositionerPrimaryAngle); check AP LAT by hand",
-                )
-            )
-            continue
-        if info.acquired_at is None:
-            unpaired.append(
-                Unpaired(
-                    path=info.path,
-                    reason="no acquisition date; check AP LAT by hand",
-                )
-            )
-            continue
-        groups.setdefault((unit, info.acquired_at.date()), []).append(
-            info.model_copy(update={"serial": unit})
-        )
+        groups.setdefault(pair_key(info), []).append(info)
 
     pairs: list[ImagePair] = []
     for (unit, day), members in sorted(groups.items()):
         aps = [m for m in members if m.view == "AP"]
         lats = [m for m in members if m.view == "LAT"]
-        candidates = sorted(
-            (
-                (_seconds_apart(a.acquired_at, b.acquired_at), _name(a), _name(b), i, j)
-                for i, a in enumerate(aps)
-                for j, b in enumerate(lats)
-            ),
-        )
+        candidates = _candidates(aps, lats)
         used_a: set[int] = set()
         used_b: set[int] = set()
         for _, _, _, i, j in candidates:
