@@ -19,6 +19,8 @@ ALLOWED = {
     "store": {"errors", "__init__"},
     "synth": {"errors", "geometry", "match"},
     "reports": {"errors", "geometry", "qa", "study"},
+    "node": {"errors", "threads", "parallel", "geometry", "image", "match", "study", "qa", "store",
+             "reports"},
     "cli": None,  # the edge: may import any stage
 }
 TOP_MODULES = {"__init__.py", "__main__.py", "errors.py", "parallel.py", "threads.py"}
