@@ -91,6 +91,9 @@ _DICOM_TAGS = [
     "ShutterLowerHorizontalEdge", "VerticesOfThePolygonalShutter", "FieldOfViewShape",
 ]
 
+#: the SOP class of a DICOMDIR
+_MEDIA_DIRECTORY = "1.2.840.10008.1.3.10"
+
 # transfer syntax UID -> what to install when its decoder is missing
 _DECODER_PACKAGES = {
     "1.2.840.10008.1.2.4.50": "pylibjpeg pylibjpeg-libjpeg (or pillow, or python-gdcm)",
@@ -528,6 +531,10 @@ def _load_dicom(raw: bytes, p: Path, digest: str, frame: int | None, *, force: b
 def _decode_dicom(ds, raw: bytes, p: Path, digest: str, frame: int | None):
     from pydicom.pixels import apply_color_lut, apply_modality_lut, pixel_array
 
+    sop_class = str(getattr(getattr(ds, "file_meta", None), "MediaStorageSOPClassUID", "") or "")
+    if sop_class == _MEDIA_DIRECTORY:
+        raise NotAnImageError(f"{p} is a DICOMDIR (the index of a DICOM medium), not an image",
+                              hint="pass the image files it lists")
     if not any(k in ds for k in ("PixelData", "FloatPixelData", "DoubleFloatPixelData")):
         # a cut or damaged file also loses its pixel data: say so rather than "no pixel data"
         if len(ds) == 0:
