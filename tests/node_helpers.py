@@ -7,7 +7,8 @@ Run as a script, this file is the node with test markers (the node's own code un
 
 With ``CARMCHECK_TEST_STORE_PAUSE_S`` set it writes ``carmcheck-test: storing NAME`` on stderr
 once an instance's temporary file is written and fsynced, and sleeps that long before the
-rename (a kill then lands inside the store, before the answer). With
+rename (a kill then lands inside the store, before the answer); ``CARMCHECK_TEST_STORE_FAIL=N``
+makes the first N renames fail as on a full disk. With
 ``CARMCHECK_TEST_COMMIT_PAUSE_S`` set it writes ``carmcheck-test: committed`` once a check's
 transaction has committed, and sleeps before the result file is written.
 """
@@ -197,11 +198,15 @@ def _serve(args: list[str]) -> None:
     pause_from = int(os.environ.get("CARMCHECK_TEST_STORE_PAUSE_FROM", "0") or 0)
     stores = [0]
     commit_pause = float(os.environ.get("CARMCHECK_TEST_COMMIT_PAUSE_S", "0") or 0)
-    if store_pause:
+    fail_stores = [int(os.environ.get("CARMCHECK_TEST_STORE_FAIL", "0") or 0)]
+    if store_pause or fail_stores[0]:
         real_replace = os.replace
 
         def replace(src, dst):
             if "/images/" in str(dst) and str(src).endswith(".part"):
+                if fail_stores[0]:
+                    fail_stores[0] -= 1
+                    raise OSError(28, "No space left on device")
                 stores[0] += 1
                 if stores[0] > pause_from:
                     sys.stderr.write(f"{STORING} {Path(dst).name}\n")
@@ -210,6 +215,7 @@ def _serve(args: list[str]) -> None:
             return real_replace(src, dst)
 
         spool.os.replace = replace  # the spool module's os: the rename of a store
+        # (CARMCHECK_TEST_STORE_FAIL=N: the first N stores fail as on a full disk)
     if commit_pause:
         original = Registry.transaction
 

@@ -151,9 +151,12 @@ def test_four_senders_at_once_every_pair_checked_once(db, tmp_path):
 
 
 def test_a_sender_that_drops_mid_transfer_leaves_nothing_and_the_node_serves_on(db, tmp_path):
+    """Dropped mid-transfer: nothing stored. Then a store that fails (a full disk) is answered
+    0xA700 so that the sender retries; the retry is stored, a third copy kept once."""
     spool = tmp_path / "spool"
     ap, _ = nh.fleet_pair("E0284", 2)
-    node = nh.NodeProcess(spool, db, "--no-html")
+    node = nh.NodeProcess(spool, db, "--no-html", helper=True,
+                          env={"CARMCHECK_TEST_STORE_FAIL": "1"})
     try:
         drop = subprocess.run([sys.executable, str(nh.HERE), "drop", str(node.port), str(ap), "8"],
                               capture_output=True, text=True, timeout=60)
@@ -162,10 +165,14 @@ def test_a_sender_that_drops_mid_transfer_leaves_nothing_and_the_node_serves_on(
         assert assoc.send_c_echo().Status == 0
         assoc.release()
         assert list((spool / "images").rglob("*")) == [] and list((spool / "tmp").iterdir()) == []
-        assert nh.send(node.port, [pydicom.dcmread(ap)] * 2) == [0, 0]  # sent again: kept once
+        assert nh.send(node.port, [pydicom.dcmread(ap)] * 3) == [0xA700, 0, 0]
+        failed = node.wait_for(lambda e: e["event"] == "store-failed")
+        assert failed["reason"] == ("cannot store an instance: No space left on device; answered "
+                                    "0xA700 (out of resources) so that the sender retries")
         node.wait_for(lambda e: e["event"] == "duplicate")
     finally:
         assert node.stop() == 0
+    assert list((spool / "tmp").iterdir()) == []
     assert [e["event"] for e in node.events].count("received") == 1
     assert len(list((spool / "images").rglob("*.dcm"))) == 1
 

@@ -293,6 +293,7 @@ class Node:
             fi = FileIngest(path=str(path), readable=False,
                             error=f"{path}: reading the image failed twice ({type(exc).__name__})")
         if not fi.readable:
+            self._known.discard(rel)  # moved to rejected/: the same instance sent again is new
             self._submit(self._reject_case, path, fi.error or "cannot be read", moved=False)
             return
         meta = fi.header
@@ -419,9 +420,8 @@ class Node:
                     break
                 except RegistryError as exc:
                     self.emit("registry-error", serial=case.serial, reason=str(exc))
-                    if self._stop.is_set():
+                    if self._stop.wait(delay):
                         return  # the case stays paired: the next start checks it
-                    time.sleep(delay)
                     delay = min(2 * delay, 60.0)
             result = self.spool.result_file(case.serial, case.id)
             rel = self.spool.rel(result)
@@ -543,10 +543,15 @@ class Node:
         env = dict(os.environ, CARMCHECK_RESULT=str(result), CARMCHECK_KIND=case.kind,
                    CARMCHECK_STATUS=str(case.status), CARMCHECK_SERIAL=case.serial or "")
         try:
+            err = sys.stderr.fileno()
+        except (AttributeError, OSError, ValueError):  # stderr is no file (an embedding caller)
+            err = None
+        try:
             # its output goes to stderr: stdout carries the --json status lines alone
             proc = subprocess.run(argv, env=env, cwd=self.spool.root, stdin=subprocess.DEVNULL,
-                                  stdout=sys.stderr.fileno(), stderr=sys.stderr.fileno(),
-                                  timeout=HOOK_TIMEOUT_S, start_new_session=True)
+                                  stdout=subprocess.DEVNULL if err is None else err,
+                                  stderr=err, timeout=HOOK_TIMEOUT_S,
+                                  start_new_session=True)
         except (OSError, subprocess.TimeoutExpired) as exc:
             self.emit("hook-failed", result=case.result, reason=f"{type(exc).__name__}: {exc}")
             return
