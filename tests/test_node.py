@@ -81,6 +81,12 @@ def test_echo_and_refused_ae_titles(db, tmp_path):
         ev = node.wait_for(lambda e: e["event"] == "association-refused"
                            and e["calling_ae"] == "PACS")
         assert ev["reason"] == "called AE title 'OTHERNODE' is not this node's 'CARMCHECK'"
+        second = subprocess.run([sys.executable, "-m", "carmcheck", "serve", "--port", "0",
+                                 "--spool", str(tmp_path / "spool"), "--db", str(db)],
+                                capture_output=True, text=True, timeout=60)
+        assert second.returncode == 3
+        assert second.stderr == (f"carmcheck: error: the spool {tmp_path / 'spool'} is in use "
+                                 "by another carmcheck serve; give each node its own --spool\n")
     finally:
         assert node.stop() == 0
     assert [e["event"] for e in node.events][-2:] == ["stopping", "stopped"]
@@ -210,18 +216,56 @@ def _jpeg_baseline(ds):
     return out
 
 
-def test_bad_instances_are_kept_in_rejected_with_their_reason(db, tmp_path):
-    """A truncated dataset and one in a syntax without a decoder are accepted, then rejected with
-    their reason and a result file; a JPEG-baseline pair is decoded and checked; the node goes on."""
+def _unparseable(path: Path) -> Path:
+    """A file whose dataset cannot be parsed at all: a sequence whose first item is no item."""
+    import struct
+
+    from pydicom.dataset import FileMetaDataset
+    from pydicom.filebase import DicomBytesIO
+    from pydicom.filewriter import write_file_meta_info
+    from pydicom.uid import generate_uid
+
+    rf, uid = "1.2.840.10008.5.1.4.1.1.12.2", generate_uid()
+    fm = FileMetaDataset()
+    fm.MediaStorageSOPClassUID, fm.MediaStorageSOPInstanceUID = rf, uid
+    fm.TransferSyntaxUID = ExplicitVRLittleEndian
+    meta = DicomBytesIO()
+    meta.is_little_endian, meta.is_implicit_VR = True, False
+    write_file_meta_info(meta, fm, enforce_standard=True)
+
+    def ui(elem: int, value: str) -> bytes:
+        v = value.encode() + b"\0" * (len(value) % 2)
+        return struct.pack("<HH", 0x0008, elem) + b"UI" + struct.pack("<H", len(v)) + v
+
+    body = (ui(0x0016, rf) + ui(0x0018, uid) + struct.pack("<HH", 0x0008, 0x1115) + b"SQ\0\0"
+            + b"\xff" * 4 + struct.pack("<HHI", 0x1234, 0x5678, 4) + b"abcd")
+    path.write_bytes(bytes(128) + b"DICM" + meta.getvalue() + body)
+    return path
+
+
+def test_bad_instances_are_kept_in_rejected_with_their_reason(db, tmp_path, monkeypatch):
+    """An unparseable dataset is answered 0xC210 and kept; a truncated one and one in a syntax
+    without a decoder are accepted, then rejected with their reason and a result file; a
+    JPEG-baseline pair is decoded and checked; the node goes on."""
     spool = tmp_path / "spool"
     ap, lat = (pydicom.dcmread(p) for p in nh.fleet_pair("E0284", 3))
     bad = [_truncated(pydicom.dcmread(nh.fleet_pair("E1272", 2)[0])),
            _htj2k(pydicom.dcmread(nh.fleet_pair("E1272", 2)[1]))]
+    garbage = _unparseable(tmp_path / "garbage.dcm")
     node = nh.NodeProcess(spool, db, "--no-html")
     try:
+        from pynetdicom import _config
+
+        monkeypatch.setattr(_config, "STORE_SEND_CHUNKED_DATASET", True)  # the bytes as they are
+        assoc = nh.associate(node.port, contexts=[("1.2.840.10008.5.1.4.1.1.12.2",
+                                                   [ExplicitVRLittleEndian])])
+        assert assoc.send_c_store(garbage).Status == 0xC210
+        assoc.release()
+        monkeypatch.undo()
+        unparsed = node.wait_for(lambda e: e["event"] == "rejected", 60)
         assert nh.send(node.port, bad) == [0, 0]
         rejected = [node.wait_for(lambda e: e["event"] == "rejected", 60, count=i)
-                    for i in (1, 2)]
+                    for i in (2, 3)]
         assert nh.send(node.port, [_jpeg_baseline(ap), _jpeg_baseline(lat)]) == [0, 0]
         done = node.wait_for(lambda e: e["event"] in ("checked", "refused"), 60)
     finally:
@@ -240,6 +284,14 @@ def test_bad_instances_are_kept_in_rejected_with_their_reason(db, tmp_path):
         assert doc == {"kind": "rejected", "status": 3, "serial": "E1272", "date": "2025-04-02",
                        "reason": e["reason"], "files": {"image": e["file"]}}
     assert list((spool / "images" / "E1272").rglob("*.dcm")) == []
+    assert unparsed["reason"] == "the dataset cannot be parsed (OSError)"
+    assert unparsed["file"].startswith("rejected/no-serial/nodate/")
+    from pynetdicom.dsutils import split_dataset
+
+    body = garbage.read_bytes()[split_dataset(garbage)[1]:]  # kept as sent, under its file meta
+    assert (spool / unparsed["file"]).read_bytes().endswith(body)
+    assert (spool / (unparsed["file"] + ".reason.txt")).read_text() == unparsed["reason"] + "\n"
+    assert json.loads((spool / unparsed["result"]).read_text())["kind"] == "rejected"
     assert done["event"] == "checked" and done["verdict"] in ("PASS", "FAIL")
 
 

@@ -184,7 +184,9 @@ class StoreSCP:
             date = _header_text(ds, "AcquisitionDateTime") or _header_text(ds, "AcquisitionDate")
         except Exception as exc:  # noqa: BLE001 - pydicom raises many types on broken data
             # the type only: a parser's message may quote header values
-            malformed = f"the dataset cannot be parsed ({type(exc).__name__})"
+            kind = type(exc)
+            name = kind.__name__ if kind.__module__ == "builtins" else f"{kind.__module__}.{kind.__name__}"
+            malformed = f"the dataset cannot be parsed ({name})"
         try:
             path, new = self.spool.store_instance(data, serial=serial, date=date, uid=uid,
                                                   rejected=malformed is not None)

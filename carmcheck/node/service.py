@@ -157,6 +157,9 @@ class Node:
         logging.getLogger("pydicom").setLevel(logging.ERROR)
 
         try:
+            if not self.spool.lock():
+                raise InputError(f"the spool {self.cfg.spool} is in use by another carmcheck "
+                                 "serve", hint="give each node its own --spool")
             removed = self.spool.prepare()
         except OSError as exc:
             raise InputError(f"cannot use the spool {self.cfg.spool}: {exc.strerror or exc}",

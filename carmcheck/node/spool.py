@@ -3,6 +3,7 @@
 Layout below ``--spool DIR`` (names carry the serial, the acquisition date and the SOP instance
 UID from the header, never a patient identifier)::
 
+    .lock                                     held by the node using the spool (one at a time)
     tmp/                                      partial writes; emptied when the node starts
     images/<serial>/<YYYYMMDD>/<SOPInstanceUID>.dcm     every instance received
     rejected/<serial>/<YYYYMMDD>/<SOPInstanceUID>.dcm   instances that could not be read,
@@ -118,6 +119,22 @@ class Spool:
         self.cases = self.root / "cases"
         self.results = self.root / "results"
         self._lock = threading.Lock()
+
+    def lock(self) -> bool:
+        """Take the spool for this process (``.lock``, released when the process ends, also
+        when it is killed); False when another process holds it."""
+        import fcntl
+
+        if not self.root.is_dir():
+            self.root.mkdir(parents=True)
+            fsync_dir(self.root.parent)
+        self._lock_fh = (self.root / ".lock").open("a+")
+        try:
+            fcntl.flock(self._lock_fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._lock_fh.close()
+            return False
+        return True
 
     def prepare(self) -> int:
         """Create the folders; empty ``tmp/`` (writes a stopped node left half done).
