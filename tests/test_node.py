@@ -94,7 +94,8 @@ def test_echo_and_refused_ae_titles(db, tmp_path):
 
 def test_four_senders_at_once_every_pair_checked_once(db, tmp_path):
     """RLE RF, explicit-VR DX, implicit-VR XA and JPEG-lossless CR pairs from four senders at
-    once: four PASS results, each with its HTML report and one hook run, four checks stored."""
+    once: four PASS results, each with one hook run, four checks stored (the HTML reports, 3 s
+    of CPU each, are left to the restart test)."""
     spool = tmp_path / "spool"
     hook_log = tmp_path / "hook.log"
     hook = tmp_path / "hook.py"
@@ -107,7 +108,7 @@ def test_four_senders_at_once_every_pair_checked_once(db, tmp_path):
         "S3": _pair("E1272", 0, ImplicitVRLittleEndian, XA),
         "S4": _pair("E1272", 1, JPEGLosslessSV1, CR),
     }
-    node = nh.NodeProcess(spool, db, "--jobs", "2", "--on-result",
+    node = nh.NodeProcess(spool, db, "--jobs", "2", "--no-html", "--on-result",
                           f"{sys.executable} {hook}")
     statuses: dict[str, list] = {}
     try:
@@ -120,7 +121,7 @@ def test_four_senders_at_once_every_pair_checked_once(db, tmp_path):
         assert statuses == {k: [0, 0] for k in sends}
         checked = [node.wait_for(lambda e: e["event"] == "checked", 120, count=i)
                    for i in range(1, 5)]
-        deadline = time.monotonic() + 120  # the hooks run after the HTML reports
+        deadline = time.monotonic() + 120  # the hooks run after the result files
         while time.monotonic() < deadline and not (
                 hook_log.exists() and len(hook_log.read_text().splitlines()) >= 4):
             time.sleep(0.2)
@@ -134,8 +135,7 @@ def test_four_senders_at_once_every_pair_checked_once(db, tmp_path):
     for rel, doc in results.items():
         assert doc["kind"] == "check" and doc["verdict"] == "PASS" and doc["status"] == 0
         assert set(doc["files"]) == {"AP", "LAT"}
-        html = (spool / rel).with_suffix(".html").read_text()
-        assert html.startswith("<!DOCTYPE html>") and doc["serial"] in html
+        assert not (spool / rel).with_suffix(".html").exists()
     lines = sorted(hook_log.read_text().splitlines())
     assert lines == sorted(f"{spool / rel} 0" for rel in results)
     # the images: one file each, named by serial, acquisition date and SOP instance UID
@@ -365,13 +365,21 @@ def test_sigkill_in_a_store_and_after_a_commit_then_restarts_lose_nothing(db, tm
     checks = nh.registry_checks(db)
     assert len(checks) == 1 and list((spool / "results").rglob("*.json")) == []
 
-    node = nh.NodeProcess(spool, db, "--no-html")
+    hook_log = tmp_path / "hook.log"
+    node = nh.NodeProcess(spool, db, "--on-result", f"sh -c 'echo \"$0\" >> {hook_log}'")
     try:
         assert node.named("recovered")[0]["counts"]["cases resumed"] == 1
         ev = node.wait_for(lambda e: e["event"] == "checked", 60)
+        deadline = time.monotonic() + 120  # the hook runs after the HTML report
+        while time.monotonic() < deadline and not hook_log.exists():
+            time.sleep(0.2)
     finally:
         assert node.stop() == 0
     assert ev["check_id"] == checks[0][1] and ev["verdict"] == "PASS"
+    assert hook_log.read_text() == f"{spool / ev['result']}\n"
+    html = (spool / ev["result"]).with_suffix(".html").read_text()
+    assert html.startswith("<!DOCTYPE html>") and "E0284" in html
+    _no_patient_data(spool, node)
     assert nh.registry_checks(db) == checks
     assert list(_results(spool)) == [ev["result"]]
     assert command_consistency_problems(db) == []
