@@ -92,3 +92,13 @@ def test_demo_on_the_rendered_fleet_one_serial(tmp_path):
         assert abs(base["AP"].f_px - unit["AP"]["f_px"]) < 0.003 * unit["AP"]["f_px"]
         assert reg.latest_study("E0284").verdict == "PASS"
         assert reg.checks("E0284")[-1].verdict == "PASS"
+
+
+def test_a_demo_worker_process_runs_commands():
+    """A --jobs worker imports carmcheck.cli.demo alone (spawn): its in-process commands exist."""
+    import subprocess
+    import sys
+
+    code = "from carmcheck.cli.demo import _run; print(_run(['phantom', 'show'])[0])"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip().splitlines()[-1] == "0", out.stderr

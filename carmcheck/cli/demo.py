@@ -42,6 +42,9 @@ def _run(args: list[str]) -> tuple[int, str, str]:
     """Run one carmcheck command in-process; returns (exit code, stdout, stderr)."""
     import typer.main
 
+    from carmcheck.cli import load_commands
+
+    load_commands()  # a worker process of --jobs imported this module alone: no command yet
     cmd = typer.main.get_command(app)
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
