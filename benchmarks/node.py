@@ -18,8 +18,9 @@ Printed:
   processes: readers, report children) per image. For ``--jobs 1`` and ``--jobs 2``, with and
   without the HTML reports.
 - **latency**: one pair at a time to an idle node (the next pair only when the previous case is
-  done), round robin over the serials; the time from the LAT's C-STORE answer (client side) to
-  its result file's ``checked`` event, and the node's own ``seconds`` (the LAT's arrival to the
+  done), round robin over the serials, ``--jobs 1`` and ``2``, without the HTML reports (they are
+  written after the result file); the time from the LAT's C-STORE answer (client side) to its
+  result file's ``checked`` event, and the node's own ``seconds`` (the LAT's arrival to the
   result file), median / 90th percentile / largest.
 """
 
@@ -103,11 +104,12 @@ def burst(db: Path, work: Path, serials, *, jobs: int, html: bool) -> dict:
 
 
 def latency(db: Path, work: Path, serials, *, jobs: int) -> dict:
-    spool = work / "latency"
-    reg = work / "latency.sqlite"
+    spool = work / f"latency-j{jobs}"
+    reg = work / f"{spool.name}.sqlite"
     shutil.copy2(db, reg)
     data = {s: _datasets(s) for s in serials}
-    node = nh.NodeProcess(spool, reg, "--jobs", str(jobs), timeout_s=120)
+    # the HTML report is written after the result file: it does not change this figure
+    node = nh.NodeProcess(spool, reg, "--jobs", str(jobs), "--no-html", timeout_s=120)
     time.sleep(2.0)
     client, own = [], []
     for k in range(4):
@@ -159,11 +161,13 @@ def main() -> None:
               f"{r['images'] / r['to_results_s']:.2f} / {r['images'] / r['to_done_s']:.2f} | "
               f"{r['cpu_s'] / r['images']:.2f} s |", flush=True)
     print(f"load average {os.getloadavg()[0]:.1f}")
-    r = latency(db, work, serials, jobs=2)
-    print(f"\nlatency, one pair at a time ({len(r['client'])} pairs, --jobs 2, HTML on), "
-          "median / p90 / max:")
-    print(f"  LAT's C-STORE answered -> result file: {_q(r['client'])}")
-    print(f"  node's own LAT arrival -> result file:  {_q(r['own'])}")
+    print("\nlatency, one pair at a time to an idle node (median / p90 / max)")
+    print("| --jobs | pairs | LAT's C-STORE answered -> result file | node: LAT arrival -> result "
+          "file |")
+    print("| --- | --- | --- | --- |")
+    for jobs in (1, 2):
+        r = latency(db, work, serials, jobs=jobs)
+        print(f"| {jobs} | {len(r['client'])} | {_q(r['client'])} | {_q(r['own'])} |", flush=True)
     print(f"load average {os.getloadavg()[0]:.1f}")
     if not args.keep:
         shutil.rmtree(work, ignore_errors=True)

@@ -123,7 +123,8 @@ def associate(port: int, *, calling: str = "TESTSCU", called: str = "CARMCHECK",
 
 
 def send(port: int, datasets: list, *, calling: str = "TESTSCU") -> list[int | None]:
-    """C-STORE each dataset over one association; the statuses (None: no answer)."""
+    """C-STORE each dataset over one association; the statuses (None: no answer, as from a
+    node that died: the rest are not sent)."""
     contexts = sorted({(str(ds.SOPClassUID), str(ds.file_meta.TransferSyntaxUID))
                        for ds in datasets})
     assoc = associate(port, calling=calling, contexts=[(u, [t]) for u, t in contexts])
@@ -131,7 +132,7 @@ def send(port: int, datasets: list, *, calling: str = "TESTSCU") -> list[int | N
     out = []
     try:
         for ds in datasets:
-            st = assoc.send_c_store(ds)
+            st = assoc.send_c_store(ds) if assoc.is_established else None
             out.append(int(st.Status) if st and "Status" in st else None)
     finally:
         if assoc.is_established:

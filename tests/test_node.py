@@ -346,7 +346,7 @@ def test_sigkill_in_a_store_and_after_a_commit_then_restarts_lose_nothing(db, tm
                           env={"CARMCHECK_TEST_STORE_PAUSE_S": "60",
                                "CARMCHECK_TEST_STORE_PAUSE_FROM": "1"})
     answers: list = []
-    sender = threading.Thread(target=lambda: answers.extend(_send_lenient(node.port, [ap, lat])))
+    sender = threading.Thread(target=lambda: answers.extend(nh.send(node.port, [ap, lat])))
     sender.start()
     node.wait_for(nh.STORING, 30)
     assert node.stop(signal.SIGKILL) == -signal.SIGKILL
@@ -386,16 +386,3 @@ def test_sigkill_in_a_store_and_after_a_commit_then_restarts_lose_nothing(db, tm
     assert len(list((spool / "images").rglob("*.dcm"))) == 2
     assert list((spool / "tmp").iterdir()) == []
 
-
-def _send_lenient(port: int, datasets: list) -> list:
-    """Like nh.send, but a dying node is an answer (None), not an error."""
-    contexts = sorted({(str(ds.SOPClassUID), str(ds.file_meta.TransferSyntaxUID))
-                       for ds in datasets})
-    assoc = nh.associate(port, contexts=[(u, [t]) for u, t in contexts])
-    out = []
-    for ds in datasets:
-        st = assoc.send_c_store(ds) if assoc.is_established else None
-        out.append(int(st.Status) if st and "Status" in st else None)
-    if assoc.is_established:
-        assoc.release()
-    return out
