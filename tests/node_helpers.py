@@ -42,8 +42,9 @@ class NodeProcess:
     def __init__(self, spool: Path, db: Path, *args: str, helper: bool = False,
                  env: dict | None = None, timeout_s: float = 60.0) -> None:
         prefix = [sys.executable, str(HERE)] if helper else [sys.executable, "-m", "carmcheck"]
+        jobs = [] if "--jobs" in args else ["--jobs", "1"]  # one reader unless a test wants more
         argv = prefix + ["serve", "--port", "0", "--host", "127.0.0.1", "--spool", str(spool),
-                         "--db", str(db), "--json", *args]
+                         "--db", str(db), "--json", *jobs, *args]
         self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True, env={**os.environ, **(env or {})})
         self.events: list[dict] = []

@@ -40,7 +40,7 @@ def serve_command(
     pair_timeout_s: str = typer.Option(
         "3600", "--pair-timeout-s", metavar="S",
         help="Report an image whose partner has not arrived after S seconds."),
-    jobs: str = typer.Option("1", "--jobs", metavar="N", help="Processes reading the images."),
+    jobs: str = typer.Option("2", "--jobs", metavar="N", help="Processes reading the images."),
     max_rmse_mm: str = typer.Option("0.5", "--max-rmse-mm", metavar="MM",
                                     help="Criterion of each check: 3D RMSE of the pair."),
     html: bool = typer.Option(True, "--html/--no-html",

@@ -64,7 +64,7 @@ class NodeConfig:
     allow_ae: tuple[str, ...] = ()
     on_result: str | None = None
     pair_timeout_s: float = 3600.0
-    jobs: int = 1
+    jobs: int = 2
     max_rmse_mm: float = 0.5
     #: write the HTML report beside each check's result file
     html: bool = True
