@@ -91,6 +91,18 @@ class NodeProcess:
         with self._cond:
             return [e for e in self.events if e["event"] == name]
 
+    def children(self) -> list[int]:
+        """The node's child processes now (its readers): pids from /proc."""
+        out = []
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                fields = stat.read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == self.proc.pid:
+                out.append(int(stat.parent.name))
+        return out
+
     def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 60.0) -> int:
         if self.proc.poll() is None:
             self.proc.send_signal(sig)
@@ -100,6 +112,18 @@ class NodeProcess:
             if self.proc.poll() is None:
                 self.proc.kill()
                 self.proc.wait()
+
+
+def gone(pids: list[int], timeout_s: float = 15.0) -> bool:
+    """Whether every process of ``pids`` has ended within ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        alive = [p for p in pids if Path(f"/proc/{p}").exists()
+                 and Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"]
+        if not alive:
+            return True
+        time.sleep(0.1)
+    return False
 
 
 def associate(port: int, *, calling: str = "TESTSCU", called: str = "CARMCHECK",

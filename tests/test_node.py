@@ -349,7 +349,10 @@ def test_sigkill_in_a_store_and_after_a_commit_then_restarts_lose_nothing(db, tm
     sender = threading.Thread(target=lambda: answers.extend(nh.send(node.port, [ap, lat])))
     sender.start()
     node.wait_for(nh.STORING, 30)
+    readers = node.children()
+    assert readers  # the reader started with the node, and may still be importing
     assert node.stop(signal.SIGKILL) == -signal.SIGKILL
+    assert nh.gone(readers)  # a reader whose node is killed ends itself
     sender.join(60)
     assert answers == [0, None]  # the LAT was never answered: its sender sends it again
     assert [p.name for p in (spool / "images").rglob("*.dcm")] == [f"{ap.SOPInstanceUID}.dcm"]
@@ -361,7 +364,9 @@ def test_sigkill_in_a_store_and_after_a_commit_then_restarts_lose_nothing(db, tm
         "cases resumed": 0, "images read again": 1, "partial writes removed": 1}
     assert nh.send(node.port, [lat]) == [0]
     node.wait_for(nh.COMMITTED, 60)
+    readers = node.children()
     assert node.stop(signal.SIGKILL) == -signal.SIGKILL
+    assert nh.gone(readers)
     checks = nh.registry_checks(db)
     assert len(checks) == 1 and list((spool / "results").rglob("*.json")) == []
 

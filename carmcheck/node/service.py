@@ -85,13 +85,13 @@ class _Counts:
     running: int = 0
 
 
-def _worker_init() -> None:
+def _worker_init(parent: int) -> None:
     # a terminal's Ctrl-C and a service manager's SIGTERM reach the whole process group: the
     # readers finish their image, and the node shuts them down when it has drained
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     # a node killed outright cannot shut them down: a reader whose node is gone ends itself
-    parent = os.getppid()
+    # (the node's pid comes from the node: it may be gone before this reader has started)
 
     def watch() -> None:
         while os.getppid() == parent:
@@ -243,7 +243,7 @@ class Node:
                 self._pool.shutdown(wait=False, cancel_futures=True)
             pool = cf.ProcessPoolExecutor(max_workers=self.cfg.jobs,
                                           mp_context=multiprocessing.get_context("spawn"),
-                                          initializer=_worker_init)
+                                          initializer=_worker_init, initargs=(os.getpid(),))
             with single_threaded_children():  # the workers start now, with these variables
                 for _ in range(self.cfg.jobs):
                     pool.submit(warm_up)
