@@ -27,7 +27,9 @@ import tempfile
 import time
 from pathlib import Path
 
-FLEET = Path(__file__).resolve().parents[1] / "sample_data" / "fleet"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from fleet_registry import FLEET, entry  # noqa: E402
 
 
 def _children_cpu() -> float:
@@ -38,7 +40,7 @@ def _children_cpu() -> float:
 def run(db: Path, folder: Path, jobs: int) -> tuple[float, float, list]:
     cpu0 = _children_cpu()
     t0 = time.perf_counter()
-    out = subprocess.run([sys.executable, "-m", "carmcheck", "check", "--json", "--db", str(db),
+    out = subprocess.run(entry() + ["check", "--json", "--db", str(db),
                           "--jobs", str(jobs), str(folder)], capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if out.returncode != 0:
@@ -54,7 +56,7 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="carmcheck-check-bench-"))
     db = work / "fleet.sqlite"
     print(f"load average {os.getloadavg()[0]:.1f}")
-    subprocess.run([sys.executable, "-m", "carmcheck", "demo", "--db", str(db), "--out-dir",
+    subprocess.run(entry() + ["demo", "--db", str(db), "--out-dir",
                     str(work / "demo")], check=True, stdout=subprocess.DEVNULL)
     print("| folder | pairs | --jobs | wall (median, best) | per pair (median wall) | CPU per pair "
           "| same results |")

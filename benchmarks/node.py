@@ -146,7 +146,7 @@ def main() -> None:
     db = work / "fleet.sqlite"
     print(f"load average {os.getloadavg()[0]:.1f}; work folder {work}")
     t = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "carmcheck", "demo", "--db", str(db), "--out-dir",
+    subprocess.run(nh.carmcheck() + ["demo", "--db", str(db), "--out-dir",
                     str(work / "demo"), *sum((["--serial", s] for s in serials), [])],
                    check=True, stdout=subprocess.DEVNULL)
     print(f"registry (carmcheck demo): {time.perf_counter() - t:.1f} s")

@@ -36,12 +36,21 @@ def fleet_pair(serial: str, k: int) -> tuple[Path, Path]:
     return aps[k], aps[k].with_name(aps[k].name.replace("_AP.dcm", "_LAT.dcm"))
 
 
+def carmcheck() -> list[str]:
+    """The installed command (``python -m carmcheck`` in the checkout would run its source tree,
+    which lacks what the install builds)."""
+    import shutil
+
+    script = shutil.which("carmcheck", path=str(Path(sys.executable).parent))
+    return [script] if script else [sys.executable, "-m", "carmcheck"]
+
+
 class NodeProcess:
     """``carmcheck serve --port 0 --host 127.0.0.1 --json`` in a subprocess; events collected."""
 
     def __init__(self, spool: Path, db: Path, *args: str, helper: bool = False,
                  env: dict | None = None, timeout_s: float = 60.0) -> None:
-        prefix = [sys.executable, str(HERE)] if helper else [sys.executable, "-m", "carmcheck"]
+        prefix = [sys.executable, str(HERE)] if helper else carmcheck()
         jobs = [] if "--jobs" in args else ["--jobs", "1"]  # one reader unless a test wants more
         argv = prefix + ["serve", "--port", "0", "--host", "127.0.0.1", "--spool", str(spool),
                          "--db", str(db), "--json", *jobs, *args]

@@ -81,7 +81,7 @@ def test_echo_and_refused_ae_titles(db, tmp_path):
         ev = node.wait_for(lambda e: e["event"] == "association-refused"
                            and e["calling_ae"] == "PACS")
         assert ev["reason"] == "called AE title 'OTHERNODE' is not this node's 'CARMCHECK'"
-        second = subprocess.run([sys.executable, "-m", "carmcheck", "serve", "--port", "0",
+        second = subprocess.run(nh.carmcheck() + ["serve", "--port", "0",
                                  "--spool", str(tmp_path / "spool"), "--db", str(db)],
                                 capture_output=True, text=True, timeout=60)
         assert second.returncode == 3

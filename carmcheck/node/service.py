@@ -101,6 +101,13 @@ def _worker_init(parent: int) -> None:
     threading.Thread(target=watch, daemon=True, name="parent-watch").start()
 
 
+def _carmcheck() -> list[str]:
+    """The installed ``carmcheck`` command: the console script beside this interpreter (``python
+    -m carmcheck`` would import a source tree in the working directory instead, if there is one)."""
+    script = shutil.which("carmcheck", path=str(Path(sys.executable).parent))
+    return [script] if script else [sys.executable, "-m", "carmcheck"]
+
+
 def warm_up() -> bool:
     """Import what reading an image needs (a worker pays it once, before the first image)."""
     import carmcheck.image.detect  # noqa: F401
@@ -520,8 +527,8 @@ class Node:
         tmp = self.spool.tmp / f"{case.id}.{threading.get_ident()}.html"
         # the report's figures cost seconds of CPU: niced, so that checks keep their latency
         nice = shutil.which("nice")
-        argv = ([nice, "-n", "10"] if nice else []) + [
-            sys.executable, "-m", "carmcheck", "report", "--format", "html", "--out", str(tmp)]
+        argv = ([nice, "-n", "10"] if nice else []) + _carmcheck() + [
+            "report", "--format", "html", "--out", str(tmp)]
         if self.cfg.db is not None:
             argv += ["--db", str(self.cfg.db)]
         argv += ["--", case.serial]
