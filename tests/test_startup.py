@@ -42,6 +42,7 @@ def imported(argv: list[str], names: tuple[str, ...]) -> list[str]:
         (["perturb", "--help"], ("numpy",)),
         (["detect", "--help"], ("numpy",)),
         (["check", "--help"], ("numpy",)),
+        (["serve", "--help"], ("numpy", "pynetdicom")),
         (["phantom", "show"], ()),
         # the batched engine needs neither OpenCV nor scipy
         (["simulate", "--json", "--trials", "2", "--focal-levels", "100", "--pp-levels", "20"], ("rich",)),
