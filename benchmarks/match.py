@@ -15,7 +15,7 @@ near-symmetry of the phantom) projects a BB, with that BB's shadow size. A case 
 when, given the true pose, the matcher's own verification would accept it: at least
 ``min_matched`` BBs explained and no twin of the truth left unrefuted.
 
-Detections are synthetic projections with ground truth (``tests/test_match.py:make_case``): random
+Detections are synthetic projections with ground truth (``tests/match_cases.py:make_case``): random
 pose with in-plane rotation 0-360 deg, tilts up to +-20 deg about two axes (beam up to 28 deg off
 nominal), shifts +-15 mm, source-to-phantom 450-750 mm, 0-25 % of the BBs missing (outside the
 image or dropped), 0-10 BB-sized distractors (never within 12 px of a BB's projection), point noise
