@@ -927,71 +927,83 @@ def match_bbs(
         x = cv2.undistortPoints(x.reshape(-1, 1, 2), K, dc, P=K).reshape(-1, 2)
 
     scene = _Scene(x, phantom.xyz_mm, phantom.diameters_mm, d, K, image_shape)
-    rng = np.random.default_rng(rng_seed)
-
+    search = _Search(
+        scene, np.random.default_rng(rng_seed), n_min=n_min, max_rms_px=max_rms_px, gate_px=gate_px,
+        min_gate_px=min_gate_px, max_hypotheses=max_hypotheses,
+    )
     mus: list[float | None] = _size_votes(d, scene.D) if d is not None else [None]
-    best: _Fit | None = None
-    best_compat = None
-    pool: list[tuple] = []  # (score, count, R, t, serial) of the best hypotheses seen
-    serials = [0]
-    tried = 0
-    enumerated: set[tuple] = set()
-    early_count = math.ceil(0.7 * min(M, N))
-    ph_memo: dict[tuple, np.ndarray] = {}
-    compats: list[np.ndarray] = []  # kept alive: the memo is keyed on their id
+    found = search.best_fit(mus)
+    if found is None:
+        return _fail_result(
+            N,
+            f"no pose of phantom {phantom.name!r} explains the {N} detections "
+            f"(need {n_min} of its {M} BBs)",
+            "is this the right phantom file? check the detections (carmcheck detect --overlay)",
+            hypotheses=search.tried,
+            **base,
+        )
+    best, compat, triples = found
+    rivals = search.rivals(best, compat, triples, ambiguity_ratio)
+    best, others, n_twins, n_refuted = _verify(
+        scene, compat, best, rivals, phantom, gate_px, min_gate_px, ambiguity_ratio, max_rms_px,
+        search.acceptable,
+    )
+    return _result(
+        scene, phantom, perm, K, best, others, search.tried, n_min, max_rms_px, gate_px,
+        ambiguity_ratio, view_hint, n_twins, n_refuted,
+    )
 
-    def phantom_triples(compat, tri):
+
+# --------------------------------------------------------------------------------------------
+# The search: minimal-set hypotheses, scored, pooled and refined
+# --------------------------------------------------------------------------------------------
+
+
+class _Search:
+    """The hypothesis search of one matching problem and the state its stages share.
+
+    ``pool`` keeps the best scored poses of the current size vote, ``refined`` the refinement of
+    each pooled pose (by serial), ``tried`` the pairings solved so far, ``enumerated`` the
+    detection triples whose every pairing was solved.
+    """
+
+    def __init__(self, scene: _Scene, rng, *, n_min, max_rms_px, gate_px, min_gate_px, max_hypotheses):
+        self.scene, self.rng = scene, rng
+        self.n_min, self.max_rms_px = n_min, max_rms_px
+        self.gate_px, self.min_gate_px, self.max_hypotheses = gate_px, min_gate_px, max_hypotheses
+        self.pool: list[tuple] = []  # (score, count, R, t, serial) of the best hypotheses seen
+        self.serial = 0
+        self.tried = 0
+        self.enumerated: set[tuple] = set()
+        self.refined: dict[int, _Fit | None] = {}
+        self._ph_memo: dict[tuple, np.ndarray] = {}
+        self._compats: list[np.ndarray] = []  # kept alive: the memo is keyed on their id
+        M, N = scene.X.shape[0], scene.x.shape[0]
+        self.early_count = math.ceil(0.7 * min(M, N))
+
+    def acceptable(self, fit: _Fit | None) -> bool:
+        return fit is not None and fit.n >= self.n_min and fit.rms <= self.max_rms_px
+
+    def phantom_triples(self, compat, tri):
         key = (id(compat), tri)
-        hit = ph_memo.get(key)
+        hit = self._ph_memo.get(key)
         if hit is None:
-            hit = ph_memo[key] = _phantom_triples(scene, compat, tri)
+            hit = self._ph_memo[key] = _phantom_triples(self.scene, compat, tri)
         return hit
 
-    def run(compat, triples, budget):
-        """P3P + scoring over the triples' phantom pairings; returns the hypotheses tried."""
-        nonlocal pool
+    def run(self, compat, triples, budget) -> int:
+        """P3P + scoring over the triples' phantom pairings into the pool; returns the pairings tried."""
+        scene = self.scene
         used = 0
         queue_X, queue_j, queue_z = [], [], []
         queued = 0
-
-        def flush():
-            nonlocal pool, queue_X, queue_j, queue_z, queued
-            if not queued:
-                return None
-            Xb = np.concatenate(queue_X)
-            jb = np.concatenate(queue_j)
-            zb = np.concatenate(queue_z) if scene.d is not None else None
-            queue_X, queue_j, queue_z, queued = [], [], [], 0
-            R, t, prob = p3p(Xb, jb)
-            if zb is not None and R.shape[0]:
-                # the depth each of the three BBs must have to cast a shadow of its detection's size
-                z = np.einsum("sj,skj->sk", R[:, 2, :], Xb[prob]) + t[:, 2:3]
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    keep = np.all(np.abs(np.log(z / zb[prob])) <= _DEPTH_LOG_TOL, axis=1)
-                R, t = R[keep], t[keep]
-            if R.shape[0] == 0:
-                return None
-            if R.shape[0] > 256:
-                # probe BBs first, then the full score for the most promising poses only
-                pre, _, _ = _score(scene, compat, R, t, scene.g_coarse, scene.probes)
-                sel = np.sort(np.argsort(-pre, kind="stable")[:256])
-                R, t = R[sel], t[sel]
-            score, count, _ = _score(scene, compat, R, t, scene.g_coarse)
-            top = np.argsort(-score, kind="stable")[:32]
-            for k in top:
-                serials[0] += 1
-                pool.append((float(score[k]), int(count[k]), R[k], t[k], serials[0]))
-            pool.sort(key=lambda p: -p[0])
-            del pool[64:]
-            return int(count[top[0]])
-
         for tri in triples:
             if used >= budget:
                 break
-            ph = phantom_triples(compat, tri)
+            ph = self.phantom_triples(compat, tri)
             if ph.shape[0] == 0:
                 continue
-            enumerated.add(tri)
+            self.enumerated.add(tri)
             queue_X.append(scene.X[ph])
             queue_j.append(np.broadcast_to(scene.rays[list(tri)], (ph.shape[0], 3, 3)))
             if scene.d is not None:
@@ -999,24 +1011,53 @@ def match_bbs(
             queued += ph.shape[0]
             used += ph.shape[0]
             if queued >= _BATCH:
-                flush()
-        flush()
+                self._solve_batch(compat, queue_X, queue_j, queue_z)
+                queue_X, queue_j, queue_z, queued = [], [], [], 0
+        if queued:
+            self._solve_batch(compat, queue_X, queue_j, queue_z)
         return used
 
-    refined: dict[int, _Fit | None] = {}
+    def _solve_batch(self, compat, queue_X, queue_j, queue_z) -> None:
+        """One vectorised P3P over the queued pairings; the best 32 poses join the pool."""
+        scene = self.scene
+        Xb = np.concatenate(queue_X)
+        jb = np.concatenate(queue_j)
+        zb = np.concatenate(queue_z) if scene.d is not None else None
+        R, t, prob = p3p(Xb, jb)
+        if zb is not None and R.shape[0]:
+            # the depth each of the three BBs must have to cast a shadow of its detection's size
+            z = np.einsum("sj,skj->sk", R[:, 2, :], Xb[prob]) + t[:, 2:3]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                keep = np.all(np.abs(np.log(z / zb[prob])) <= _DEPTH_LOG_TOL, axis=1)
+            R, t = R[keep], t[keep]
+        if R.shape[0] == 0:
+            return
+        if R.shape[0] > 256:
+            # probe BBs first, then the full score for the most promising poses only
+            pre, _, _ = _score(scene, compat, R, t, scene.g_coarse, scene.probes)
+            sel = np.sort(np.argsort(-pre, kind="stable")[:256])
+            R, t = R[sel], t[sel]
+        score, count, _ = _score(scene, compat, R, t, scene.g_coarse)
+        top = np.argsort(-score, kind="stable")[:32]
+        for k in top:
+            self.serial += 1
+            self.pool.append((float(score[k]), int(count[k]), R[k], t[k], self.serial))
+        self.pool.sort(key=lambda p: -p[0])
+        del self.pool[64:]
 
-    def refine_pool(compat, limit=4, exclude=None, min_count=4):
+    def refine_pool(self, compat, limit=4, exclude=None, min_count=4) -> list[_Fit]:
         """Refine the best distinct hypotheses of the pool (cached); returns the fits.
 
         With ``exclude`` (the answer), the first ``limit`` hypotheses distinct from it are the
         rivals; those whose sizes the answer's detections refute are not refined.
         """
+        scene = self.scene
         fits: list[_Fit] = []
         examined = 0
-        for score, count, R, t, serial in list(pool):
+        for score, count, R, t, serial in list(self.pool):
             if len(fits) >= limit or examined >= limit or count < min_count:
                 break
-            if serial not in refined:
+            if serial not in self.refined:
                 _, _, near = _score(scene, compat, R[None], t[None], scene.g_coarse)
                 key = {(i, int(j)) for i, j in enumerate(near[0]) if j >= 0}
                 if any(len(key & f.key()) >= 0.5 * len(key) for f in fits):
@@ -1027,8 +1068,8 @@ def match_bbs(
                     examined += 1
                     if _coarse_clashes(scene, compat, R, t, exclude) > SIZE_REFUTES:
                         continue  # puts BBs of another size on the answer's detections: refuted
-                refined[serial] = _refine_hypothesis(scene, compat, R, t, gate_px, min_gate_px)
-            fit = refined[serial]
+                self.refined[serial] = _refine_hypothesis(scene, compat, R, t, self.gate_px, self.min_gate_px)
+            fit = self.refined[serial]
             if fit is None:
                 continue
             if exclude is not None and len(fit.key() & exclude.key()) >= 0.5 * fit.n:
@@ -1038,25 +1079,40 @@ def match_bbs(
             fits.append(fit)
         return fits
 
-    def acceptable(fit: _Fit | None) -> bool:
-        return fit is not None and fit.n >= n_min and fit.rms <= max_rms_px
+    def best_fit(self, mus: list[float | None]):
+        """The best fit over the size votes: ``(fit, compat, triples)``, or None when nothing fits."""
+        best = best_compat = best_triples = None
+        for mu in mus:
+            compat = _compat(self.scene, mu)
+            self._compats.append(compat)
+            if int(compat.any(axis=1).sum()) < 3:
+                continue
+            triples, fits = self._search_vote(compat)
+            for fit in fits:
+                fit.k = _contradictions(self.scene, compat, fit, self.gate_px)
+                if best is None or (self.acceptable(fit), fit.n - fit.k, -fit.rms) > (
+                    self.acceptable(best), best.n - best.k, -best.rms
+                ):
+                    best, best_compat, best_triples = fit, compat, triples
+            if self.acceptable(best):
+                break
+        return None if best is None else (best, best_compat, best_triples)
 
-    for mu in mus:
-        compat = _compat(scene, mu)
-        compats.append(compat)
-        if int(compat.any(axis=1).sum()) < 3:
-            continue
-        pool = []
-        early = None
+    def _search_vote(self, compat):
+        """Detection triples cheapest first under one size vote; the vote's best fits."""
+        scene, N = self.scene, self.scene.x.shape[0]
+        self.pool = []
         n_like = int(compat.any(axis=1).sum())
-        triples, cost_bits, width = _detection_triples(scene, compat, rng)
+        triples, cost_bits, width = _detection_triples(scene, compat, self.rng)
         # without size classes one triple has M (M-1) (M-2) pairings: allow a few of them
-        per_triple = max((phantom_triples(compat, tuple(int(v) for v in t)).shape[0] for t in triples[:3]), default=0)
-        budget = max(max_hypotheses, 3 * per_triple)
+        per_triple = max(
+            (self.phantom_triples(compat, tuple(int(v) for v in t)).shape[0] for t in triples[:3]), default=0
+        )
+        budget = max(self.max_hypotheses, 3 * per_triple)
         done = np.zeros(len(triples), bool)
         failures = np.zeros(N)
         rank = np.arange(len(triples))
-        while not done.all() and tried < budget:
+        while not done.all() and self.tried < budget:
             # the next few triples (about _BATCH / 2 pairings); a detection that was in triples
             # leading nowhere is probably a distractor, so triples without it go first
             rem = np.nonzero(~done)[0]
@@ -1065,64 +1121,47 @@ def match_bbs(
             chunk_idx = rem[:take]
             done[chunk_idx] = True
             chunk = [tuple(int(v) for v in triples[k]) for k in chunk_idx]
-            tried += run(compat, chunk, budget - tried)
-            if pool and pool[0][1] >= max(MIN_BBS, n_min // 2):
-                fits = refine_pool(compat, limit=1)
+            self.tried += self.run(compat, chunk, budget - self.tried)
+            if self.pool and self.pool[0][1] >= max(MIN_BBS, self.n_min // 2):
+                fits = self.refine_pool(compat, limit=1)
                 # an acceptable fit of half the phantom or more is a candidate answer (the
                 # verification below looks for every alternative); a fit explaining most of the
                 # detections with too large a residual will not get better either. Only a fit
                 # that accounts for most of the BB-sized detections and contradicts none ends
                 # the search: a twin of the truth fed by distractors where its BBs project
                 # explains half the phantom too, and the truth must still be found
-                if fits and fits[0].n >= n_min and (fits[0].rms <= max_rms_px or fits[0].n >= early_count):
+                if fits and fits[0].n >= self.n_min and (
+                    fits[0].rms <= self.max_rms_px or fits[0].n >= self.early_count
+                ):
                     f0 = fits[0]
-                    f0.k = _contradictions(scene, compat, f0, gate_px)
+                    f0.k = _contradictions(scene, compat, f0, self.gate_px)
                     accounted = f0.n + len(f0.touching) + len(f0.conflicts)
                     if f0.k == 0 and accounted >= EARLY_SHARE * n_like:
-                        early = f0
-                        break
+                        return triples, [f0]
             np.add.at(failures, triples[chunk_idx].ravel(), 1.0)
-        fits = [early] if early is not None else refine_pool(compat, limit=4)
-        for fit in fits:
-            fit.k = _contradictions(scene, compat, fit, gate_px)
-            if best is None or (acceptable(fit), fit.n - fit.k, -fit.rms) > (acceptable(best), best.n - best.k, -best.rms):
-                best, best_compat, best_triples = fit, compat, triples
-        if acceptable(best):
-            break
+        return triples, self.refine_pool(compat, limit=4)
 
-    if best is None:
-        return _fail_result(
-            N,
-            f"no pose of phantom {phantom.name!r} explains the {N} detections "
-            f"(need {n_min} of its {M} BBs)",
-            "is this the right phantom file? check the detections (carmcheck detect --overlay)",
-            hypotheses=tried,
-            **base,
+    def rivals(self, best: _Fit, compat, triples, ambiguity_ratio) -> list[_Fit]:
+        """The search's alternatives to ``best`` that match a different assignment as well.
+
+        One more triple made of matched detections is enumerated first (every size-compatible
+        pairing, so that an alternative explaining those three cannot hide), then the best
+        pooled hypotheses that disagree with the answer are refined.
+        """
+        if self.acceptable(best):
+            inv = {int(j): int(i) for i, j in best.pairs}
+            extra = []
+            for tri in triples:
+                tri = tuple(int(v) for v in tri)
+                if all(k in inv for k in tri) and tri not in self.enumerated:
+                    extra.append(tri)
+                    if len(extra) == 1:
+                        break
+            self.tried += self.run(compat, extra, 10 * self.max_hypotheses)
+        rivals = self.refine_pool(
+            compat, limit=3, exclude=best, min_count=max(4, int(0.5 * ambiguity_ratio * best.n))
         )
-
-    # the search's rivals: enumerate one more triple made of matched detections (every
-    # size-compatible pairing, so that an alternative explaining those three cannot hide), then
-    # refine the best hypotheses that disagree with the answer
-    compat = best_compat
-    if acceptable(best):
-        inv = {int(j): int(i) for i, j in best.pairs}
-        extra = []
-        for tri in best_triples:
-            tri = tuple(int(v) for v in tri)
-            if all(k in inv for k in tri) and tri not in enumerated:
-                extra.append(tri)
-                if len(extra) == 1:
-                    break
-        tried += run(compat, extra, 10 * max_hypotheses)
-    rivals = refine_pool(compat, limit=3, exclude=best, min_count=max(4, int(0.5 * ambiguity_ratio * best.n)))
-    rivals = [f for f in rivals if len(f.key() & best.key()) < 0.5 * f.n and f.rms <= max_rms_px]
-    best, others, n_twins, n_refuted = _verify(
-        scene, compat, best, rivals, phantom, gate_px, min_gate_px, ambiguity_ratio, max_rms_px, acceptable
-    )
-    return _result(
-        scene, phantom, perm, K, best, others, tried, n_min, max_rms_px, gate_px, ambiguity_ratio,
-        view_hint, n_twins, n_refuted,
-    )
+        return [f for f in rivals if len(f.key() & best.key()) < 0.5 * f.n and f.rms <= self.max_rms_px]
 
 
 # --------------------------------------------------------------------------------------------
