@@ -4,6 +4,7 @@ Run as a script, this is the *worker* a test starts in a subprocess:
 
     python tests/registry_helpers.py crash DB SEED        # calibrate-like transactions, forever
     python tests/registry_helpers.py concurrent DB WORKER N GO_FILE
+    python tests/registry_helpers.py same_file DB WORKER GO_FILE
     python tests/registry_helpers.py cli ARGS...           # carmcheck ARGS on fake images
 
 It prints ``ready`` once the registry is open, ``begin <batch>`` before each transaction and
@@ -36,6 +37,235 @@ SERIALS = ("E0284", "E1272", "E1938", "E1090", "E2706")
 def worker_command(*args: str) -> list[str]:
     """argv running this file as a worker with the current interpreter."""
     return [sys.executable, str(HERE), *map(str, args)]
+
+
+
+# ---------------------------------------------------------------------------------------------
+# Registries as carmcheck 0.1.0 wrote them (schema 1 and 2: plain SQL, before Alembic), made by
+# hand for the upgrade tests. Frozen: this is what existing sites have on disk.
+# ---------------------------------------------------------------------------------------------
+
+LEGACY_SCHEMA_MIGRATIONS_DDL = """
+CREATE TABLE IF NOT EXISTS schema_migrations (
+    version      INTEGER PRIMARY KEY,
+    applied_at   TEXT NOT NULL,
+    description  TEXT NOT NULL
+)
+"""
+
+LEGACY_V1_SQL = """
+CREATE TABLE devices (
+    serial        TEXT PRIMARY KEY NOT NULL CHECK (length(serial) > 0),
+    manufacturer  TEXT,
+    model         TEXT,
+    first_seen    TEXT NOT NULL
+);
+CREATE TABLE acquisitions (
+    id                INTEGER PRIMARY KEY,
+    serial            TEXT NOT NULL REFERENCES devices(serial),
+    path              TEXT NOT NULL,
+    sha256            TEXT NOT NULL UNIQUE CHECK (length(sha256) = 64),
+    view              TEXT CHECK (view IS NULL OR view IN ('AP', 'LAT')),
+    acquired_at       TEXT,
+    pixel_spacing_mm  REAL,
+    tags              TEXT NOT NULL DEFAULT '{}',
+    detections        TEXT,
+    created_at        TEXT NOT NULL
+);
+CREATE INDEX acquisitions_by_serial ON acquisitions(serial, view);
+CREATE TABLE calibrations (
+    id                 INTEGER PRIMARY KEY,
+    serial             TEXT NOT NULL REFERENCES devices(serial),
+    view               TEXT NOT NULL CHECK (view IN ('AP', 'LAT')),
+    f_px               REAL NOT NULL,
+    cx_px              REAL NOT NULL,
+    cy_px              REAL NOT NULL,
+    k1                 REAL,
+    k2                 REAL,
+    std_f_px           REAL,
+    std_cx_px          REAL,
+    std_cy_px          REAL,
+    rms_px             REAL,
+    n_images           INTEGER NOT NULL CHECK (n_images >= 1),
+    pixel_spacing_mm   REAL,
+    f_mm               REAL,
+    phantom_name       TEXT NOT NULL,
+    phantom_sha256     TEXT NOT NULL,
+    no_baseline        INTEGER NOT NULL DEFAULT 0 CHECK (no_baseline IN (0, 1)),
+    carmcheck_version  TEXT NOT NULL,
+    created_at         TEXT NOT NULL,
+    result             TEXT NOT NULL
+);
+CREATE INDEX calibrations_by_serial ON calibrations(serial, view, created_at);
+CREATE TABLE calibration_acquisitions (
+    calibration_id  INTEGER NOT NULL REFERENCES calibrations(id) ON DELETE CASCADE,
+    acquisition_id  INTEGER NOT NULL REFERENCES acquisitions(id),
+    PRIMARY KEY (calibration_id, acquisition_id)
+) WITHOUT ROWID;
+CREATE INDEX calibration_acquisitions_by_acquisition
+    ON calibration_acquisitions(acquisition_id);
+"""
+
+LEGACY_V2_SQL = """
+CREATE TABLE studies (
+    id                 INTEGER PRIMARY KEY,
+    serial             TEXT NOT NULL REFERENCES devices(serial),
+    verdict            TEXT NOT NULL CHECK (length(verdict) > 0),
+    bound_focal_px     REAL,
+    bound_pp_px        REAL,
+    criteria           TEXT NOT NULL DEFAULT '{}',
+    carmcheck_version  TEXT NOT NULL,
+    created_at         TEXT NOT NULL,
+    result             TEXT NOT NULL
+);
+CREATE INDEX studies_by_serial ON studies(serial, created_at);
+CREATE TABLE study_calibrations (
+    study_id        INTEGER NOT NULL REFERENCES studies(id) ON DELETE CASCADE,
+    calibration_id  INTEGER NOT NULL REFERENCES calibrations(id),
+    PRIMARY KEY (study_id, calibration_id)
+) WITHOUT ROWID;
+CREATE TABLE checks (
+    id                 INTEGER PRIMARY KEY,
+    serial             TEXT NOT NULL REFERENCES devices(serial),
+    verdict            TEXT NOT NULL CHECK (length(verdict) > 0),
+    rmse_mm            REAL,
+    reprojection_px    REAL,
+    drift_f_px         REAL,
+    drift_pp_px        REAL,
+    study_id           INTEGER REFERENCES studies(id),
+    carmcheck_version  TEXT NOT NULL,
+    created_at         TEXT NOT NULL,
+    result             TEXT NOT NULL
+);
+CREATE INDEX checks_by_serial ON checks(serial, created_at);
+CREATE TABLE check_acquisitions (
+    check_id        INTEGER NOT NULL REFERENCES checks(id) ON DELETE CASCADE,
+    acquisition_id  INTEGER NOT NULL REFERENCES acquisitions(id),
+    PRIMARY KEY (check_id, acquisition_id)
+) WITHOUT ROWID;
+CREATE TABLE check_calibrations (
+    check_id        INTEGER NOT NULL REFERENCES checks(id) ON DELETE CASCADE,
+    calibration_id  INTEGER NOT NULL REFERENCES calibrations(id),
+    PRIMARY KEY (check_id, calibration_id)
+) WITHOUT ROWID;
+"""
+
+LEGACY_MIGRATIONS = {1: ("devices, acquisitions, calibrations", LEGACY_V1_SQL),
+                     2: ("tolerance studies and routine checks", LEGACY_V2_SQL)}
+
+
+def make_legacy_registry(db: Path, version: int,
+                         applied_at: str = "2025-01-02T03:04:05+00:00") -> None:
+    """An empty registry of schema ``version`` (1 or 2) exactly as carmcheck 0.1.0 created it:
+    schema_migrations, the migrations' SQL, and PRAGMA user_version."""
+    db.parent.mkdir(parents=True, exist_ok=True)
+    conn = sqlite3.connect(db)
+    try:
+        conn.execute("PRAGMA journal_mode = WAL")
+        conn.executescript(LEGACY_SCHEMA_MIGRATIONS_DDL)
+        for v in range(1, version + 1):
+            description, script = LEGACY_MIGRATIONS[v]
+            conn.executescript(script)
+            conn.execute("INSERT INTO schema_migrations VALUES (?, ?, ?)",
+                         (v, applied_at, description))
+        conn.execute(f"PRAGMA user_version = {version}")
+        conn.commit()
+    finally:
+        conn.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# PostgreSQL: one server for the whole run, one schema per test module
+# ---------------------------------------------------------------------------------------------
+
+PG_ENV = "CARMCHECK_TEST_POSTGRES"
+PG_RESTART_ENV = "CARMCHECK_TEST_POSTGRES_RESTART"
+PG_SKIP = (f"PostgreSQL registry tests need a server: set {PG_ENV}=postgresql://USER:PASSWORD@HOST:"
+           "PORT/DBNAME (bash .ci/run starts one; or eval \"$(bash .ci/postgres start)\")")
+#: the tables of the current schema (a schema holding exactly these is reused after TRUNCATE)
+HEAD_TABLES = {
+    "alembic_version", "schema_migrations", "devices", "acquisitions", "calibrations",
+    "calibration_acquisitions", "studies", "study_calibrations", "checks", "check_acquisitions",
+    "check_calibrations", "baseline_promotions",
+}
+DELETE_ORDER = ("check_calibrations", "check_acquisitions", "checks", "study_calibrations",
+                "studies", "baseline_promotions", "calibration_acquisitions", "calibrations",
+                "acquisitions", "devices")
+ID_TABLES = ("acquisitions", "calibrations", "studies", "checks", "baseline_promotions")
+
+
+def postgres_base_url() -> str:
+    """The server URL of the test run; skips the calling test (one reason for all) without."""
+    import pytest  # here, not at the top: the worker processes of this file need no pytest
+
+    url = os.environ.get(PG_ENV, "").strip()
+    if not url:
+        pytest.skip(PG_SKIP)
+    return url
+
+
+def schema_url(base: str, schema: str) -> str:
+    """``base`` with ``search_path`` set to ``schema`` (libpq options in the URL's query)."""
+    sep = "&" if "?" in base else "?"
+    return f"{base}{sep}options=-csearch_path%3D{schema}"
+
+
+class PgSchemas:
+    """Creates and drops the schemas of one test module on the shared server."""
+
+    def __init__(self, base: str, tag: str) -> None:
+        import psycopg
+
+        self.base = base
+        self.tag = "t_" + "".join(c if c.isalnum() else "_" for c in tag.lower())[:30]
+        self.conn = psycopg.connect(base, autocommit=True)
+        self.made: list[str] = []
+
+    def fresh(self) -> str:
+        """A new, empty schema; its URL."""
+        name = f"{self.tag}_{os.getpid()}_{len(self.made)}_{random.randrange(16**6):06x}"
+        self.conn.execute(f'CREATE SCHEMA "{name}"')
+        self.made.append(name)
+        return schema_url(self.base, name)
+
+    def reset(self, url: str) -> str:
+        """The schema of ``url`` emptied of records (kept when it holds the current schema
+        untouched, else dropped and made again): every test starts from an empty registry."""
+        name = url.rsplit("%3D", 1)[1]
+        tables = {r[0] for r in self.conn.execute(
+            "SELECT table_name FROM information_schema.tables WHERE table_schema = %s", (name,))}
+        if tables == HEAD_TABLES:
+            from carmcheck.store.registry import SCHEMA_VERSION
+
+            version = self.conn.execute(
+                f'SELECT max(version) FROM "{name}".schema_migrations').fetchone()[0]
+            if version == SCHEMA_VERSION:
+                # DELETE, children first, is some 20 times faster than TRUNCATE on tiny tables
+                with self.conn.transaction():
+                    for t in DELETE_ORDER:
+                        self.conn.execute(f'DELETE FROM "{name}".{t}')
+                    for t in ID_TABLES:
+                        self.conn.execute(
+                            f"SELECT setval(pg_get_serial_sequence('\"{name}\".{t}', 'id'), 1, "
+                            "false)")
+                return url
+        if tables:
+            self.conn.execute(f'DROP SCHEMA "{name}" CASCADE')
+            self.conn.execute(f'CREATE SCHEMA "{name}"')
+        return url
+
+    def close(self) -> None:
+        for name in self.made:
+            self.conn.execute(f'DROP SCHEMA IF EXISTS "{name}" CASCADE')
+        self.conn.close()
+
+
+def pg_connect(url: str):
+    """A plain psycopg connection to a test schema (for checks that bypass the registry)."""
+    import psycopg
+
+    base, _, schema = url.rpartition("options=-csearch_path%3D")
+    return psycopg.connect(base.rstrip("?&"), autocommit=True, options=f"-csearch_path={schema}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -154,6 +384,27 @@ def _concurrent_worker(db: str, worker: int, n: int, go_file: str) -> None:
                               "waited_s": waited}), flush=True)
 
 
+def _same_file_worker(db: str, worker: int, go_file: str) -> None:
+    """Every worker ingests the same AP and LAT bytes and stores a check linking them."""
+    from carmcheck.store.registry import Registry
+
+    deadline = time.monotonic() + 60
+    while not os.path.exists(go_file):
+        if time.monotonic() > deadline:
+            raise SystemExit("go file never appeared")
+        time.sleep(0.005)
+    with Registry.open(db) as reg, reg.transaction():
+        ids, created = [], 0
+        for view in ("AP", "LAT"):
+            sha = hashlib.sha256(f"the same file/{view}".encode()).hexdigest()
+            aid, new = reg.add_acquisition("E0284", f"/w{worker}/{view}.dcm", sha, view=view)
+            ids.append(aid)
+            created += new
+        reg.add_check("E0284", {"worker": worker}, verdict="PASS", rmse_mm=0.1,
+                      acquisition_ids=ids)
+    print(json.dumps({"ids": ids, "created": created}), flush=True)
+
+
 # ---------------------------------------------------------------------------------------------
 # Parent side
 # ---------------------------------------------------------------------------------------------
@@ -264,22 +515,56 @@ def kill_cli_at_random_moments(
     return out_runs
 
 
-def consistency_problems(db: Path, *, committed: list[str] = ()) -> tuple[list[str], dict]:
-    """Whole-or-nothing check of a registry written by :func:`write_batch`, with plain sqlite3.
+class _Plain:
+    """A DB-API connection to a registry past carmcheck's code: sqlite3 for a file, psycopg for
+    a PostgreSQL URL; ``agg(x)`` is the dialect's comma-joining aggregate."""
+
+    def __init__(self, db) -> None:
+        self.sqlite = not str(db).startswith("postgresql")
+        if self.sqlite:
+            self.conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+        else:
+            self.conn = pg_connect(str(db))
+
+    def rows(self, sql: str) -> list:
+        return list(self.conn.execute(sql))
+
+    def agg(self, expr: str) -> str:
+        return f"group_concat({expr})" if self.sqlite else f"string_agg({expr}, ',')"
+
+    def tables(self) -> list[str]:
+        if self.sqlite:
+            sql = "SELECT name FROM sqlite_master WHERE type='table' AND name NOT LIKE 'sqlite_%'"
+        else:
+            sql = ("SELECT table_name FROM information_schema.tables "
+                   "WHERE table_schema = current_schema()")
+        return [r[0] for r in self.rows(sql)]
+
+    def integrity(self) -> list[str]:
+        """SQLite's own checks (PostgreSQL enforces foreign keys itself)."""
+        if not self.sqlite:
+            return []
+        problems = [f"integrity: {r[0]}" for r in self.rows("PRAGMA integrity_check")
+                    if r[0] != "ok"]
+        return problems + [f"foreign key: {r}" for r in self.rows("PRAGMA foreign_key_check")]
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+def consistency_problems(db, *, committed: list[str] = ()) -> tuple[list[str], dict]:
+    """Whole-or-nothing check of a registry written by :func:`write_batch`, past the registry.
 
     Returns the problems (empty = consistent) and the row counts. Invariants: integrity_check
     ok, no foreign-key violations, and every batch either absent or complete (4 acquisitions,
     2 calibrations with 2 acquisitions each, 1 study with 2 calibrations, 1 check with 4
     acquisitions and 2 calibrations); every batch in ``committed`` present.
     """
-    conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    plain = _Plain(db)
     try:
-        problems = [f"integrity: {r[0]}" for r in conn.execute("PRAGMA integrity_check")
-                    if r[0] != "ok"]
-        problems += [f"foreign key: {r}" for r in conn.execute("PRAGMA foreign_key_check")]
-        tables = [r[0] for r in conn.execute(
-            "SELECT name FROM sqlite_master WHERE type='table' AND name NOT LIKE 'sqlite_%'")]
-        counts = {t: conn.execute(f'SELECT count(*) FROM "{t}"').fetchone()[0] for t in tables}
+        problems = plain.integrity()
+        tables = plain.tables()
+        counts = {t: plain.rows(f'SELECT count(*) FROM "{t}"')[0][0] for t in tables}
         if "checks" not in tables:  # killed before or during the schema creation
             if any(counts.get(t) for t in ("devices", "acquisitions", "calibrations")):
                 problems.append(f"rows without a complete schema: {counts}")
@@ -288,7 +573,7 @@ def consistency_problems(db: Path, *, committed: list[str] = ()) -> tuple[list[s
             return problems, counts
 
         def batches(sql: str, key: str = "batch") -> Counter:
-            return Counter(json.loads(r[0])[key] for r in conn.execute(sql))
+            return Counter(json.loads(r[0])[key] for r in plain.rows(sql))
 
         acq = batches("SELECT tags FROM acquisitions")
         cal = batches("SELECT result FROM calibrations")
@@ -298,17 +583,17 @@ def consistency_problems(db: Path, *, committed: list[str] = ()) -> tuple[list[s
             got = (acq[b], cal[b], stu[b], chk[b])
             if got != (4, 2, 1, 1):
                 problems.append(f"batch {b} is partial: acq/cal/study/check = {got}")
-        for cal_id, n in conn.execute(
+        for cal_id, n in plain.rows(
             "SELECT c.id, count(j.acquisition_id) FROM calibrations c LEFT JOIN "
             "calibration_acquisitions j ON j.calibration_id = c.id GROUP BY c.id"):
             if n != 2:
                 problems.append(f"calibration {cal_id} has {n} acquisitions, not 2")
-        for sid, n in conn.execute(
+        for sid, n in plain.rows(
             "SELECT s.id, count(j.calibration_id) FROM studies s LEFT JOIN study_calibrations j "
             "ON j.study_id = s.id GROUP BY s.id"):
             if n != 2:
                 problems.append(f"study {sid} has {n} calibrations, not 2")
-        for cid, na, nc in conn.execute(
+        for cid, na, nc in plain.rows(
             "SELECT k.id, (SELECT count(*) FROM check_acquisitions a WHERE a.check_id = k.id), "
             "(SELECT count(*) FROM check_calibrations c WHERE c.check_id = k.id) FROM checks k"):
             if (na, nc) != (4, 2):
@@ -318,10 +603,10 @@ def consistency_problems(db: Path, *, committed: list[str] = ()) -> tuple[list[s
             problems.append(f"committed batches missing: {missing}")
         return problems, counts
     finally:
-        conn.close()
+        plain.close()
 
 
-def command_consistency_problems(db: Path) -> list[str]:
+def command_consistency_problems(db) -> list[str]:
     """Whole-or-nothing check of a registry written by carmcheck commands (CLI-level tests).
 
     Needs no knowledge of what the runs wrote: rows of one transaction share ``created_at``, so
@@ -329,37 +614,35 @@ def command_consistency_problems(db: Path) -> list[str]:
     acquisition; a ``perturb`` study links an AP and a LAT baseline; a ``check`` links its AP
     and LAT acquisitions and both baselines, and its acquisitions are stored with it.
     """
-    conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    plain = _Plain(db)
+    agg = plain.agg
     try:
-        problems = [f"integrity: {r[0]}" for r in conn.execute("PRAGMA integrity_check")
-                    if r[0] != "ok"]
-        problems += [f"foreign key: {r}" for r in conn.execute("PRAGMA foreign_key_check")]
-        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
-        if "checks" not in tables:
+        problems = plain.integrity()
+        if "checks" not in plain.tables():
             return problems
-        for serial, at, views in conn.execute(
-                "SELECT serial, created_at, group_concat(view) FROM calibrations "
+        for serial, at, views in plain.rows(
+                f"SELECT serial, created_at, {agg('view')} FROM calibrations "
                 "GROUP BY serial, created_at"):
             if sorted(views.split(",")) != ["AP", "LAT"]:
                 problems.append(f"calibrate of {serial} at {at} stored views {views}")
-        for (cid,) in conn.execute(
+        for (cid,) in plain.rows(
                 "SELECT id FROM calibrations WHERE id NOT IN "
                 "(SELECT calibration_id FROM calibration_acquisitions)"):
             problems.append(f"calibration {cid} has no acquisitions")
-        for sid, views in conn.execute(
-                "SELECT s.id, (SELECT group_concat(c.view) FROM study_calibrations j JOIN "
+        for sid, views in plain.rows(
+                f"SELECT s.id, (SELECT {agg('c.view')} FROM study_calibrations j JOIN "
                 "calibrations c ON c.id = j.calibration_id WHERE j.study_id = s.id) FROM studies s"):
             if sorted((views or "").split(",")) != ["AP", "LAT"]:
                 problems.append(f"study {sid} links baselines {views}")
-        for kid, at, acq_views, n_cal in conn.execute(
-                "SELECT k.id, k.created_at, (SELECT group_concat(a.view) FROM check_acquisitions j "
+        for kid, at, acq_views, n_cal in plain.rows(
+                f"SELECT k.id, k.created_at, (SELECT {agg('a.view')} FROM check_acquisitions j "
                 "JOIN acquisitions a ON a.id = j.acquisition_id WHERE j.check_id = k.id), "
                 "(SELECT count(*) FROM check_calibrations j WHERE j.check_id = k.id) FROM checks k"):
             if set((acq_views or "").split(",")) != {"AP", "LAT"} or n_cal != 2:
                 problems.append(f"check {kid} links acquisitions {acq_views}, {n_cal} baselines")
         return problems
     finally:
-        conn.close()
+        plain.close()
 
 
 def _cli(args: list[str]) -> None:
@@ -420,5 +703,7 @@ if __name__ == "__main__":
         _crash_worker(sys.argv[2], int(sys.argv[3]))
     elif mode == "concurrent":
         _concurrent_worker(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5])
+    elif mode == "same_file":
+        _same_file_worker(sys.argv[2], int(sys.argv[3]), sys.argv[4])
     else:
         raise SystemExit(f"unknown mode {mode!r}")

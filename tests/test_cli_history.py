@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import sqlite3
+import sys
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
@@ -150,12 +151,12 @@ def test_env_and_option_precedence(db: Path, tmp_path: Path, monkeypatch) -> Non
 
 
 def test_history_upgrades_an_older_writable_registry(tmp_path: Path) -> None:
-    import carmcheck.store.registry as registry
+    sys.path.insert(0, str(Path(__file__).parent))
+    from registry_helpers import make_legacy_registry
 
     db = tmp_path / "v1.sqlite"
+    make_legacy_registry(db, 1)
     conn = sqlite3.connect(db)
-    conn.executescript(registry._SCHEMA_MIGRATIONS_DDL + ";" + registry.MIGRATIONS[0][2])
-    conn.execute("INSERT INTO schema_migrations VALUES (1, '2025-01-01T00:00:00+00:00', 'v1')")
     conn.execute("INSERT INTO devices VALUES ('E1090', NULL, NULL, '2025-01-01T00:00:00+00:00')")
     conn.commit()
     conn.close()

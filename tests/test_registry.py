@@ -1,5 +1,10 @@
-"""The registry: schema and migrations, refusals that leave the file unchanged, idempotent ingest,
-baseline semantics, atomic transactions, the patient-key guard, record round trips."""
+"""The registry API on both backends (SQLite file, PostgreSQL schema): idempotent ingest,
+baseline semantics and promotions, atomic transactions and savepoints, the patient-key guard,
+record round trips, history and verify.
+
+Every test runs twice through ``any_db`` (tests/registry_fixtures.py); the PostgreSQL runs are
+skipped, with one reason, when CARMCHECK_TEST_POSTGRES names no server.
+"""
 
 from __future__ import annotations
 
@@ -7,8 +12,6 @@ import hashlib
 import json
 import math
 import os
-import sqlite3
-import subprocess
 import sys
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
@@ -17,24 +20,17 @@ import numpy as np
 import pytest
 from pydantic import BaseModel
 
-import carmcheck.store.registry as registry
-from carmcheck.store.registry import (
-    MIGRATIONS,
-    SCHEMA_VERSION,
+sys.path.insert(0, str(Path(__file__).parent))
+from registry_fixtures import any_db, pg_schemas, pg_url, _pg_module_url  # noqa: E402,F401
+
+from carmcheck.store.registry import (  # noqa: E402
     PatientDataError,
     Registry,
     RegistryError,
     assert_no_patient_keys,
-    resolve_db_path,
 )
 
 PH = {"phantom_name": "carmcheck-default", "phantom_sha256": "ab" * 32}
-
-# Released migrations are frozen: editing one would leave existing registries behind.
-FROZEN_MIGRATIONS = {
-    1: "devices, acquisitions, calibrations",
-    2: "tolerance studies and routine checks",
-}
 
 
 def sha(text: str) -> str:
@@ -56,355 +52,20 @@ def add_cal(reg: Registry, serial: str = "E0284", view: str = "AP", *, key: str 
 
 
 @pytest.fixture
-def db(tmp_path: Path) -> Path:
-    return tmp_path / "reg" / "registry.sqlite"
+def db(any_db):
+    return any_db
 
 
 @pytest.fixture
-def reg(db: Path):
+def reg(db):
     with Registry.open(db) as r:
         yield r
 
 
-def file_state(db: Path) -> bytes:
-    return db.read_bytes()
-
-
-# ---- paths ---------------------------------------------------------------------------------
-
-
-def test_db_path_precedence(tmp_path: Path, monkeypatch) -> None:
-    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "xdg"))
-    monkeypatch.delenv("CARMCHECK_DB", raising=False)
-    import platformdirs
-
-    default = Path(platformdirs.user_data_dir("carmcheck", appauthor=False)) / "registry.sqlite"
-    assert resolve_db_path(None) == default == tmp_path / "xdg" / "carmcheck" / "registry.sqlite"
-    monkeypatch.setenv("CARMCHECK_DB", str(tmp_path / "env.sqlite"))
-    assert resolve_db_path(None) == tmp_path / "env.sqlite"
-    assert resolve_db_path("") == tmp_path / "env.sqlite"  # an empty --db is "not given"
-    assert resolve_db_path(tmp_path / "opt.sqlite") == tmp_path / "opt.sqlite"
-    assert resolve_db_path("~/x.sqlite") == Path.home() / "x.sqlite"
-
-
-def test_open_without_db_uses_env(tmp_path: Path, monkeypatch) -> None:
-    monkeypatch.setenv("CARMCHECK_DB", str(tmp_path / "env" / "r.sqlite"))
-    with Registry.open() as reg:
-        assert reg.path == tmp_path / "env" / "r.sqlite"
-    assert (tmp_path / "env" / "r.sqlite").is_file()
-
-
-def test_awkward_path_characters(tmp_path: Path) -> None:
-    db = tmp_path / "QA 2026 ?#%20 é" / "registry.sqlite"
-    with Registry.open(db) as reg:
-        add_cal(reg)
-    assert db.is_file()
-    with Registry.open(db, readonly=True) as reg:
-        assert len(reg.calibrations("E0284")) == 1
-
-
-def test_import_is_light() -> None:
-    code = ("import sys, carmcheck.store.registry as r; "
-            "bad = [m for m in ('sqlite3', 'platformdirs', 'numpy', 'typer', 'rich') "
-            "if m in sys.modules]; print(bad)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
-
-
-# ---- schema and migrations -----------------------------------------------------------------
-
-
-def test_new_registry_schema_and_pragmas(reg: Registry, db: Path) -> None:
-    assert reg.schema_version() == SCHEMA_VERSION == 2
-    assert [(v, d) for v, _, d in reg.migrations()] == sorted(FROZEN_MIGRATIONS.items())
-    c = reg._conn
-    assert c.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
-    assert c.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
-    assert c.execute("PRAGMA foreign_keys").fetchone()[0] == 1
-    assert c.execute("PRAGMA busy_timeout").fetchone()[0] == 30000
-    assert c.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
-    tables = set(reg.counts())
-    assert {"devices", "acquisitions", "calibrations", "calibration_acquisitions", "studies",
-            "study_calibrations", "checks", "check_acquisitions", "check_calibrations",
-            "schema_migrations"} == tables
-
-
-def test_released_migrations_are_frozen() -> None:
-    assert {v: d for v, d, _ in MIGRATIONS} == FROZEN_MIGRATIONS
-    assert [v for v, _, _ in MIGRATIONS] == list(range(1, SCHEMA_VERSION + 1))
-
-
-def _make_v1(db: Path) -> None:
-    """A registry as carmcheck with schema 1 left it, built by hand with plain sqlite3."""
-    db.parent.mkdir(parents=True, exist_ok=True)
-    conn = sqlite3.connect(db)
-    conn.executescript(registry._SCHEMA_MIGRATIONS_DDL + ";" + MIGRATIONS[0][2])
-    conn.execute("INSERT INTO schema_migrations VALUES (1, '2025-01-02T03:04:05+00:00', "
-                 "'devices, acquisitions, calibrations')")
-    conn.execute("INSERT INTO devices VALUES ('E1272', 'GE', 'OEC 9900', "
-                 "'2025-01-02T03:04:05+00:00')")
-    conn.execute("INSERT INTO acquisitions (id, serial, path, sha256, view, tags, created_at) "
-                 "VALUES (1, 'E1272', '/old/ap.dcm', ?, 'AP', '{}', "
-                 "'2025-01-02T03:04:05+00:00')", (sha("old"),))
-    conn.execute(
-        "INSERT INTO calibrations (id, serial, view, f_px, cx_px, cy_px, n_images, phantom_name, "
-        "phantom_sha256, carmcheck_version, created_at, result) VALUES (1, 'E1272', 'AP', "
-        "4801.5, 511.0, 509.0, 1, 'old-phantom', ?, '0.0.9', '2025-01-02T03:04:05+00:00', "
-        "'{\"f_px\": 4801.5}')", ("cd" * 32,))
-    conn.execute("INSERT INTO calibration_acquisitions VALUES (1, 1)")
-    conn.commit()
-    conn.close()
-
-
-def test_migrates_v1_database(db: Path) -> None:
-    _make_v1(db)
-    with Registry.open(db) as reg:
-        assert reg.schema_version() == SCHEMA_VERSION
-        applied = reg.migrations()
-        assert [v for v, _, _ in applied] == [1, 2]
-        assert applied[0][1] == "2025-01-02T03:04:05+00:00"  # history of migrations kept
-        old = reg.baseline("E1272", "AP")
-        assert old is not None and old.f_px == 4801.5 and old.acquisition_ids == [1]
-        assert old.result == {"f_px": 4801.5} and old.carmcheck_version == "0.0.9"
-        # the new tables work on the upgraded file
-        reg.add_check("E1272", {"ok": True}, verdict="PASS", rmse_mm=0.1, acquisition_ids=[1],
-                      calibration_ids=[old.id])
-        assert reg.checks("E1272")[0].calibration_ids == [1]
-        assert reg.verify() == []
-    with Registry.open(db) as reg:  # reopening applies nothing twice
-        assert [v for v, _, _ in reg.migrations()] == [1, 2]
-
-
-def test_readonly_open_of_an_older_schema_refuses_and_changes_nothing(db: Path) -> None:
-    _make_v1(db)
-    before = file_state(db)
-    with pytest.raises(RegistryError) as info:
-        Registry.open(db, readonly=True)
-    assert str(info.value) == (
-        f"registry {db} has schema version 1, older than this carmcheck ({SCHEMA_VERSION}) and "
-        "cannot be upgraded read-only; run a writing command (e.g. 'carmcheck calibrate') on it "
-        "once")
-    assert file_state(db) == before
-
-
-@pytest.mark.parametrize("journal", ["delete", "wal"])
-def test_newer_schema_is_refused_and_unchanged(db: Path, journal: str) -> None:
-    with Registry.open(db) as reg:
-        add_cal(reg)
-    conn = sqlite3.connect(db)
-    conn.execute("INSERT INTO schema_migrations VALUES (7, '2030-01-01T00:00:00+00:00', 'x')")
-    conn.commit()
-    conn.execute(f"PRAGMA journal_mode = {journal}")
-    conn.close()
-    before = file_state(db)
-    for readonly in (False, True):
-        with pytest.raises(RegistryError) as info:
-            Registry.open(db, readonly=readonly)
-        assert str(info.value) == (
-            f"registry {db} has schema version 7, newer than this carmcheck ({SCHEMA_VERSION}); "
-            "upgrade carmcheck")
-        assert file_state(db) == before
-    conn = sqlite3.connect(db)
-    assert conn.execute("PRAGMA journal_mode").fetchone()[0] == journal
-    conn.close()
-
-
-def test_not_a_database(db: Path) -> None:
-    db.parent.mkdir(parents=True)
-    db.write_bytes(b"this is not sqlite\n" * 100)
-    before = file_state(db)
-    with pytest.raises(RegistryError) as info:
-        Registry.open(db)
-    assert str(info.value).startswith(f"registry {db} is not an SQLite database or is damaged")
-    assert str(info.value).endswith(
-        "; point --db at a carmcheck registry, or restore it from a backup")
-    assert file_state(db) == before
-
-
-def test_foreign_sqlite_database(db: Path) -> None:
-    db.parent.mkdir(parents=True)
-    conn = sqlite3.connect(db)
-    conn.execute("CREATE TABLE patients (id)")
-    conn.commit()
-    conn.close()
-    before = file_state(db)
-    with pytest.raises(RegistryError) as info:
-        Registry.open(db)
-    assert str(info.value) == (
-        f"{db} is an SQLite database but not a carmcheck registry (tables: patients); point "
-        "--db at a carmcheck registry or a new file")
-    assert file_state(db) == before
-
-
-# ---- paths that cannot be used -------------------------------------------------------------
-
-
-def test_directory_cannot_be_created(tmp_path: Path) -> None:
-    blocker = tmp_path / "afile"
-    blocker.write_text("x")
-    db = blocker / "sub" / "registry.sqlite"
-    with pytest.raises(RegistryError) as info:
-        Registry.open(db)
-    assert str(info.value) == (
-        f"cannot open registry {db}: cannot create directory {db.parent}: Not a directory; "
-        "pass --db PATH or set CARMCHECK_DB to a writable file")
-    with pytest.raises(RegistryError) as info:
-        Registry.open(blocker / "registry.sqlite")
-    assert str(info.value) == (
-        f"cannot open registry {blocker / 'registry.sqlite'}: {blocker} exists and is not a "
-        "directory; pass --db PATH or set CARMCHECK_DB to a writable file")
-
-
-def test_path_is_a_directory(tmp_path: Path) -> None:
-    with pytest.raises(RegistryError) as info:
-        Registry.open(tmp_path)
-    assert str(info.value).startswith(f"cannot open registry {tmp_path}: it is a directory")
-
-
-def test_readonly_open_never_creates(tmp_path: Path) -> None:
-    db = tmp_path / "nowhere" / "registry.sqlite"
-    with pytest.raises(RegistryError) as info:
-        Registry.open(db, readonly=True)
-    assert str(info.value) == (
-        f"registry {db} does not exist; check --db / CARMCHECK_DB, or run 'carmcheck calibrate' "
-        "to create it")
-    assert not db.parent.exists()
-
-
-def test_unsearchable_parent(open_dir: Path) -> None:
-    hidden = open_dir / "hidden"
-    hidden.mkdir()
-    hidden.chmod(0o700)
-    db = hidden / "registry.sqlite"
-    assert _as_nobody(db) == (
-        f"cannot open registry {db}: Permission denied; pass --db PATH or set CARMCHECK_DB to a "
-        "writable file")
-
-
-def test_readonly_open_reads_and_refuses_writes(db: Path) -> None:
-    with Registry.open(db) as reg:
-        add_cal(reg)
-    before = file_state(db)
-    with Registry.open(db, readonly=True) as ro:
-        assert ro.baseline("E0284", "AP") is not None
-        with pytest.raises(RegistryError):
-            ro.add_study("E0284", {}, verdict="PASS", bound_focal_px=1.0, criteria={})
-    assert file_state(db) == before
-
-
-def _as_nobody(path: Path, *, readonly: bool = False) -> str:
-    """Registry.open(path) in a forked child running as user nobody; returns what happened.
-
-    Root ignores file modes, so the tests drop privileges (fork without exec: the interpreter
-    may live where nobody cannot read it).
-    """
-    import sqlite3  # noqa: F401 - loaded before the fork, while files are readable
-
-    if os.geteuid() != 0:
-        try:
-            Registry.open(path, readonly=readonly).close()
-            return "opened"
-        except RegistryError as exc:
-            return str(exc)
-    r, w = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # child
-        try:
-            os.close(r)
-            os.setgid(65534)
-            os.setuid(65534)
-            try:
-                Registry.open(path, readonly=readonly).close()
-                text = "opened"
-            except RegistryError as exc:
-                text = str(exc)
-            except BaseException as exc:  # noqa: BLE001
-                text = f"unexpected {type(exc).__name__}: {exc}"
-            os.write(w, text.encode())
-        finally:
-            os._exit(0)
-    os.close(w)
-    with os.fdopen(r, "rb") as fh:
-        text = fh.read().decode()
-    os.waitpid(pid, 0)
-    return text
-
-
-@pytest.fixture
-def open_dir():
-    """A directory user nobody can reach (pytest's tmp_path lives under a 0700 directory)."""
-    import shutil
-    import tempfile
-
-    path = Path(tempfile.mkdtemp(prefix="carmcheck-reg-", dir="/tmp"))
-    path.chmod(0o755)
-    yield path
-    for p in [path, *path.rglob("*")]:
-        if p.is_dir():
-            p.chmod(0o755)
-    shutil.rmtree(path)
-
-
-def test_read_only_file_is_refused_for_writing_but_readable(open_dir: Path) -> None:
-    db = open_dir / "registry.sqlite"
-    with Registry.open(db) as reg:
-        add_cal(reg)
-    db.chmod(0o444)
-    before = file_state(db)
-    assert _as_nobody(db) == (
-        f"cannot open registry {db}: the file is read-only; pass --db PATH or set CARMCHECK_DB "
-        "to a writable file")
-    assert _as_nobody(db, readonly=True) == "opened"
-    assert file_state(db) == before
-
-
-def test_unreadable_file(open_dir: Path) -> None:
-    db = open_dir / "registry.sqlite"
-    Registry.open(db).close()
-    db.chmod(0o200)
-    for readonly in (False, True):
-        assert _as_nobody(db, readonly=readonly) == (
-            f"cannot open registry {db}: the file is not readable (permission denied); ask for "
-            "read access, or pass --db PATH or set CARMCHECK_DB to another file")
-
-
-def test_read_only_copy_with_pending_wal_is_not_read_stale(open_dir: Path) -> None:
-    """A -wal with commits but no -shm (a crashed writer's files, copied) cannot be read by a
-    user who may not write: refused rather than shown without its latest records."""
-    import shutil
-
-    live = open_dir / "live.sqlite"
-    reg = Registry.open(live)
-    try:
-        add_cal(reg)
-        copy_dir = open_dir / "copy"
-        copy_dir.mkdir()
-        for suffix in ("", "-wal"):
-            shutil.copy(f"{live}{suffix}", copy_dir / f"registry.sqlite{suffix}")
-    finally:
-        reg.close()
-    db = copy_dir / "registry.sqlite"
-    db.chmod(0o444)
-    copy_dir.chmod(0o555)
-    assert _as_nobody(db, readonly=True) == (
-        f"registry {db} has pending writes in registry.sqlite-wal that cannot be read without "
-        "write access to its directory; run carmcheck once as a user who can write it, or copy "
-        "the three files")
-
-
-def test_unwritable_directory_is_refused(open_dir: Path) -> None:
-    locked = open_dir / "locked"
-    locked.mkdir()
-    locked.chmod(0o555)
-    db = locked / "registry.sqlite"
-    assert _as_nobody(db) == (
-        f"cannot open registry {db}: directory {locked} is not writable; pass --db PATH or set "
-        "CARMCHECK_DB to a writable file")
-    assert not db.exists()
-    deeper = locked / "sub" / "registry.sqlite"
-    assert _as_nobody(deeper) == (
-        f"cannot open registry {deeper}: cannot create directory {deeper.parent}: Permission "
-        "denied; pass --db PATH or set CARMCHECK_DB to a writable file")
+def raw(reg: Registry, sql: str) -> None:
+    """One statement past the API, committed (to break an invariant on purpose)."""
+    reg._conn.exec_driver_sql(sql)
+    reg._conn.commit()
 
 
 # ---- acquisitions --------------------------------------------------------------------------
@@ -549,7 +210,7 @@ def test_nested_transaction_is_a_savepoint(reg: Registry) -> None:
     assert reg.verify() == []
 
 
-def test_other_connections_see_nothing_before_commit(reg: Registry, db: Path) -> None:
+def test_other_connections_see_nothing_before_commit(reg: Registry, db) -> None:
     with reg.transaction():
         add_cal(reg)
         with Registry.open(db, readonly=True) as other:
@@ -587,11 +248,17 @@ def test_connection_refused_after_fork(reg: Registry) -> None:
     assert len(reg.calibrations("E0284")) == 1  # the parent's connection is fine
 
 
-def test_sqlite_error_becomes_registry_error(reg: Registry) -> None:
+def test_database_error_becomes_registry_error(reg: Registry) -> None:
+    import sqlalchemy as sa
+
     with pytest.raises(RegistryError) as info:
         with reg.transaction():
-            reg._conn.execute("INSERT INTO devices (serial, first_seen) VALUES ('', 'x')")
-    assert str(info.value).startswith(f"cannot write registry {reg.path}: CHECK constraint")
+            reg._conn.execute(sa.text("INSERT INTO devices (serial, first_seen) VALUES ('', :t)"),
+                              {"t": "2026-01-01T00:00:00+00:00"})
+    text = str(info.value)
+    assert text.startswith(f"cannot write registry {reg.location.display}: ")
+    assert ("CHECK constraint failed" in text if reg.backend == "sqlite"
+            else 'violates check constraint "devices_serial_check"' in text)
     assert reg.devices() == []
 
 
@@ -719,5 +386,116 @@ def test_history_changes_between_consecutive_calibrations(reg: Registry) -> None
 def test_verify_finds_a_calibration_without_images(reg: Registry) -> None:
     cid = add_cal(reg)
     assert reg.verify() == []
-    reg._conn.execute("DELETE FROM calibration_acquisitions WHERE calibration_id = ?", (cid,))
+    raw(reg, f"DELETE FROM calibration_acquisitions WHERE calibration_id = {cid}")
     assert reg.verify() == [f"calibration {cid} has no acquisitions"]
+
+
+def test_verify_finds_a_patient_key_stored_past_the_guard(reg: Registry) -> None:
+    kid = reg.add_check("E0284", {"ok": 1}, verdict="PASS", rmse_mm=0.1)
+    raw(reg, f"UPDATE checks SET result = '{{\"PatientName\": \"X\"}}' WHERE id = {kid}")
+    assert reg.verify() == [f"checks {kid}: refusing to store patient identifier 'PatientName' "
+                            "(at checks.result.PatientName) in the registry"]
+
+
+# ---- baseline promotions -------------------------------------------------------------------
+
+
+def test_promotion_makes_a_no_baseline_calibration_the_baseline(reg: Registry) -> None:
+    c1 = add_cal(reg, key="1", f=4800.0)
+    c2 = add_cal(reg, key="2", f=4810.0, no_baseline=True)
+    lat = add_cal(reg, view="LAT", key="3")
+    before = reg.calibration(c2)
+    p = reg.promote(c2, note="  service visit 2026-03  ")
+    assert (p.serial, p.view, p.calibration_id, p.previous_calibration_id, p.note) == (
+        "E0284", "AP", c2, c1, "service visit 2026-03")
+    assert reg.baseline("E0284", "AP").id == c2
+    assert reg.baseline("E0284", "LAT").id == lat  # the other view is untouched
+    assert reg.calibration(c2) == before  # nothing rewritten: the promotion is its own row
+    assert reg.promote(c2) is None  # already the baseline: nothing recorded
+    assert [x.id for x in reg.promotions("E0284")] == [p.id]
+    c3 = add_cal(reg, key="4", f=4805.0)  # a later calibration supersedes the promotion
+    assert reg.baseline("E0284", "AP").id == c3
+    p2 = reg.promote(c1)  # and an older one can be made the baseline again
+    assert reg.baseline("E0284", "AP").id == c1 and p2.previous_calibration_id == c3
+    hist = reg.history("E0284")
+    assert [(h.calibration_id, h.previous_calibration_id) for h in hist.promotions] == [
+        (c2, c1), (c1, c3)]
+    assert [c.id for c in hist.calibrations if c.is_baseline] == [c1, lat]
+    assert reg.verify() == []
+
+
+def test_promotion_of_an_unknown_calibration(reg: Registry) -> None:
+    add_cal(reg)
+    counts = reg.counts()
+    with pytest.raises(RegistryError) as info:
+        reg.promote(999)
+    assert str(info.value) == (
+        f"calibration 999 is not in registry {reg.location.display}; 'carmcheck history SERIAL' "
+        "lists the calibration ids")
+    assert reg.counts() == counts
+
+
+def test_promotion_in_a_transaction_that_fails_is_undone(reg: Registry) -> None:
+    add_cal(reg, key="1")
+    c2 = add_cal(reg, key="2", no_baseline=True)
+    with pytest.raises(RuntimeError):
+        with reg.transaction():
+            reg.promote(c2)
+            raise RuntimeError("stop")
+    assert reg.promotions("E0284") == [] and reg.baseline("E0284", "AP").id != c2
+
+
+def test_verify_finds_a_promotion_of_another_view(reg: Registry) -> None:
+    add_cal(reg, key="1")
+    c2 = add_cal(reg, key="2", no_baseline=True)
+    p = reg.promote(c2)
+    raw(reg, f"UPDATE baseline_promotions SET view = 'LAT' WHERE id = {p.id}")
+    assert reg.verify() == [f"promotion {p.id} names calibration {c2} of another serial or view"]
+
+
+def test_phantom_text_is_stored_with_the_calibration(reg: Registry) -> None:
+    aid, _ = reg.add_acquisition("E0284", "/x/a.dcm", sha("a"), view="AP")
+    text = "name: custom\nbbs: []  # é, kept byte for byte\n"
+    cid = reg.add_calibration("E0284", "AP", view_result(), acquisition_ids=[aid], **PH,
+                              phantom_text=text, phantom_format="yaml")
+    rec = reg.calibration(cid)
+    assert (rec.phantom_text, rec.phantom_format) == (text, "yaml")
+    assert reg.history("E0284").calibrations[0].phantom_stored is True
+    with pytest.raises(ValueError):
+        reg.add_calibration("E0284", "AP", view_result(), acquisition_ids=[aid], **PH,
+                            phantom_text=text)
+    with pytest.raises(ValueError):
+        reg.add_calibration("E0284", "AP", view_result(), acquisition_ids=[aid], **PH,
+                            phantom_text=text, phantom_format="toml")
+
+
+def test_latest_calibration_of_any_serial(reg: Registry) -> None:
+    assert reg.latest_calibration() is None
+    add_cal(reg, "E0284", key="1")
+    last = add_cal(reg, "E1272", key="2")
+    assert reg.latest_calibration().id == last
+
+
+# ---- reading -------------------------------------------------------------------------------
+
+
+def test_readonly_open_reads_and_refuses_writes(db) -> None:
+    with Registry.open(db) as reg:
+        add_cal(reg)
+        counts = reg.counts()
+    with Registry.open(db, readonly=True) as ro:
+        assert ro.baseline("E0284", "AP") is not None
+        with pytest.raises(RegistryError) as info:
+            ro.add_study("E0284", {}, verdict="PASS", bound_focal_px=1.0, criteria={})
+        assert str(info.value).startswith(f"registry {ro.location.display} was opened read-only")
+        assert ro.counts() == counts
+        assert not ro.outdated
+
+
+def test_info_and_counts(reg: Registry) -> None:
+    add_cal(reg)
+    info = reg.info()
+    assert info["backend"] == reg.backend and info["registry"] == reg.location.display
+    assert info["schema_version"] == info["carmcheck_schema_version"] == reg.schema_version()
+    assert [m["version"] for m in info["migrations"]] == [1, 2, 3]
+    assert info["counts"]["calibrations"] == 1 and info["counts"]["acquisitions"] == 2

@@ -1,9 +1,10 @@
 """Crash consistency (issue 8 item 2): a writer SIGKILLed at random moments loses nothing committed
-and leaves no half-written result; the registry still opens.
+and leaves no half-written result; the registry still opens. On both backends: for PostgreSQL
+the client dies mid-transaction and the server must roll it back.
 
 The worker (tests/registry_helpers.py) writes a calibrate + perturb + check worth of rows per
 transaction in a loop. Set CARMCHECK_CRASH_KILLS to kill more often than the default (e.g. 200
-for a thorough run).
+for a thorough run; PostgreSQL gets half as many).
 """
 
 from __future__ import annotations
@@ -20,15 +21,33 @@ from registry_helpers import (  # noqa: E402
     worker_command,
 )
 
+from registry_fixtures import pg_schemas  # noqa: E402,F401
+
+import pytest  # noqa: E402
+
 from carmcheck.store.registry import SCHEMA_VERSION, Registry  # noqa: E402
 
 KILLS = int(os.environ.get("CARMCHECK_CRASH_KILLS", "24"))
 
 
-def test_sigkill_at_random_moments_leaves_whole_results(tmp_path: Path) -> None:
-    db = tmp_path / "registry.sqlite"
+@pytest.fixture(params=["sqlite", "postgresql"])
+def new_db(request, tmp_path):
+    """A function giving registries that do not exist yet (files, or empty schemas)."""
+    if request.param == "sqlite":
+        return lambda i: tmp_path / f"registry{i}.sqlite"
+    schemas = request.getfixturevalue("pg_schemas")
+    return lambda i: schemas.fresh()
+
+
+def test_sigkill_at_random_moments_leaves_whole_results(new_db) -> None:
+    db = new_db(0)
+    sqlite = isinstance(db, Path)
+    kills = KILLS if sqlite else max(8, KILLS // 2)
+    # a batch takes ~0.07 s on SQLite and ~0.1 s on PostgreSQL (more round trips): the kills
+    # come within about two batches of the start
     runs = kill_at_random_moments(
-        lambda i: worker_command("crash", db, 1000 + i), db, kills=KILLS, seed=20261213,
+        lambda i: worker_command("crash", db, 1000 + i), db, kills=kills, seed=20261213,
+        max_delay_s=0.12 if sqlite else 0.3,
     )
     committed = [b for r in runs for b in r["committed"]]
     # every run was really killed, by us, and said nothing on stderr before
@@ -42,7 +61,7 @@ def test_sigkill_at_random_moments_leaves_whole_results(tmp_path: Path) -> None:
     # died mid-transaction (more started than were kept is not observable; at least commits are)
     assert committed, "no run committed anything before being killed: raise max_delay_s"
     mid = sum(r["in_transaction"] for r in runs)
-    assert mid >= KILLS // 4, f"only {mid} of {KILLS} kills landed inside a transaction"
+    assert mid >= kills // 4, f"only {mid} of {kills} kills landed inside a transaction"
     assert counts["checks"] >= len(committed)
 
     with Registry.open(db) as reg:  # still opens read-write, and is sound by its own check too
@@ -51,15 +70,15 @@ def test_sigkill_at_random_moments_leaves_whole_results(tmp_path: Path) -> None:
         assert reg.counts()["calibrations"] == 2 * counts["checks"]
 
 
-def test_kill_during_creation_of_a_new_registry(tmp_path: Path) -> None:
-    """Kills right after start, on fresh files: schema creation is atomic too."""
+def test_kill_during_creation_of_a_new_registry(new_db) -> None:
+    """Kills right after start, on fresh registries: schema creation is atomic too."""
     for i in range(4):
-        db = tmp_path / f"fresh{i}.sqlite"
+        db = new_db(i + 1)
         runs = kill_at_random_moments(
             lambda _i: worker_command("crash", db, 7 + i), db, kills=1, seed=i,
-            max_delay_s=0.4, wait_ready=False,
+            max_delay_s=0.4 if isinstance(db, Path) else 1.0, wait_ready=False,
         )
-        if db.exists():
+        if not isinstance(db, Path) or db.exists():
             problems, counts = consistency_problems(db, committed=runs[0]["committed"])
             assert problems == []
             # schema creation is one transaction: no tables at all, or every migration applied

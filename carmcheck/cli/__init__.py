@@ -13,6 +13,7 @@ from carmcheck.cli import (  # noqa: E402,F401
     perturb,
     check,
     report,
+    registry,
     demo,
 )
 

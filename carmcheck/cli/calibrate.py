@@ -158,7 +158,8 @@ def calibrate_command(
         metavar="SERIAL", show_default=False,
     ),
     phantom_file: Optional[Path] = typer.Option(
-        None, "--phantom", help="Phantom definition (JSON/YAML); default: the bundled phantom.",
+        None, "--phantom", help="Phantom definition (JSON/YAML); default: the bundled phantom. "
+        "Stored with the calibration: perturb and check use it from then on.",
         metavar="FILE", dir_okay=False, show_default=False,
     ),
     pixel_spacing: Optional[float] = typer.Option(
@@ -199,11 +200,12 @@ def calibrate_command(
 
     from carmcheck.geometry.calibrate import calibrate_view
     from carmcheck.cli.output import notice, progress
+    from carmcheck.cli.qa_records import read_phantom
     from carmcheck.qa.ingest import ingest_image
-    from carmcheck.match.phantom import default_phantom, load_phantom
     from carmcheck.store.registry import Registry
 
-    phantom = load_phantom(phantom_file) if phantom_file is not None else default_phantom()
+    # the phantom file's text is stored with the calibrations: later commands use it
+    phantom, phantom_text, phantom_format = read_phantom(phantom_file)
     jobs: list[tuple[Path, str | None]] = []
     for p in expand_inputs(list(files or [])):
         jobs.append((p, None))
@@ -313,7 +315,8 @@ def calibrate_command(
                 stored[v] = reg.add_calibration(
                     the_serial, v, cals[v],
                     acquisition_ids=[acq_ids[a.sha256] for a in by_view[v]],
-                    phantom_name=phantom.name, phantom_sha256=ph_sha, no_baseline=no_baseline,
+                    phantom_name=phantom.name, phantom_sha256=ph_sha, phantom_text=phantom_text,
+                    phantom_format=phantom_format, no_baseline=no_baseline,
                 )
         db_path = reg.path
 

@@ -68,8 +68,11 @@ def ingest_pair(ap_path: Path, lat_path: Path, *, phantom: Any, serial: str | No
 
 
 def check_pair(reg: Any, serial: str, acq: dict, *, phantom_file: Path | None,
-               max_rmse_mm: float):
+               max_rmse_mm: float, phantom: Any = None, reingest: Any = None):
     """Check one ingested pair against the registry's baseline and study, and store the result.
+
+    ``phantom`` is the phantom ``acq`` was matched with; when the serial's baseline has another
+    one, ``reingest(baseline_phantom)`` gives the pair matched with that instead.
 
     Returns
     -------
@@ -87,7 +90,13 @@ def check_pair(reg: Any, serial: str, acq: dict, *, phantom_file: Path | None,
     from carmcheck.errors import AnalysisError
 
     recs = require_baselines(reg, serial)
-    phantom = load_phantom_for(phantom_file, recs)
+    baseline_phantom = load_phantom_for(phantom_file, recs)
+    if phantom is not None and reingest is not None and (
+            phantom.sha256() != baseline_phantom.sha256()):
+        acq = reingest(baseline_phantom)  # matched with another unit's phantom: match again
+    phantom = baseline_phantom
+    for v in ("AP", "LAT"):
+        acq[v].require_matched()
     study = reg.latest_study(serial)
     if study is None:
         raise AnalysisError(
@@ -198,14 +207,14 @@ def _check_dir(folder: Path, *, serial: str | None, phantom_file: Path | None,
     from carmcheck.cli.output import console, emit_json, notice, progress
     from carmcheck.errors import CarmcheckError
     from carmcheck.qa.ingest import ingest_image
+    from carmcheck.cli.qa_records import ingest_phantom
     from carmcheck.qa.pairing import FileInfo, pair_files
-    from carmcheck.match.phantom import default_phantom, load_phantom
     from carmcheck.store.registry import Registry
 
-    phantom = load_phantom(phantom_file) if phantom_file is not None else default_phantom()
     files = _list_dir(folder)
     infos, acqs = [], {}
     with Registry.open(db) as reg:
+        phantom = ingest_phantom(reg, phantom_file, serial)
         with progress(len(files), "reading images", enabled=not as_json) as advance:
             for p in files:
                 try:
@@ -226,11 +235,14 @@ def _check_dir(folder: Path, *, serial: str | None, phantom_file: Path | None,
             ap, lat = acqs[pair.ap.path], acqs[pair.lat.path]
             entry = {"serial": pair.serial, "date": pair.date.isoformat(), "ap": pair.ap.path,
                      "lat": pair.lat.path}
+            def reingest(ph: Any, pair: Any = pair) -> dict:
+                return {v: ingest_image(p, phantom=ph, pixel_spacing_mm=pixel_spacing)
+                        for v, p in (("AP", pair.ap.path), ("LAT", pair.lat.path))}
+
             try:
-                for a in (ap, lat):
-                    a.require_matched()
                 result, check_id = check_pair(reg, pair.serial, {"AP": ap, "LAT": lat},
-                                              phantom_file=phantom_file, max_rmse_mm=max_rmse_mm)
+                                              phantom_file=phantom_file, max_rmse_mm=max_rmse_mm,
+                                              phantom=phantom, reingest=reingest)
             except CarmcheckError as exc:
                 entry.update(verdict="ERROR", error=str(exc), check_id=None, result=None)
                 lines.append(f"ERROR {pair.serial} {pair.date.isoformat()} {pair.ap.path} "
@@ -277,7 +289,7 @@ def check_command(
     ),
     phantom_file: Optional[Path] = typer.Option(
         None, "--phantom", metavar="FILE", dir_okay=False,
-        help="Phantom of the baseline (default: the bundled phantom).",
+        help="Phantom of the baseline (default: the one stored with the baseline).",
     ),
     max_rmse_mm: str = typer.Option("0.5", "--max-rmse-mm", metavar="MM",
                                     help="Criterion: 3D RMSE of the pair."),
@@ -319,15 +331,17 @@ def check_command(
         raise typer.BadParameter(f"got {len(paths)} paths; give AP LAT (two images) or one DIR",
                                  param_hint="'AP LAT | DIR'")
     from carmcheck.cli.output import emit_json
-    from carmcheck.match.phantom import default_phantom, load_phantom
+    from carmcheck.cli.qa_records import ingest_phantom
     from carmcheck.store.registry import Registry
 
-    phantom = load_phantom(phantom_file) if phantom_file is not None else default_phantom()
     with Registry.open(db) as reg:
+        phantom = ingest_phantom(reg, phantom_file, serial)
         the_serial, acq = ingest_pair(paths[0], paths[1], phantom=phantom, serial=serial,
                                       pixel_spacing=pixel_spacing)
-        result, check_id = check_pair(reg, the_serial, acq, phantom_file=phantom_file,
-                                      max_rmse_mm=crit)
+        result, check_id = check_pair(
+            reg, the_serial, acq, phantom_file=phantom_file, max_rmse_mm=crit, phantom=phantom,
+            reingest=lambda ph: ingest_pair(paths[0], paths[1], phantom=ph, serial=the_serial,
+                                            pixel_spacing=pixel_spacing)[1])
     if as_json:
         emit_json(result)
     else:

@@ -2,7 +2,7 @@
 
 Also home of :func:`db_option`, the ``--db`` option every command shares. It lives here (not in
 carmcheck.store.registry) so that command modules can use it at import time without loading the
-registry and pydantic: import ``carmcheck.store.registry`` inside the command function.
+registry, SQLAlchemy and pydantic: import ``carmcheck.store.registry`` inside the command function.
 """
 
 from __future__ import annotations
@@ -18,20 +18,31 @@ from carmcheck.cli.app import app
 ENV_VAR = "CARMCHECK_DB"  # same as carmcheck.store.registry.ENV_VAR (kept literal: no import)
 
 DB_OPTION_HELP = (
-    "Registry database file. Precedence: --db, then $CARMCHECK_DB, then registry.sqlite in the "
-    "platform user-data directory (see docs/registry.md)."
+    "Registry: a SQLite file (PATH or sqlite:///PATH) or a PostgreSQL database "
+    "(postgresql://USER@HOST:PORT/DBNAME). Precedence: --db, then $CARMCHECK_DB, then "
+    "registry.sqlite in the platform user-data directory (see docs/registry.md)."
 )
 
 
-def db_option() -> Any:
-    """The shared ``--db PATH`` option: ``db: Optional[Path] = db_option()``.
+def _db_value(value: str) -> str:
+    """The ``--db`` text as given (a URL keeps its ``//``); a directory is a usage error."""
+    from carmcheck.store.location import is_url
 
-    Pass the value (``None`` when not given) to ``carmcheck.store.registry.Registry.open(db)`` or
-    ``resolve_db_path(db)``, which apply the precedence --db > $CARMCHECK_DB > default.
+    if value and not is_url(value) and Path(value).expanduser().is_dir():
+        raise typer.BadParameter(f"file {value!r} is a directory.")
+    return value
+
+
+def db_option() -> Any:
+    """The shared ``--db PATH|URL`` option: ``db: Optional[Path] = db_option()``.
+
+    The value is the text given (``str``, whatever the annotation; ``None`` when not given):
+    pass it to ``carmcheck.store.registry.Registry.open(db)`` or ``resolve_location(db)``, which
+    apply the precedence --db > $CARMCHECK_DB > default and tell a file from a URL.
     """
     return typer.Option(
-        None, "--db", help=DB_OPTION_HELP, metavar="PATH", dir_okay=False, show_default=False,
-        readable=False,  # the registry says why it cannot read a file (exit 3), not click (exit 2)
+        None, "--db", help=DB_OPTION_HELP, metavar="PATH|URL", show_default=False,
+        parser=_db_value,  # the registry says why it cannot use a file (exit 3), not click (exit 2)
     )
 
 
@@ -52,7 +63,7 @@ def _table(title: str, columns: list[str], rows: list[list[str]]) -> Any:
     t = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False,
                   collapse_padding=True)
     for col in columns:
-        left = col in ("date (UTC)", "verdict", "baseline")
+        left = col in ("date (UTC)", "verdict", "baseline", "view", "note")
         t.add_column(col, justify="left" if left else "right", no_wrap=True)
     for row in rows:
         t.add_row(*row)
@@ -94,6 +105,15 @@ def _render(history: Any) -> None:
     if not history.calibrations:
         out.print("No calibrations.")
 
+    if history.promotions:
+        out.print(_table(
+            "Baseline promotions (carmcheck registry promote)",
+            ["date (UTC)", "id", "view", "calibration", "replaced", "note"],
+            [[_when(p.created_at), str(p.id), p.view, str(p.calibration_id),
+              "-" if p.previous_calibration_id is None else str(p.previous_calibration_id),
+              p.note or ""] for p in history.promotions],
+        ))
+
     if history.studies:
         out.print(_table(
             "Tolerance studies",
@@ -127,14 +147,19 @@ def history_command(
     judge; use 'carmcheck check' for a verdict), 3 when it has none or the registry cannot be
     read.
     """
+    from carmcheck.cli.qa_records import note_outdated
     from carmcheck.errors import InputError
-    from carmcheck.store.registry import Registry, resolve_db_path
+    from carmcheck.store.registry import Registry, resolve_location
 
-    path = resolve_db_path(db)
-    # read-write when possible, so an older schema is upgraded; read-only (never creating or
-    # changing anything) when the file or its directory is not writable or it does not exist
-    writable = path.is_file() and os.access(path, os.W_OK) and os.access(path.parent, os.W_OK)
-    with Registry.open(path, readonly=not writable) as reg:
+    loc = resolve_location(db)
+    # a file: read-write when possible, so an older schema is upgraded; read-only (never creating
+    # or changing anything) when the file or its directory is not writable or it does not exist.
+    # A server: read-only, an older schema read as it is.
+    path = loc.path
+    writable = (path is not None and path.is_file() and os.access(path, os.W_OK)
+                and os.access(path.parent, os.W_OK))
+    with Registry.open(path or db, readonly=not writable) as reg:
+        note_outdated(reg)
         hist = reg.history(serial)
         if hist.empty:
             known = [d.serial for d in reg.devices()]
@@ -142,7 +167,8 @@ def history_command(
             if known:
                 shown = ", ".join(known[:10]) + (", ..." if len(known) > 10 else "")
                 hint += f" (serials in this registry: {shown})"
-            raise InputError(f"no records for serial {hist.serial} in registry {path}", hint=hint)
+            raise InputError(f"no records for serial {hist.serial} in registry {reg.path}",
+                             hint=hint)
     if as_json:
         from carmcheck.cli.output import emit_json
 

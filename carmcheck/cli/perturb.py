@@ -146,7 +146,7 @@ def perturb_command(
     ),
     phantom_file: Optional[Path] = typer.Option(
         None, "--phantom", metavar="FILE", dir_okay=False,
-        help="Phantom of the baseline (default: the bundled phantom).",
+        help="Phantom of the baseline (default: the one stored with the baseline).",
     ),
     plot: Optional[Path] = typer.Option(
         None, "--plot", metavar="FILE.png", dir_okay=False,

@@ -1,13 +1,19 @@
 """Glue between registry records and the pure inputs of perturb, check and report (issue 6).
 
 Registry records (:mod:`carmcheck.store.registry`) become :class:`carmcheck.qa.check.BaselineView`,
-:class:`carmcheck.qa.check.ViewObservation` and :class:`carmcheck.qa.check.StudyBound`; the phantom
-of a baseline is verified. Imported inside command functions only.
+:class:`carmcheck.qa.check.ViewObservation` and :class:`carmcheck.qa.check.StudyBound`. The phantom
+goes with the baseline: ``calibrate`` stores the phantom file's text with each calibration, and
+perturb and check parse it back with :func:`carmcheck.match.phantom.parse_phantom` unless
+``--phantom`` is given (which must then be the same phantom). Imported inside command functions
+only.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
+import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -21,8 +27,12 @@ __all__ = [
     "observation_from_record",
     "observation_from_acquisition",
     "study_bound",
+    "read_phantom",
+    "stored_phantom",
     "load_phantom_for",
+    "ingest_phantom",
     "known_serials_hint",
+    "note_outdated",
 ]
 
 
@@ -70,21 +80,132 @@ def require_baselines(reg: Any, serial: str) -> dict[str, Any]:
     return recs
 
 
+def read_phantom(phantom_file: Path | None):
+    """``(phantom, text, fmt)``: the phantom of ``--phantom`` (or the bundled one), its file's
+    text and format ("json" / "yaml"), as ``calibrate`` stores them with each calibration."""
+    from carmcheck.match.phantom import (
+        default_phantom,
+        default_phantom_path,
+        load_phantom,
+        parse_phantom,
+    )
+
+    path = phantom_file if phantom_file is not None else default_phantom_path()
+    phantom = load_phantom(path) if phantom_file is not None else default_phantom()
+    fmt = "yaml" if path.suffix.lower() in {".yaml", ".yml"} else "json"
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise InputError(f"cannot read phantom file {path}: {exc.strerror or exc}",
+                         hint="check the path") from exc
+    with _quiet():
+        same = parse_phantom(text, fmt=fmt, source=str(path)).sha256() == phantom.sha256()
+    if not same:  # the file changed between the two reads: store nothing uncertain
+        raise InputError(f"phantom file {path} changed while it was read", hint="run it again")
+    return phantom, text, fmt
+
+
+@contextlib.contextmanager
+def _quiet() -> Iterator[None]:
+    """Parsing a phantom again does not repeat its warnings (e.g. coplanar) to the user."""
+    from carmcheck.match.phantom import CoplanarPhantomWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CoplanarPhantomWarning)
+        yield
+
+
+def stored_phantom(rec: Any):
+    """The phantom stored with a calibration record, parsed; None when it predates that."""
+    from carmcheck.match.phantom import parse_phantom
+
+    if rec.phantom_text is None:
+        return None
+    with _quiet():
+        return parse_phantom(rec.phantom_text, fmt=rec.phantom_format,
+                             source=f"stored with calibration {rec.id}")
+
+
+def _baseline_phantom(rec: Any):
+    """The phantom of one baseline: stored with it, or the bundled one when its hash says so."""
+    from carmcheck.match.phantom import default_phantom
+
+    phantom = stored_phantom(rec)
+    if phantom is not None:
+        return phantom
+    if rec.phantom_sha256 == default_phantom().sha256():
+        return default_phantom()
+    raise InputError(
+        f"the {rec.view} baseline of {rec.serial} (calibration {rec.id}) was stored before the "
+        f"registry kept phantom files; it records phantom {rec.phantom_name!r} (sha256 "
+        f"{rec.phantom_sha256[:12]}...)",
+        hint="pass that phantom's file with --phantom FILE",
+    )
+
+
 def load_phantom_for(phantom_file: Path | None, baselines: dict[str, Any]):
-    """The phantom to use (``--phantom`` or the bundled one), checked against the baseline's."""
+    """The phantom of the serial's baselines; ``--phantom`` must be the same phantom (exit 3)."""
+    from carmcheck.match.phantom import load_phantom
+
+    if phantom_file is not None:
+        phantom = load_phantom(phantom_file)
+        sha = phantom.sha256()
+        for v, rec in baselines.items():
+            stored = stored_phantom(rec)
+            ref = stored.sha256() if stored is not None else rec.phantom_sha256
+            if ref != sha:
+                raise InputError(
+                    f"the {v} baseline (calibration {rec.id}) was calibrated with phantom "
+                    f"{rec.phantom_name!r} (sha256 {ref[:12]}...), not with {phantom.name!r} "
+                    f"from {phantom_file} (sha256 {sha[:12]}...)",
+                    hint=("drop --phantom to use the baseline's phantom" if stored is not None
+                          else "pass the phantom file the baseline was calibrated with")
+                    + f", or calibrate {rec.serial} again with --phantom {phantom_file}",
+                )
+        return phantom
+    phantoms = {v: _baseline_phantom(rec) for v, rec in baselines.items()}
+    if len({p.sha256() for p in phantoms.values()}) > 1:
+        names = ", ".join(f"{v} {p.name!r} (calibration {baselines[v].id})"
+                          for v, p in phantoms.items())
+        serial = next(iter(baselines.values())).serial
+        raise InputError(
+            f"the baselines of {serial} were calibrated with different phantoms: {names}",
+            hint=f"calibrate {serial} again with one phantom, or promote matching calibrations "
+            "with carmcheck registry promote",
+        )
+    return next(iter(phantoms.values()))
+
+
+def ingest_phantom(reg: Any, phantom_file: Path | None, serial: str | None = None):
+    """The phantom to match images with before their serial is known: ``--phantom``, else the
+    baseline phantom of ``serial``, else the one stored with the registry's latest calibration,
+    else the bundled one. :func:`carmcheck.cli.check.check_pair` matches again with the baseline's
+    phantom when the serial turns out to use another."""
     from carmcheck.match.phantom import default_phantom, load_phantom
 
-    phantom = load_phantom(phantom_file) if phantom_file is not None else default_phantom()
-    sha = phantom.sha256()
-    for v, rec in baselines.items():
-        if rec.phantom_sha256 and rec.phantom_sha256 != sha:
-            raise InputError(
-                f"the {v} baseline was calibrated with phantom {rec.phantom_name!r} "
-                f"(sha256 {rec.phantom_sha256[:12]}...), not with {phantom.name!r} "
-                f"(sha256 {sha[:12]}...)",
-                hint="pass the phantom of the baseline with --phantom FILE",
-            )
-    return phantom
+    if phantom_file is not None:
+        return load_phantom(phantom_file)
+    if serial is not None:
+        recs = reg.baselines(serial)
+        if recs:
+            try:
+                return load_phantom_for(None, recs)
+            except InputError:
+                pass  # check_pair says what is wrong once it knows the serial
+    latest = reg.latest_calibration()
+    found = stored_phantom(latest) if latest is not None else None
+    return found if found is not None else default_phantom()
+
+
+def note_outdated(reg: Any) -> None:
+    """One line on stderr when a read-only open reads an older schema as it is."""
+    if getattr(reg, "outdated", False):
+        from carmcheck.cli.output import notice
+        from carmcheck.store.registry import SCHEMA_VERSION
+
+        notice(f"carmcheck: note: registry {reg.location.display} has schema version "
+               f"{reg.schema_version()}, older than this carmcheck ({SCHEMA_VERSION}); it is read "
+               f"as it is; '{reg.location.migrate_command()}' upgrades it")
 
 
 def observation_from_record(rec: Any) -> ViewObservation:

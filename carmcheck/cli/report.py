@@ -168,10 +168,12 @@ def report_command(
                                  param_hint="'--out'")
 
     from carmcheck.cli.output import notice
+    from carmcheck.cli.qa_records import note_outdated
     from carmcheck.store.registry import Registry
 
     now = dt.datetime.now(dt.timezone.utc)
     with Registry.open(db, readonly=True) as reg:
+        note_outdated(reg)
         if all_serials:
             report = fleet(reg, now=now, max_age_days=age)
             failing = report.any_fail

@@ -1,0 +1,1 @@
+"""The migrations, one file per schema version (Alembic skips this file)."""

@@ -1,0 +1,44 @@
+"""pytest fixtures of the registry tests: a registry on either backend.
+
+``any_db`` is a registry that does not exist yet, once as a SQLite file and once as a PostgreSQL
+schema on the server of ``CARMCHECK_TEST_POSTGRES`` (tests/registry_helpers.py); without that
+variable every PostgreSQL case is skipped with one reason. A module's PostgreSQL cases share one
+schema, emptied before each test (``pg_url``); ``pg_schemas.fresh()`` gives a test its own.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from registry_helpers import PgSchemas, postgres_base_url  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def pg_schemas(request):
+    """The test module's schemas on the shared server (dropped at the end of the module)."""
+    schemas = PgSchemas(postgres_base_url(), request.module.__name__.rsplit(".", 1)[-1])
+    yield schemas
+    schemas.close()
+
+
+@pytest.fixture(scope="module")
+def _pg_module_url(pg_schemas) -> str:
+    return pg_schemas.fresh()
+
+
+@pytest.fixture
+def pg_url(pg_schemas, _pg_module_url) -> str:
+    """The module's registry schema, emptied of records for this test."""
+    return pg_schemas.reset(_pg_module_url)
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def any_db(request, tmp_path):
+    """A registry that does not exist yet: a SQLite file path, or a PostgreSQL URL."""
+    if request.param == "sqlite":
+        return tmp_path / "reg" / "registry.sqlite"
+    return request.getfixturevalue("pg_url")
