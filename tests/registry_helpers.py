@@ -218,8 +218,19 @@ class PgSchemas:
 
         self.base = base
         self.tag = "t_" + "".join(c if c.isalnum() else "_" for c in tag.lower())[:30]
-        self.conn = psycopg.connect(base, autocommit=True)
+        self._conn = psycopg.connect(base, autocommit=True)
         self.made: list[str] = []
+
+    @property
+    def conn(self):
+        """The admin connection; a new one after a server restart broke it."""
+        import psycopg
+
+        try:
+            self._conn.execute("SELECT 1")
+        except psycopg.OperationalError:
+            self._conn = psycopg.connect(self.base, autocommit=True)
+        return self._conn
 
     def fresh(self) -> str:
         """A new, empty schema; its URL."""
@@ -232,32 +243,34 @@ class PgSchemas:
         """The schema of ``url`` emptied of records (kept when it holds the current schema
         untouched, else dropped and made again): every test starts from an empty registry."""
         name = url.rsplit("%3D", 1)[1]
-        tables = {r[0] for r in self.conn.execute(
+        conn = self.conn
+        tables = {r[0] for r in conn.execute(
             "SELECT table_name FROM information_schema.tables WHERE table_schema = %s", (name,))}
         if tables == HEAD_TABLES:
             from carmcheck.store.registry import SCHEMA_VERSION
 
-            version = self.conn.execute(
+            version = conn.execute(
                 f'SELECT max(version) FROM "{name}".schema_migrations').fetchone()[0]
             if version == SCHEMA_VERSION:
                 # DELETE, children first, is some 20 times faster than TRUNCATE on tiny tables
-                with self.conn.transaction():
+                with conn.transaction():
                     for t in DELETE_ORDER:
-                        self.conn.execute(f'DELETE FROM "{name}".{t}')
+                        conn.execute(f'DELETE FROM "{name}".{t}')
                     for t in ID_TABLES:
-                        self.conn.execute(
+                        conn.execute(
                             f"SELECT setval(pg_get_serial_sequence('\"{name}\".{t}', 'id'), 1, "
                             "false)")
                 return url
         if tables:
-            self.conn.execute(f'DROP SCHEMA "{name}" CASCADE')
-            self.conn.execute(f'CREATE SCHEMA "{name}"')
+            conn.execute(f'DROP SCHEMA "{name}" CASCADE')
+            conn.execute(f'CREATE SCHEMA "{name}"')
         return url
 
     def close(self) -> None:
+        conn = self.conn
         for name in self.made:
-            self.conn.execute(f'DROP SCHEMA IF EXISTS "{name}" CASCADE')
-        self.conn.close()
+            conn.execute(f'DROP SCHEMA IF EXISTS "{name}" CASCADE')
+        conn.close()
 
 
 def pg_connect(url: str):

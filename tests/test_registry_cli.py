@@ -10,6 +10,7 @@ kills than the default.
 from __future__ import annotations
 
 import datetime as dt
+import io
 import json
 import os
 import subprocess
@@ -26,6 +27,8 @@ from registry_helpers import (  # noqa: E402
     kill_cli_at_random_moments,
     worker_command,
 )
+
+from registry_fixtures import pg_schemas  # noqa: E402,F401
 
 from carmcheck.store.registry import Registry  # noqa: E402
 
@@ -49,7 +52,7 @@ def base(tmp_path_factory) -> Path:
     return root
 
 
-def _counts(db: Path) -> dict:
+def _counts(db) -> dict:
     with Registry.open(db, readonly=True) as reg:
         return reg.counts()
 
@@ -103,8 +106,23 @@ def test_commands_killed_at_random_moments(base: Path, tmp_path: Path) -> None:
     assert len(json.loads(res.stdout)["checks"]) == after["checks"]
 
 
-def test_eight_commands_at_once(base: Path, tmp_path: Path) -> None:
+@pytest.fixture(params=["sqlite", "postgresql"])
+def base_db(request, base: Path, tmp_path: Path) -> str:
+    """A copy of the base registry on the backend of the test."""
     db = ff.copy_registry(base, tmp_path / "reg")
+    if request.param == "sqlite":
+        return str(db)
+    url = request.getfixturevalue("pg_schemas").fresh()
+    buf = io.StringIO()
+    with Registry.open(db, readonly=True) as reg:
+        reg.export_records(buf)
+    with Registry.open(url) as reg:
+        reg.import_records(buf.getvalue().splitlines())
+    return url
+
+
+def test_eight_commands_at_once(base_db: str, tmp_path: Path) -> None:
+    db = base_db
     before = _counts(db)
     pairs = [ff.write_pair(tmp_path / f"chk{i}", SERIAL, when=dt.datetime(2026, 3, 1, 9) +
                            dt.timedelta(days=i), seed=900 + 10 * i) for i in range(4)]

@@ -106,8 +106,15 @@ def is_busy(exc: BaseException) -> bool:
 
 
 def is_disconnect(exc: BaseException) -> bool:
-    """The server went away (restart, network): the connection is gone, not the data."""
+    """The server went away or cannot be reached (restart, network): the connection is gone,
+    not the data."""
     if isinstance(exc, sa.exc.DBAPIError) and exc.connection_invalidated:
         return True
-    state = getattr(_orig(exc), "sqlstate", None) or ""
+    orig = _orig(exc)
+    state = getattr(orig, "sqlstate", None)
+    if state is None:
+        # psycopg: an OperationalError the server did not send (no SQLSTATE) is libpq's own:
+        # the connection failed or broke
+        return type(orig).__module__.startswith("psycopg") and type(orig).__name__ == \
+            "OperationalError"
     return state.startswith("08") or state in ("57P01", "57P02", "57P03")
