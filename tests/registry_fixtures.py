@@ -1,20 +1,26 @@
 """pytest fixtures of the registry tests: a registry on either backend.
 
 ``any_db`` is a registry that does not exist yet, once as a SQLite file and once as a PostgreSQL
-schema on the server of ``CARMCHECK_TEST_POSTGRES`` (tests/registry_helpers.py); without that
-variable every PostgreSQL case is skipped with one reason. A module's PostgreSQL cases share one
-schema, emptied before each test (``pg_url``); ``pg_schemas.fresh()`` gives a test its own.
+schema on the server of ``CARMCHECK_TEST_POSTGRES`` (tests/registry_helpers.py). Without that
+variable the PostgreSQL cases are not generated (:data:`BACKENDS` is SQLite alone) and
+tests/test_registry_postgres.py, skipped as a whole, says in one line how to run them. A module's
+PostgreSQL cases share one schema, emptied before each test (``pg_url``); ``pg_schemas.fresh()``
+gives a test its own.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from registry_helpers import PgSchemas, postgres_base_url  # noqa: E402
+from registry_helpers import PG_ENV, PgSchemas, postgres_base_url  # noqa: E402
+
+#: the backends every registry test runs on
+BACKENDS = ["sqlite", "postgresql"] if os.environ.get(PG_ENV, "").strip() else ["sqlite"]
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +42,7 @@ def pg_url(pg_schemas, _pg_module_url) -> str:
     return pg_schemas.reset(_pg_module_url)
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
+@pytest.fixture(params=BACKENDS)
 def any_db(request, tmp_path):
     """A registry that does not exist yet: a SQLite file path, or a PostgreSQL URL."""
     if request.param == "sqlite":

@@ -180,9 +180,10 @@ def make_legacy_registry(db: Path, version: int,
 
 PG_ENV = "CARMCHECK_TEST_POSTGRES"
 PG_RESTART_ENV = "CARMCHECK_TEST_POSTGRES_RESTART"
-PG_SKIP = (f"PostgreSQL registry tests need a server: set {PG_ENV}=postgresql://USER:PASSWORD@HOST:"
-           "PORT/DBNAME (bash .ci/run starts one; or eval \"$(bash .ci/postgres start)\")")
-#: the tables of the current schema (a schema holding exactly these is reused after TRUNCATE)
+PG_SKIP = ("the registry tests ran on SQLite only; for PostgreSQL too set "
+           f"{PG_ENV}=postgresql://USER:PASSWORD@HOST:PORT/DBNAME (bash .ci/run starts a "
+           "server; or eval \"$(bash .ci/postgres start)\")")
+#: the tables of the current schema (a schema holding exactly these is reused, emptied)
 HEAD_TABLES = {
     "alembic_version", "schema_migrations", "devices", "acquisitions", "calibrations",
     "calibration_acquisitions", "studies", "study_calibrations", "checks", "check_acquisitions",

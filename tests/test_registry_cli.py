@@ -28,7 +28,7 @@ from registry_helpers import (  # noqa: E402
     worker_command,
 )
 
-from registry_fixtures import pg_schemas  # noqa: E402,F401
+from registry_fixtures import BACKENDS, pg_schemas  # noqa: E402,F401
 
 from carmcheck.store.registry import Registry  # noqa: E402
 
@@ -106,7 +106,7 @@ def test_commands_killed_at_random_moments(base: Path, tmp_path: Path) -> None:
     assert len(json.loads(res.stdout)["checks"]) == after["checks"]
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
+@pytest.fixture(params=BACKENDS)
 def base_db(request, base: Path, tmp_path: Path) -> str:
     """A copy of the base registry on the backend of the test."""
     db = ff.copy_registry(base, tmp_path / "reg")

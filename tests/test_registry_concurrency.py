@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from registry_fixtures import pg_schemas  # noqa: E402,F401
+from registry_fixtures import BACKENDS, pg_schemas  # noqa: E402,F401
 from registry_helpers import pg_connect, worker_command  # noqa: E402
 
 from carmcheck.store import engine  # noqa: E402
@@ -28,7 +28,7 @@ WORKERS = 8
 PER_WORKER = 6
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
+@pytest.fixture(params=BACKENDS)
 def new_db(request, tmp_path):
     """A registry that does not exist yet: a file path, or an empty PostgreSQL schema."""
     if request.param == "sqlite":

@@ -21,7 +21,7 @@ from registry_helpers import (  # noqa: E402
     worker_command,
 )
 
-from registry_fixtures import pg_schemas  # noqa: E402,F401
+from registry_fixtures import BACKENDS, pg_schemas  # noqa: E402,F401
 
 import pytest  # noqa: E402
 
@@ -30,7 +30,7 @@ from carmcheck.store.registry import SCHEMA_VERSION, Registry  # noqa: E402
 KILLS = int(os.environ.get("CARMCHECK_CRASH_KILLS", "24"))
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
+@pytest.fixture(params=BACKENDS)
 def new_db(request, tmp_path):
     """A function giving registries that do not exist yet (files, or empty schemas)."""
     if request.param == "sqlite":

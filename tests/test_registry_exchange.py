@@ -80,12 +80,13 @@ def records(reg: Registry, serial: str = "E0284") -> dict:
             "devices": [d.model_dump() for d in reg.devices()]}
 
 
-def test_sqlite_to_postgresql_to_sqlite_is_lossless(tmp_path: Path, pg_url: str) -> None:
+def test_sqlite_to_postgresql_to_sqlite_is_lossless(tmp_path: Path, any_db) -> None:
+    """Through PostgreSQL (and, for the SQLite case, through another file)."""
     first = tmp_path / "site.sqlite"
     with Registry.open(first) as reg:
         fill(reg)
         lines_a, recs_a = export_lines(reg), records(reg)
-    with Registry.open(pg_url) as reg:
+    with Registry.open(any_db) as reg:
         counts = reg.import_records(lines_a, source="a.jsonl")
         assert counts["calibrations"] == 4 and counts["baseline_promotions"] == 1
         lines_b, recs_b = export_lines(reg), records(reg)
@@ -102,16 +103,6 @@ def test_sqlite_to_postgresql_to_sqlite_is_lossless(tmp_path: Path, pg_url: str)
     assert recs_a == recs_b == recs_c
     assert recs_a["baselines"]["AP"]["id"] == 3  # the promotion made the trip
     assert recs_a["baselines"]["LAT"]["phantom_text"] == PHANTOM_YAML
-
-
-def test_export_and_import_on_one_backend(any_db, tmp_path: Path) -> None:
-    with Registry.open(any_db) as reg:
-        fill(reg)
-        lines = export_lines(reg)
-    other = tmp_path / "copy.sqlite"
-    with Registry.open(other) as reg:
-        reg.import_records(lines)
-        assert export_lines(reg) == lines
 
 
 @pytest.fixture

@@ -25,6 +25,11 @@ from urllib.parse import quote, urlsplit
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
+from registry_helpers import PG_ENV, PG_SKIP  # noqa: E402
+
+if not os.environ.get(PG_ENV, "").strip():  # the one line that says how to run them all
+    pytest.skip(PG_SKIP, allow_module_level=True)
+
 import fleet_fixture as ff  # noqa: E402
 from registry_fixtures import _pg_module_url, pg_schemas, pg_url  # noqa: E402,F401
 from registry_helpers import (  # noqa: E402
