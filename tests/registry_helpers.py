@@ -365,6 +365,7 @@ def _concurrent_worker(db: str, worker: int, n: int, go_file: str) -> None:
     from carmcheck.store.registry import Registry
 
     rng = random.Random(worker)
+    Path(f"{go_file}.ready{worker}").touch()  # imports done
     deadline = time.monotonic() + 60
     while not os.path.exists(go_file):  # start together, to collide on purpose
         if time.monotonic() > deadline:
@@ -402,6 +403,7 @@ def _same_file_worker(db: str, worker: int, go_file: str) -> None:
     """Every worker ingests the same AP and LAT bytes and stores a check linking them."""
     from carmcheck.store.registry import Registry
 
+    Path(f"{go_file}.ready{worker}").touch()  # imports done
     deadline = time.monotonic() + 60
     while not os.path.exists(go_file):
         if time.monotonic() > deadline:
@@ -422,6 +424,16 @@ def _same_file_worker(db: str, worker: int, go_file: str) -> None:
 # ---------------------------------------------------------------------------------------------
 # Parent side
 # ---------------------------------------------------------------------------------------------
+
+
+def release_together(go: Path, workers: int, *, timeout_s: float = 120.0) -> None:
+    """Wait until every worker has done its imports, then let them all start at once."""
+    deadline = time.monotonic() + timeout_s
+    while not all(Path(f"{go}.ready{w}").exists() for w in range(workers)):
+        if time.monotonic() > deadline:
+            raise AssertionError("the workers never got ready")
+        time.sleep(0.01)
+    go.touch()
 
 
 def kill_at_random_moments(

@@ -19,7 +19,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 from registry_fixtures import BACKENDS, pg_schemas  # noqa: E402,F401
-from registry_helpers import pg_connect, worker_command  # noqa: E402
+from registry_helpers import pg_connect, release_together, worker_command  # noqa: E402
 
 from carmcheck.store import engine  # noqa: E402
 from carmcheck.store.registry import Registry, RegistryError  # noqa: E402
@@ -43,8 +43,7 @@ def test_eight_writers_at_once_all_succeed(new_db: str, tmp_path: Path) -> None:
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         for w in range(WORKERS)
     ]
-    time.sleep(0.3)  # let them import; they spin on the go file
-    go.touch()
+    release_together(go, WORKERS)
     outs = [p.communicate(timeout=120) for p in procs]
     codes = [p.returncode for p in procs]
     assert codes == [0] * WORKERS, [err[-1500:] for _, err in outs]
@@ -78,8 +77,7 @@ def test_the_same_file_registered_at_once_is_one_acquisition(new_db: str, tmp_pa
     go = tmp_path / "go"
     procs = [subprocess.Popen(worker_command("same_file", new_db, w, go), stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for w in range(WORKERS)]
-    time.sleep(0.3)
-    go.touch()
+    release_together(go, WORKERS)
     outs = [p.communicate(timeout=120) for p in procs]
     assert [p.returncode for p in procs] == [0] * WORKERS, [e[-1500:] for _, e in outs]
     reported = [json.loads(out) for out, _ in outs]
