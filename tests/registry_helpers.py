@@ -361,18 +361,25 @@ def _crash_worker(db: str, seed: int) -> None:
             n += 1
 
 
-def _concurrent_worker(db: str, worker: int, n: int, go_file: str) -> None:
-    from carmcheck.store.registry import Registry
-
-    rng = random.Random(worker)
-    Path(f"{go_file}.ready{worker}").touch()  # imports done
-    deadline = time.monotonic() + 60
+def _barrier(go_file: str, worker: int) -> None:
+    """Say this worker is ready, then wait for the parent's go (:func:`release_together`)."""
+    Path(f"{go_file}.ready{worker}").touch()
+    deadline = time.monotonic() + 120
     while not os.path.exists(go_file):  # start together, to collide on purpose
         if time.monotonic() > deadline:
             raise SystemExit("go file never appeared")
         time.sleep(0.005)
+
+
+def _concurrent_worker(db: str, worker: int, n: int, go_file: str) -> None:
+    from carmcheck.store.registry import Registry
+
+    rng = random.Random(worker)
+    _barrier(go_file, worker)  # imports done
     waits = []
     with Registry.open(db) as reg:  # a fresh file: every worker races to create the schema
+        # and once all have it open (the one that migrated held the lock a while), they write
+        _barrier(f"{go_file}.opened", worker)
         for i in range(n):
             serial = SERIALS[(worker + i) % len(SERIALS)]
             tag = f"w{worker}i{i}"
@@ -403,21 +410,17 @@ def _same_file_worker(db: str, worker: int, go_file: str) -> None:
     """Every worker ingests the same AP and LAT bytes and stores a check linking them."""
     from carmcheck.store.registry import Registry
 
-    Path(f"{go_file}.ready{worker}").touch()  # imports done
-    deadline = time.monotonic() + 60
-    while not os.path.exists(go_file):
-        if time.monotonic() > deadline:
-            raise SystemExit("go file never appeared")
-        time.sleep(0.005)
-    with Registry.open(db) as reg, reg.transaction():
-        ids, created = [], 0
-        for view in ("AP", "LAT"):
-            sha = hashlib.sha256(f"the same file/{view}".encode()).hexdigest()
-            aid, new = reg.add_acquisition("E0284", f"/w{worker}/{view}.dcm", sha, view=view)
-            ids.append(aid)
-            created += new
-        reg.add_check("E0284", {"worker": worker}, verdict="PASS", rmse_mm=0.1,
-                      acquisition_ids=ids)
+    with Registry.open(db) as reg:
+        _barrier(go_file, worker)
+        with reg.transaction():
+            ids, created = [], 0
+            for view in ("AP", "LAT"):
+                sha = hashlib.sha256(f"the same file/{view}".encode()).hexdigest()
+                aid, new = reg.add_acquisition("E0284", f"/w{worker}/{view}.dcm", sha, view=view)
+                ids.append(aid)
+                created += new
+            reg.add_check("E0284", {"worker": worker}, verdict="PASS", rmse_mm=0.1,
+                          acquisition_ids=ids)
     print(json.dumps({"ids": ids, "created": created}), flush=True)
 
 
@@ -426,14 +429,38 @@ def _same_file_worker(db: str, worker: int, go_file: str) -> None:
 # ---------------------------------------------------------------------------------------------
 
 
-def release_together(go: Path, workers: int, *, timeout_s: float = 120.0) -> None:
-    """Wait until every worker has done its imports, then let them all start at once."""
+def release_together(go: Path, workers: int, *, procs=(), timeout_s: float = 120.0) -> None:
+    """Wait until every worker is at the barrier ``go``, then let them all go at once; the
+    concurrent worker has a second one, ``go.opened``, once its registry is open."""
     deadline = time.monotonic() + timeout_s
     while not all(Path(f"{go}.ready{w}").exists() for w in range(workers)):
-        if time.monotonic() > deadline:
+        if time.monotonic() > deadline or any(p.poll() not in (None, 0) for p in procs):
             raise AssertionError("the workers never got ready")
         time.sleep(0.01)
     go.touch()
+
+
+def batch_seconds(db, *, runs: int = 3) -> float:
+    """How long one :func:`write_batch` (with the crash worker's pauses) takes here and now, in a
+    throw-away copy of the kind of registry ``db`` is."""
+    import tempfile
+
+    from carmcheck.store.registry import Registry
+
+    with tempfile.TemporaryDirectory() as tmp:
+        target = Path(tmp) / "timing.sqlite" if isinstance(db, Path) else db
+        rng = random.Random(0)
+        with Registry.open(target) as reg:
+            times = []
+            for i in range(runs):
+                t = time.perf_counter()
+                write_batch(reg, f"timing{i}", rng, pause_s=0.004)
+                times.append(time.perf_counter() - t)
+            if not isinstance(db, Path):  # leave the PostgreSQL schema empty again
+                with reg.transaction():
+                    for table in DELETE_ORDER:
+                        reg._conn.exec_driver_sql(f"DELETE FROM {table}")
+    return sorted(times)[len(times) // 2]
 
 
 def kill_at_random_moments(

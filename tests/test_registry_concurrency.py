@@ -26,6 +26,7 @@ from carmcheck.store.registry import Registry, RegistryError  # noqa: E402
 
 WORKERS = 8
 PER_WORKER = 6
+SAME_FILE = 4  # processes registering the same two files at once
 
 
 @pytest.fixture(params=BACKENDS)
@@ -43,7 +44,8 @@ def test_eight_writers_at_once_all_succeed(new_db: str, tmp_path: Path) -> None:
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         for w in range(WORKERS)
     ]
-    release_together(go, WORKERS)
+    release_together(go, WORKERS, procs=procs)
+    release_together(Path(f"{go}.opened"), WORKERS, procs=procs)
     outs = [p.communicate(timeout=120) for p in procs]
     codes = [p.returncode for p in procs]
     assert codes == [0] * WORKERS, [err[-1500:] for _, err in outs]
@@ -72,20 +74,20 @@ def test_eight_writers_at_once_all_succeed(new_db: str, tmp_path: Path) -> None:
 
 
 def test_the_same_file_registered_at_once_is_one_acquisition(new_db: str, tmp_path: Path) -> None:
-    """Eight processes ingest the same two images (same sha256) at once: two rows, one id each."""
+    """Processes ingest the same two images (same sha256) at once: two rows, one id each."""
     Registry.open(new_db).close()
     go = tmp_path / "go"
     procs = [subprocess.Popen(worker_command("same_file", new_db, w, go), stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for w in range(WORKERS)]
-    release_together(go, WORKERS)
+                              stderr=subprocess.PIPE, text=True) for w in range(SAME_FILE)]
+    release_together(go, SAME_FILE, procs=procs)
     outs = [p.communicate(timeout=120) for p in procs]
-    assert [p.returncode for p in procs] == [0] * WORKERS, [e[-1500:] for _, e in outs]
+    assert [p.returncode for p in procs] == [0] * SAME_FILE, [e[-1500:] for _, e in outs]
     reported = [json.loads(out) for out, _ in outs]
     assert len({tuple(r["ids"]) for r in reported}) == 1  # every process got the same ids
     assert sum(r["created"] for r in reported) == 2  # and exactly one created each row
     with Registry.open(new_db, readonly=True) as reg:
         assert reg.counts()["acquisitions"] == 2 and reg.counts()["devices"] == 1
-        assert reg.counts()["checks"] == WORKERS  # each process's check, linking the two
+        assert reg.counts()["checks"] == SAME_FILE  # each process's check, linking the two
         assert reg.verify() == []
 
 

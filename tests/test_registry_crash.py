@@ -15,6 +15,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 from registry_helpers import (  # noqa: E402
+    batch_seconds,
     command_consistency_problems,
     consistency_problems,
     kill_at_random_moments,
@@ -43,11 +44,10 @@ def test_sigkill_at_random_moments_leaves_whole_results(new_db) -> None:
     db = new_db(0)
     sqlite = isinstance(db, Path)
     kills = KILLS if sqlite else max(8, KILLS // 2)
-    # a batch takes ~0.07 s on SQLite and ~0.1 s on PostgreSQL (more round trips): the kills
-    # come within about two batches of the start
+    # the kills come within about two batches of the start, however fast the machine is now
     runs = kill_at_random_moments(
         lambda i: worker_command("crash", db, 1000 + i), db, kills=kills, seed=20261213,
-        max_delay_s=0.12 if sqlite else 0.3,
+        max_delay_s=2.0 * batch_seconds(db),
     )
     committed = [b for r in runs for b in r["committed"]]
     # every run was really killed, by us, and said nothing on stderr before
