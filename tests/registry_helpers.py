@@ -1,6 +1,7 @@
 """Helpers for the registry's crash and concurrency tests (issue 8 items 2 and 3).
 
-Run as a script, this is the *worker* a test starts in a subprocess:
+Run as a script, this is the *worker* a test starts in a subprocess (or, faster, in a child forked
+from the test process: :class:`Forked`):
 
     python tests/registry_helpers.py crash DB SEED        # calibrate-like transactions, forever
     python tests/registry_helpers.py concurrent DB WORKER N GO_FILE
@@ -18,6 +19,7 @@ plain sqlite3 so a registry bug cannot hide itself).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -37,6 +39,89 @@ SERIALS = ("E0284", "E1272", "E1938", "E1090", "E2706")
 def worker_command(*args: str) -> list[str]:
     """argv running this file as a worker with the current interpreter."""
     return [sys.executable, str(HERE), *map(str, args)]
+
+
+class Forked:
+    """A worker run in a child forked from the test process, with a ``Popen``-like face.
+
+    The child has every module loaded already, so it starts in milliseconds instead of the
+    ~0.5 s an interpreter needs to import carmcheck, pydantic and SQLAlchemy; it is a process of
+    its own all the same (its own registry connection, killed for real). ``mode`` and ``args``
+    are those of the command line of this file. The child leaves with ``os._exit``: nothing the
+    parent opened (a server connection, a SQLite file) is finalised in it.
+    """
+
+    def __init__(self, mode: str, *args: object) -> None:
+        import traceback
+
+        out_r, out_w = os.pipe()
+        err_r, err_w = os.pipe()
+        self.pid = os.fork()
+        if self.pid == 0:  # the child
+            code = 0
+            try:
+                os.close(out_r)
+                os.close(err_r)
+                os.dup2(out_w, 1)
+                os.dup2(err_w, 2)
+                sys.stdout = open(1, "w", buffering=1, closefd=False)  # noqa: SIM115
+                sys.stderr = open(2, "w", buffering=1, closefd=False)  # noqa: SIM115
+                _run_mode(mode, [str(a) for a in args])
+            except SystemExit as exc:
+                code = exc.code if isinstance(exc.code, int) else 1
+            except BaseException:  # noqa: BLE001 - reported like an interpreter would
+                traceback.print_exc()
+                code = 1
+            finally:
+                with contextlib.suppress(Exception):
+                    sys.stdout.flush()
+                    sys.stderr.flush()
+                os._exit(code)
+        os.close(out_w)
+        os.close(err_w)
+        self.stdout = open(out_r, encoding="utf-8")  # noqa: SIM115
+        self.stderr = open(err_r, encoding="utf-8")  # noqa: SIM115
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            if deadline is not None and time.monotonic() > deadline:
+                raise subprocess.TimeoutExpired(f"forked {self.pid}", timeout)
+            time.sleep(0.002)
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        if self.poll() is None:
+            os.kill(self.pid, sig)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+    def communicate(self, timeout: float | None = None) -> tuple[str, str]:
+        import threading
+
+        texts = {}
+
+        def read(name: str, fh) -> None:
+            texts[name] = fh.read()
+            fh.close()
+
+        readers = [threading.Thread(target=read, args=(n, fh), daemon=True)
+                   for n, fh in (("out", self.stdout), ("err", self.stderr))]
+        for t in readers:
+            t.start()
+        self.wait(timeout)
+        for t in readers:
+            t.join(timeout)
+        return texts.get("out", ""), texts.get("err", "")
 
 
 
@@ -464,15 +549,15 @@ def batch_seconds(db, *, runs: int = 3) -> float:
 
 
 def kill_at_random_moments(
-    argv_for_run, db: Path, *, kills: int, seed: int, max_delay_s: float = 0.12,
-    wait_ready: bool = True, timeout_s: float = 30.0, env: dict | None = None,
+    start_run, db: Path, *, kills: int, seed: int, max_delay_s: float = 0.12,
+    wait_ready: bool = True, timeout_s: float = 30.0,
 ) -> list[dict]:
-    """Start ``argv_for_run(i)`` ``kills`` times; SIGKILL each run at a seeded random moment.
+    """Start ``start_run(i)`` ``kills`` times; SIGKILL each run at a seeded random moment.
 
     Parameters
     ----------
-    argv_for_run : callable(int) -> list of str
-        The command of run ``i`` (a worker of this file, or a ``carmcheck`` command line).
+    start_run : callable(int) -> Popen or Forked
+        Starts run ``i`` (e.g. ``lambda i: Forked("crash", db, i)``), with text pipes.
     db : Path
         The registry every run writes (only used to report).
     kills : int
@@ -493,10 +578,7 @@ def kill_at_random_moments(
     for i in range(kills):
         delay = rng.uniform(0, max_delay_s)
         after_ready = wait_ready and i % 4 != 0
-        proc = subprocess.Popen(
-            argv_for_run(i), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-            env=env,
-        )
+        proc = start_run(i)
         try:
             if after_ready:
                 line = proc.stdout.readline()  # blocks until the worker opened the registry
@@ -748,15 +830,18 @@ def _cli(args: list[str]) -> None:
     main()
 
 
-if __name__ == "__main__":
-    mode = sys.argv[1]
+def _run_mode(mode: str, args: list[str]) -> None:
     if mode == "cli":
-        _cli(sys.argv[2:])
+        _cli(args)
     elif mode == "crash":
-        _crash_worker(sys.argv[2], int(sys.argv[3]))
+        _crash_worker(args[0], int(args[1]))
     elif mode == "concurrent":
-        _concurrent_worker(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5])
+        _concurrent_worker(args[0], int(args[1]), int(args[2]), args[3])
     elif mode == "same_file":
-        _same_file_worker(sys.argv[2], int(sys.argv[3]), sys.argv[4])
+        _same_file_worker(args[0], int(args[1]), args[2])
     else:
         raise SystemExit(f"unknown mode {mode!r}")
+
+
+if __name__ == "__main__":
+    _run_mode(sys.argv[1], sys.argv[2:])

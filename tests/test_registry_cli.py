@@ -123,12 +123,15 @@ def base_db(request, base: Path, tmp_path: Path) -> str:
 
 def test_eight_commands_at_once(base_db: str, tmp_path: Path) -> None:
     db = base_db
+    # eight on SQLite; four on PostgreSQL, whose eight writers are the registry-level test's
+    # (tests/test_registry_concurrency.py) and eight real checks benchmarks/registry.py's
+    n = 4 if db.startswith("postgresql") else 8
     before = _counts(db)
     pairs = [ff.write_pair(tmp_path / f"chk{i}", SERIAL, when=dt.datetime(2026, 3, 1, 9) +
-                           dt.timedelta(days=i), seed=900 + 10 * i) for i in range(4)]
+                           dt.timedelta(days=i), seed=900 + 10 * i) for i in range(n // 2)]
     argvs = [["check", "--json", "--db", str(db), *map(str, p)] for p in pairs]
     argvs += [["perturb", "--json", "--db", str(db), "--serial", SERIAL, "--focal", "500",
-               "--trials", "5", "--seed", str(s)] for s in range(4)]
+               "--trials", "5", "--seed", str(s)] for s in range(n // 2)]
     # each write holds the lock a little longer than it would, so that the eight collide
     env = dict(os.environ, CARMCHECK_TEST_TX_PAUSE_S="0.05")
     t0 = time.perf_counter()
@@ -141,8 +144,8 @@ def test_eight_commands_at_once(base_db: str, tmp_path: Path) -> None:
         assert "locked" not in err and "busy" not in err and "carmcheck: error" not in err, err
     assert command_consistency_problems(db) == []
     after = _counts(db)
-    assert after["checks"] - before["checks"] == 4
-    assert after["studies"] - before["studies"] == 4
+    assert after["checks"] - before["checks"] == n // 2
+    assert after["studies"] - before["studies"] == n // 2
     with Registry.open(db, readonly=True) as reg:
         stored_checks = [c.result for c in reg.checks(SERIAL)]
         stored_studies = [s.result for s in reg.studies(SERIAL)]

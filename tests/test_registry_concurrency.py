@@ -1,7 +1,8 @@
 """Concurrency: eight processes writing one registry at once all succeed, on both backends.
 
-They start together on a registry that does not exist yet (a new SQLite file, an empty
-PostgreSQL schema), so they also race to create the schema, then each runs a mix of
+They (children forked from the test process, each with its own connection) start together on a
+registry that does not exist yet (a new SQLite file, an empty PostgreSQL schema), so they also
+race to create the schema, then each runs a mix of
 perturb-like (study) and check-like (two acquisitions + check) transactions, holding the write
 lock a few ms each time. A writer waits for a held lock and gives a clean error past the timeout.
 """
@@ -19,7 +20,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 from registry_fixtures import BACKENDS, pg_schemas  # noqa: E402,F401
-from registry_helpers import pg_connect, release_together, worker_command  # noqa: E402
+from registry_helpers import Forked, pg_connect, release_together  # noqa: E402
 
 from carmcheck.store import engine  # noqa: E402
 from carmcheck.store.registry import Registry, RegistryError  # noqa: E402
@@ -39,11 +40,7 @@ def new_db(request, tmp_path):
 
 def test_eight_writers_at_once_all_succeed(new_db: str, tmp_path: Path) -> None:
     go = tmp_path / "go"
-    procs = [
-        subprocess.Popen(worker_command("concurrent", new_db, w, PER_WORKER, go),
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        for w in range(WORKERS)
-    ]
+    procs = [Forked("concurrent", new_db, w, PER_WORKER, go) for w in range(WORKERS)]
     release_together(go, WORKERS, procs=procs)
     release_together(Path(f"{go}.opened"), WORKERS, procs=procs)
     outs = [p.communicate(timeout=120) for p in procs]
@@ -77,8 +74,7 @@ def test_the_same_file_registered_at_once_is_one_acquisition(new_db: str, tmp_pa
     """Processes ingest the same two images (same sha256) at once: two rows, one id each."""
     Registry.open(new_db).close()
     go = tmp_path / "go"
-    procs = [subprocess.Popen(worker_command("same_file", new_db, w, go), stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for w in range(SAME_FILE)]
+    procs = [Forked("same_file", new_db, w, go) for w in range(SAME_FILE)]
     release_together(go, SAME_FILE, procs=procs)
     outs = [p.communicate(timeout=120) for p in procs]
     assert [p.returncode for p in procs] == [0] * SAME_FILE, [e[-1500:] for _, e in outs]

@@ -2,8 +2,8 @@
 and leaves no half-written result; the registry still opens. On both backends: for PostgreSQL
 the client dies mid-transaction and the server must roll it back.
 
-The worker (tests/registry_helpers.py) writes a calibrate + perturb + check worth of rows per
-transaction in a loop. Set CARMCHECK_CRASH_KILLS to kill more often than the default (e.g. 200
+The worker (tests/registry_helpers.py, in a child forked from the test process) writes a
+calibrate + perturb + check worth of rows per transaction in a loop. Set CARMCHECK_CRASH_KILLS to kill more often than the default (e.g. 200
 for a thorough run; PostgreSQL gets half as many).
 """
 
@@ -15,11 +15,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 from registry_helpers import (  # noqa: E402
+    Forked,
     batch_seconds,
     command_consistency_problems,
     consistency_problems,
     kill_at_random_moments,
-    worker_command,
 )
 
 from registry_fixtures import BACKENDS, pg_schemas  # noqa: E402,F401
@@ -46,7 +46,7 @@ def test_sigkill_at_random_moments_leaves_whole_results(new_db) -> None:
     kills = KILLS if sqlite else max(8, KILLS // 2)
     # the kills come within about two batches of the start, however fast the machine is now
     runs = kill_at_random_moments(
-        lambda i: worker_command("crash", db, 1000 + i), db, kills=kills, seed=20261213,
+        lambda i: Forked("crash", db, 1000 + i), db, kills=kills, seed=20261213,
         max_delay_s=2.0 * batch_seconds(db),
     )
     committed = [b for r in runs for b in r["committed"]]
@@ -75,7 +75,7 @@ def test_kill_during_creation_of_a_new_registry(new_db) -> None:
     for i in range(4):
         db = new_db(i + 1)
         runs = kill_at_random_moments(
-            lambda _i: worker_command("crash", db, 7 + i), db, kills=1, seed=i,
+            lambda _i: Forked("crash", db, 7 + i), db, kills=1, seed=i,
             max_delay_s=0.4 if isinstance(db, Path) else 1.0, wait_ready=False,
         )
         if not isinstance(db, Path) or db.exists():
@@ -93,7 +93,7 @@ def test_helper_detects_a_partial_result(tmp_path: Path) -> None:
     import sqlite3
 
     db = tmp_path / "registry.sqlite"
-    runs = kill_at_random_moments(lambda i: worker_command("crash", db, i), db, kills=3,
+    runs = kill_at_random_moments(lambda i: Forked("crash", db, i), db, kills=3,
                                   seed=1, max_delay_s=0.3)
     committed = [b for r in runs for b in r["committed"]]
     assert committed

@@ -86,22 +86,45 @@ def _run(*args) -> object:
     return runner.invoke(app, [str(a) for a in args])
 
 
-@pytest.fixture
-def site(any_db, tmp_path: Path, ingested):
-    """E0284 calibrated with the in-house phantom (4 pairs) and studied, without --phantom."""
-    ph_file = _in_house(tmp_path / "phantoms")
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory) -> dict:
+    """E0284 calibrated with the in-house phantom (4 pairs) and studied, without --phantom:
+    made once (SQLite), copied for each test."""
+    import carmcheck.qa.ingest
+
+    root = tmp_path_factory.mktemp("in-house")
+    ph_file = _in_house(root / "phantoms")
     ph = load_phantom(ph_file)
     files = []
     for pair in ff.unit_spec(SERIAL).pairs:
-        files += _pair(tmp_path / "calib", ph, when=pair.acquired_at, seed=pair.seed_ap % 100000,
+        files += _pair(root / "calib", ph, when=pair.acquired_at, seed=pair.seed_ap % 100000,
                        placement=pair.placement)
-    res = _run("calibrate", "--db", any_db, "--phantom", ph_file, "--json", *files)
-    assert res.exit_code == 0, res.output
-    assert json.loads(res.stdout)["phantom"] == "in-house helix"
-    res = _run("perturb", "--db", any_db, "--serial", SERIAL, "--focal", "300", "--trials", "5")
-    assert res.exit_code == 0, res.output  # no --phantom: the baseline's
-    ingested.clear()
-    return {"db": any_db, "ph_file": ph_file, "ph": ph, "tmp": tmp_path}
+    db = root / "registry.sqlite"
+    mp = pytest.MonkeyPatch()
+    mp.setattr(carmcheck.qa.ingest, "ingest_image", ff.fake_ingest)
+    try:
+        res = _run("calibrate", "--db", db, "--phantom", ph_file, "--json", *files)
+        assert res.exit_code == 0, res.output
+        assert json.loads(res.stdout)["phantom"] == "in-house helix"
+        res = _run("perturb", "--db", db, "--serial", SERIAL, "--focal", "300", "--trials", "5")
+        assert res.exit_code == 0, res.output  # no --phantom: the baseline's
+    finally:
+        mp.undo()
+    return {"db": db, "ph_file": ph_file, "ph": ph}
+
+
+@pytest.fixture
+def site(calibrated, any_db, tmp_path: Path, ingested):
+    """The calibrated registry on the backend of the test."""
+    if isinstance(any_db, Path):
+        db = ff.copy_registry(calibrated["db"].parent, any_db.parent)
+    else:
+        res = _run("registry", "export", "--db", calibrated["db"], "-")
+        assert res.exit_code == 0, res.output
+        with Registry.open(any_db) as reg:
+            reg.import_records(res.stdout.splitlines())
+        db = any_db
+    return {**calibrated, "db": db, "tmp": tmp_path}
 
 
 def test_the_baseline_phantom_is_used_without_phantom(site, ingested) -> None:
