@@ -161,7 +161,8 @@ def writers(backends: dict[str, object], n: int, per: int, tmp: Path) -> dict:
         procs = [subprocess.Popen(worker_command("concurrent", db, w, per, go),
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
                  for w in range(n)]
-        release_together(go, n)
+        release_together(go, n, procs=procs)  # imports done: they race to open (and create)
+        release_together(Path(f"{go}.opened"), n, procs=procs)  # all open: they write
         t0 = time.perf_counter()
         outs = [p.communicate(timeout=600) for p in procs]
         wall = time.perf_counter() - t0

@@ -363,8 +363,14 @@ def test_studies_and_checks(reg: Registry) -> None:
     assert (rec.rmse_mm, rec.reprojection_px, rec.drift_f_px, rec.drift_pp_px) == (
         0.07, 1.5, -3.0, 2.5)
     assert reg.latest_study("E1272") is None and reg.checks("E1272") == []
-    with pytest.raises(RegistryError):  # a study that does not exist
+    counts = reg.counts()
+    with pytest.raises(ValueError, match=r"unknown study ids \[999\]"):
         reg.add_check("E0284", {}, verdict="PASS", rmse_mm=None, study_id=999)
+    with pytest.raises(ValueError, match=r"unknown calibration ids \[998\]"):
+        with reg.transaction():  # inside a command's transaction: nothing of the call is left
+            reg.add_study("E1272", {}, verdict="PASS", bound_focal_px=1.0, criteria={},
+                          calibration_ids=[998])
+    assert reg.counts() == counts and reg.device("E1272") is None
 
 
 def test_history_changes_between_consecutive_calibrations(reg: Registry) -> None:

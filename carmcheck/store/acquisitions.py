@@ -29,15 +29,18 @@ class AcquisitionsAPI:
     # ---- devices ---------------------------------------------------------------------------
 
     def _ensure_device(self, serial: str) -> None:
+        if serial in self._tx_devices:  # known in this transaction: one query, not one per call
+            return
         if not self._x(sa.select(dev_t.c.serial).where(dev_t.c.serial == serial)).first():
             self._x(dev_t.insert().values(serial=serial, first_seen=self._stamp()))
+        self._tx_devices.add(serial)
 
     def upsert_device(
         self, serial: str, *, manufacturer: str | None = None, model: str | None = None
     ) -> DeviceRecord:
         """Create the device if new; set manufacturer / model when given (others unchanged)."""
         serial = check_serial(serial)
-        with self.transaction():
+        with self._writing():
             self._ensure_device(serial)
             changes = {k: v for k, v in (("manufacturer", manufacturer), ("model", model))
                        if v is not None}
@@ -108,7 +111,7 @@ class AcquisitionsAPI:
             raise TypeError(f"tags must be a dict or a pydantic model, not {type(tags).__name__}")
         tags_json = dump(tags if tags is not None else {}, "tags")
         det_json = None if detections is None else dump(detections, "detections")
-        with self.transaction():
+        with self._writing():
             row = self._x(sa.select(acq_t.c.id, acq_t.c.serial).where(acq_t.c.sha256 == sha256)
                           ).first()
             if row is not None:

@@ -123,9 +123,9 @@ class CalibrationsAPI:
         n = pick(n_images, res.get("images") if isinstance(res.get("images"), int) else None,
                  res.get("n_images"))
         payload = dump(result, "result")
-        with self.transaction():
+        with self._writing():
+            self._check_acquisitions(serial, acq_ids)  # every check before the first write
             self._ensure_device(serial)
-            self._check_acquisitions(serial, acq_ids)
             res_ins = self._x(cal_t.insert().values(
                 serial=serial, view=view, **values,
                 k1=opt_float(pick(k1, res.get("k1"), dist.get("k1"))),
@@ -149,25 +149,21 @@ class CalibrationsAPI:
 
     def calibration(self, calibration_id: int) -> CalibrationRecord | None:
         """One calibration by id, or None."""
-        with self._reading():
-            rows = self._q(self._select_calibrations().where(cal_t.c.id == calibration_id))
-            return self._calibration(rows[0]) if rows else None
+        found = self._calibrations(self._select_calibrations().where(cal_t.c.id == calibration_id))
+        return found[0] if found else None
 
     def calibrations(self, serial: str, *, view: str | None = None) -> list[CalibrationRecord]:
         """A serial's calibrations (optionally of one view), oldest first."""
         stmt = self._select_calibrations().where(cal_t.c.serial == check_serial(serial))
         if view is not None:
             stmt = stmt.where(cal_t.c.view == check_view(view))
-        with self._reading():
-            rows = self._q(stmt.order_by(cal_t.c.created_at, cal_t.c.id))
-            return [self._calibration(r) for r in rows]
+        return self._calibrations(stmt.order_by(cal_t.c.created_at, cal_t.c.id))
 
     def latest_calibration(self) -> CalibrationRecord | None:
         """The most recently stored calibration of any serial, or None."""
-        with self._reading():
-            rows = self._q(self._select_calibrations()
-                           .order_by(cal_t.c.created_at.desc(), cal_t.c.id.desc()).limit(1))
-            return self._calibration(rows[0]) if rows else None
+        found = self._calibrations(self._select_calibrations()
+                                   .order_by(cal_t.c.created_at.desc(), cal_t.c.id.desc()).limit(1))
+        return found[0] if found else None
 
     def baseline(self, serial: str, view: str) -> CalibrationRecord | None:
         """The current baseline of serial/view (see the module docstring), or None."""
@@ -183,9 +179,8 @@ class CalibrationsAPI:
         ev = events.subquery()
         stmt = (self._select_calibrations().join(ev, cal_t.c.id == ev.c.calibration_id)
                 .order_by(ev.c.at.desc(), ev.c.kind.desc(), ev.c.seq.desc()).limit(1))
-        with self._reading():
-            rows = self._q(stmt)
-            return self._calibration(rows[0]) if rows else None
+        found = self._calibrations(stmt)
+        return found[0] if found else None
 
     def baselines(self, serial: str) -> dict[str, CalibrationRecord]:
         """The current baseline of each view that has one: ``{"AP": ..., "LAT": ...}``."""
@@ -208,7 +203,7 @@ class CalibrationsAPI:
         RegistryError
             No calibration has this id.
         """
-        with self.transaction():
+        with self._writing():
             cal = self.calibration(calibration_id)
             if cal is None:
                 raise RegistryError(
@@ -239,9 +234,15 @@ class CalibrationsAPI:
     def _select_calibrations(self) -> Any:
         return sa.select(*self._columns(cal_t))
 
-    def _calibration(self, row: Any) -> CalibrationRecord:
-        data = dict(row)
-        data["result"] = json.loads(data["result"])
-        data["acquisition_ids"] = self._link_ids(cal_acq_t, "calibration_id", "acquisition_id",
-                                                 data["id"])
-        return CalibrationRecord(**data)
+    def _calibrations(self, stmt: Any) -> list[CalibrationRecord]:
+        with self._reading():
+            rows = self._q(stmt)
+            links = self._links(cal_acq_t, "calibration_id", "acquisition_id",
+                                [r["id"] for r in rows])
+        out = []
+        for row in rows:
+            data = dict(row)
+            data["result"] = json.loads(data["result"])
+            data["acquisition_ids"] = links[int(data["id"])]
+            out.append(CalibrationRecord(**data))
+        return out

@@ -11,6 +11,7 @@ import sqlalchemy as sa
 from pydantic import BaseModel
 
 from carmcheck.store.records import CheckRecord, StudyRecord
+from carmcheck.store.schema import calibrations as cal_t
 from carmcheck.store.schema import check_acquisitions as chk_acq_t
 from carmcheck.store.schema import check_calibrations as chk_cal_t
 from carmcheck.store.schema import checks as chk_t
@@ -60,7 +61,8 @@ class ResultsAPI:
         cal_ids = sorted({int(c) for c in calibration_ids})
         payload = dump(result, "result")
         crit = dump(criteria, "criteria")
-        with self.transaction():
+        with self._writing():
+            self._require_ids(cal_t, cal_ids, "calibration")  # every check before the first write
             self._ensure_device(serial)
             res = self._x(stu_t.insert().values(
                 serial=serial, verdict=str(verdict), bound_focal_px=opt_float(bound_focal_px),
@@ -95,15 +97,15 @@ class ResultsAPI:
         stmt = sa.select(stu_t).where(where).order_by(*order)
         with self._reading():
             rows = self._q(stmt.limit(1) if latest else stmt)
-            out = []
-            for row in rows:
-                data = dict(row)
-                data["result"] = json.loads(data["result"])
-                data["criteria"] = json.loads(data["criteria"])
-                data["calibration_ids"] = self._link_ids(stu_cal_t, "study_id", "calibration_id",
-                                                         data["id"])
-                out.append(StudyRecord(**data))
-            return out
+            cals = self._links(stu_cal_t, "study_id", "calibration_id", [r["id"] for r in rows])
+        out = []
+        for row in rows:
+            data = dict(row)
+            data["result"] = json.loads(data["result"])
+            data["criteria"] = json.loads(data["criteria"])
+            data["calibration_ids"] = cals[int(data["id"])]
+            out.append(StudyRecord(**data))
+        return out
 
     # ---- checks ----------------------------------------------------------------------------
 
@@ -149,9 +151,11 @@ class ResultsAPI:
         acq_ids = sorted({int(a) for a in acquisition_ids})
         cal_ids = sorted({int(c) for c in calibration_ids})
         payload = dump(result, "result")
-        with self.transaction():
+        with self._writing():
+            self._check_acquisitions(serial, acq_ids)  # every check before the first write
+            self._require_ids(cal_t, cal_ids, "calibration")
+            self._require_ids(stu_t, [] if study_id is None else [int(study_id)], "study")
             self._ensure_device(serial)
-            self._check_acquisitions(serial, acq_ids)
             res = self._x(chk_t.insert().values(
                 serial=serial, verdict=str(verdict), rmse_mm=opt_float(rmse_mm),
                 reprojection_px=opt_float(reprojection_px), drift_f_px=opt_float(drift_f_px),
@@ -181,13 +185,14 @@ class ResultsAPI:
             return []
         with self._reading():
             rows = self._q(sa.select(chk_t).where(where).order_by(chk_t.c.created_at, chk_t.c.id))
-            out = []
-            for row in rows:
-                data = dict(row)
-                data["result"] = json.loads(data["result"])
-                data["acquisition_ids"] = self._link_ids(chk_acq_t, "check_id", "acquisition_id",
-                                                         data["id"])
-                data["calibration_ids"] = self._link_ids(chk_cal_t, "check_id", "calibration_id",
-                                                         data["id"])
-                out.append(CheckRecord(**data))
-            return out
+            ids = [r["id"] for r in rows]
+            acqs = self._links(chk_acq_t, "check_id", "acquisition_id", ids)
+            cals = self._links(chk_cal_t, "check_id", "calibration_id", ids)
+        out = []
+        for row in rows:
+            data = dict(row)
+            data["result"] = json.loads(data["result"])
+            data["acquisition_ids"] = acqs[int(data["id"])]
+            data["calibration_ids"] = cals[int(data["id"])]
+            out.append(CheckRecord(**data))
+        return out

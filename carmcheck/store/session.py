@@ -62,6 +62,8 @@ class RegistrySession:
         self._pid = os.getpid()
         #: the time stamp of every row written in the current transaction (taken at BEGIN)
         self._tx_time: datetime | None = None
+        #: the serials whose device row the current transaction has made sure of
+        self._tx_devices: set[str] = set()
 
     # ---- opening ---------------------------------------------------------------------------
 
@@ -329,7 +331,8 @@ class RegistrySession:
         backoff) instead of failing or racing. Nested calls become savepoints: an exception
         inside undoes the inner block only if the caller catches it. Database errors raised
         inside become :class:`RegistryError`; a connection lost on the way says whether the
-        result may have been stored.
+        result may have been stored. (The API's own write methods join an open transaction
+        without a savepoint: :meth:`_writing`.)
         """
         if self.readonly:
             raise RegistryError(
@@ -346,6 +349,7 @@ class RegistrySession:
             except BaseException:
                 if savepoint.is_active:
                     savepoint.rollback()
+                self._tx_devices.clear()  # a device row made inside is gone again
                 raise
             else:
                 savepoint.commit()
@@ -373,6 +377,22 @@ class RegistrySession:
         finally:
             self._depth = 0
             self._tx_time = None
+            self._tx_devices.clear()
+
+    @contextlib.contextmanager
+    def _writing(self) -> Iterator[Any]:
+        """The writes of one API call: its own transaction, or part of the caller's.
+
+        Inside the caller's transaction it takes no savepoint (two round trips per call on a
+        server): every API call checks its arguments before its first write, so one that fails
+        has written nothing, and a database error aborts the caller's transaction anyway.
+        """
+        if self._depth:
+            self._check_process()
+            yield self
+        else:
+            with self.transaction():
+                yield self
 
     def _write_error(self, exc: BaseException, *, committing: bool) -> RegistryError:
         loc = self.location
@@ -467,11 +487,25 @@ class RegistrySession:
         assert self._depth, "writes run inside transaction()"
         return self._conn.execute(stmt, params) if params is not None else self._conn.execute(stmt)
 
-    def _link_ids(self, table: Any, key: str, other: str, value: int) -> list[int]:
-        """The ``other`` ids a link table holds for ``key == value``, in order."""
-        rows = self._q(sa.select(table.c[other]).where(table.c[key] == value)
-                       .order_by(table.c[other]))
-        return [int(r[other]) for r in rows]
+    def _links(self, table: Any, key: str, other: str, keys: list[int]) -> dict[int, list[int]]:
+        """``{k: [other ids, in order]}`` of a link table for the rows ``keys``, in one query."""
+        out: dict[int, list[int]] = {int(k): [] for k in keys}
+        if out:
+            rows = self._q(sa.select(table.c[key], table.c[other])
+                           .where(table.c[key].in_(list(out)))
+                           .order_by(table.c[key], table.c[other]))
+            for r in rows:
+                out[int(r[key])].append(int(r[other]))
+        return out
+
+    def _require_ids(self, table: Any, ids: list[int], what: str) -> None:
+        """Every id is a row of ``table`` (checked before anything is written)."""
+        if ids:
+            found = {int(r["id"]) for r in self._q(
+                sa.select(table.c.id).where(table.c.id.in_(ids)))}
+            missing = [i for i in ids if i not in found]
+            if missing:
+                raise ValueError(f"unknown {what} ids {missing}")
 
     def schema_version(self) -> int:
         """The schema version of the open registry (:data:`SCHEMA_VERSION` unless read-only)."""
