@@ -30,7 +30,6 @@ Without CARMCHECK_TEST_POSTGRES (or ``--postgres URL``) only SQLite is measured.
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import os
 import random
@@ -52,6 +51,7 @@ from registry_helpers import (  # noqa: E402
     PG_RESTART_ENV,
     PgSchemas,
     command_consistency_problems,
+    copy_records,
     release_together,
     worker_command,
     write_batch,
@@ -214,17 +214,10 @@ def _fleet_registry(tmp: Path) -> tuple[Path, list[tuple[Path, Path]]]:
 
 
 def _copy_registry(src: Path, dst: object) -> object:
-    from carmcheck.store.registry import Registry
-
     if isinstance(dst, Path):
         shutil.copy2(src, dst)
         return dst
-    buf = io.StringIO()
-    with Registry.open(src, readonly=True) as reg:
-        reg.export_records(buf)
-    with Registry.open(dst) as reg:
-        reg.import_records(buf.getvalue().splitlines())
-    return dst
+    return copy_records(src, dst)
 
 
 def _count(db: object, table: str) -> int:
@@ -242,9 +235,12 @@ def eight_checks(db: object, pairs: list, *, restart: str | None = None,
     exe = shutil.which("carmcheck") or "carmcheck"
     argvs = [[exe, "check", "--json", "--db", str(db), str(ap), str(lat)]
              for ap, lat in pairs for _ in range(2)]
+    logs = Path(tempfile.mkdtemp(prefix="checks-"))
+    files = [(open(logs / f"out{k}", "w+"), open(logs / f"err{k}", "w+"))  # noqa: SIM115
+             for k in range(len(argvs))]
     t0 = time.perf_counter()
-    procs = [subprocess.Popen(a, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for a in argvs]
+    procs = [subprocess.Popen(a, stdout=o, stderr=e, text=True)
+             for a, (o, e) in zip(argvs, files)]
     restarted_at = None
     if restart:
         while time.perf_counter() - t0 < 600:
@@ -255,10 +251,22 @@ def eight_checks(db: object, pairs: list, *, restart: str | None = None,
         restarted_at = time.perf_counter() - t0
         subprocess.run(shlex.split(restart), check=True, stdout=subprocess.DEVNULL,
                        stderr=subprocess.DEVNULL, timeout=120)
-    ends, outs = [], []
-    for p in procs:
-        outs.append(p.communicate(timeout=600))
-        ends.append(time.perf_counter() - t0)
+    ends: dict[int, float] = {}
+    while len(ends) < len(procs) and time.perf_counter() - t0 < 900:
+        for k, p in enumerate(procs):
+            if k not in ends and p.poll() is not None:
+                ends[k] = time.perf_counter() - t0
+        time.sleep(0.02)
+    outs = []
+    for p, (o, e) in zip(procs, files):
+        p.wait(timeout=60)
+        o.seek(0)
+        e.seek(0)
+        outs.append((o.read(), e.read()))
+        o.close()
+        e.close()
+    shutil.rmtree(logs, ignore_errors=True)
+    ends_s = [ends.get(k, float("nan")) for k in range(len(procs))]
     codes = [p.returncode for p in procs]
     with Registry.open(db, readonly=True) as reg:
         counts = reg.counts()
@@ -267,8 +275,8 @@ def eight_checks(db: object, pairs: list, *, restart: str | None = None,
     messages = sorted({e.strip().splitlines()[-1] for (o, e), c in zip(outs, codes)
                        if c not in (0, 1) and e.strip()})
     result = {
-        "processes": len(procs), "exit_codes": codes, "wall_s": max(ends),
-        "per_process_s": ends, "restart_after_s": restarted_at,
+        "processes": len(procs), "exit_codes": codes, "wall_s": max(ends_s),
+        "per_process_s": ends_s, "restart_after_s": restarted_at,
         "checks_stored": counts["checks"] - before["checks"],
         "checks_reported_stored": sum(c in (0, 1) for c in codes),
         "acquisitions_created": counts["acquisitions"] - before["acquisitions"],

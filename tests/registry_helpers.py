@@ -259,6 +259,48 @@ def make_legacy_registry(db: Path, version: int,
         conn.close()
 
 
+
+# ---------------------------------------------------------------------------------------------
+# Records for the API tests
+# ---------------------------------------------------------------------------------------------
+
+PH = {"phantom_name": "carmcheck-default", "phantom_sha256": "ab" * 32}
+
+
+def sha(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def view_result(f: float = 4800.0, cx: float = 512.0, cy: float = 510.0) -> dict:
+    """A calibrate result of one view (the per-view JSON contract)."""
+    return {"f_px": f, "cx_px": cx, "cy_px": cy, "f_mm": f * 0.21,
+            "std": {"f_px": 2.0, "cx_px": 1.5, "cy_px": 1.4}, "rms_px": 0.25, "images": 2,
+            "dropped": []}
+
+
+def add_cal(reg, serial: str = "E0284", view: str = "AP", *, key: str = "a",
+            no_baseline: bool = False, created_at=None, **res) -> int:
+    """A calibration of two new acquisitions; its id."""
+    ids = [reg.add_acquisition(serial, f"/x/{key}{i}.dcm", sha(f"{serial}{view}{key}{i}"),
+                               view=view)[0] for i in range(2)]
+    return reg.add_calibration(serial, view, view_result(**res), acquisition_ids=ids,
+                               no_baseline=no_baseline, created_at=created_at, **PH)
+
+
+def copy_records(src, dst):
+    """Every record of registry ``src`` into the new registry ``dst`` (export, then import):
+    how a test or a benchmark puts a SQLite fixture on PostgreSQL."""
+    import io
+
+    from carmcheck.store.registry import Registry
+
+    buf = io.StringIO()
+    with Registry.open(src, readonly=True) as reg:
+        reg.export_records(buf)
+    with Registry.open(dst) as reg:
+        reg.import_records(buf.getvalue().splitlines())
+    return dst
+
 # ---------------------------------------------------------------------------------------------
 # PostgreSQL: one server for the whole run, one schema per test module
 # ---------------------------------------------------------------------------------------------

@@ -22,6 +22,7 @@ from pydantic import BaseModel
 
 sys.path.insert(0, str(Path(__file__).parent))
 from registry_fixtures import any_db, pg_schemas, pg_url, _pg_module_url  # noqa: E402,F401
+from registry_helpers import PH, add_cal, sha, view_result  # noqa: E402
 
 from carmcheck.store.registry import (  # noqa: E402
     PatientDataError,
@@ -29,27 +30,6 @@ from carmcheck.store.registry import (  # noqa: E402
     RegistryError,
     assert_no_patient_keys,
 )
-
-PH = {"phantom_name": "carmcheck-default", "phantom_sha256": "ab" * 32}
-
-
-def sha(text: str) -> str:
-    return hashlib.sha256(text.encode()).hexdigest()
-
-
-def view_result(f: float = 4800.0, cx: float = 512.0, cy: float = 510.0) -> dict:
-    return {"f_px": f, "cx_px": cx, "cy_px": cy, "f_mm": f * 0.21,
-            "std": {"f_px": 2.0, "cx_px": 1.5, "cy_px": 1.4}, "rms_px": 0.25, "images": 2,
-            "dropped": []}
-
-
-def add_cal(reg: Registry, serial: str = "E0284", view: str = "AP", *, key: str = "a",
-            no_baseline: bool = False, created_at=None, **res) -> int:
-    ids = [reg.add_acquisition(serial, f"/x/{key}{i}.dcm", sha(f"{serial}{view}{key}{i}"),
-                               view=view)[0] for i in range(2)]
-    return reg.add_calibration(serial, view, view_result(**res), acquisition_ids=ids,
-                               no_baseline=no_baseline, created_at=created_at, **PH)
-
 
 @pytest.fixture
 def db(any_db):

@@ -10,7 +10,6 @@ kills than the default.
 from __future__ import annotations
 
 import datetime as dt
-import io
 import json
 import os
 import subprocess
@@ -24,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 import fleet_fixture as ff  # noqa: E402
 from registry_helpers import (  # noqa: E402
     command_consistency_problems,
+    copy_records,
     kill_cli_at_random_moments,
     worker_command,
 )
@@ -112,13 +112,7 @@ def base_db(request, base: Path, tmp_path: Path) -> str:
     db = ff.copy_registry(base, tmp_path / "reg")
     if request.param == "sqlite":
         return str(db)
-    url = request.getfixturevalue("pg_schemas").fresh()
-    buf = io.StringIO()
-    with Registry.open(db, readonly=True) as reg:
-        reg.export_records(buf)
-    with Registry.open(url) as reg:
-        reg.import_records(buf.getvalue().splitlines())
-    return url
+    return copy_records(db, request.getfixturevalue("pg_schemas").fresh())
 
 
 def test_eight_commands_at_once(base_db: str, tmp_path: Path) -> None:

@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 sys.path.insert(0, str(Path(__file__).parent))
 import fleet_fixture as ff  # noqa: E402
 from registry_fixtures import _pg_module_url, any_db, pg_schemas, pg_url  # noqa: E402,F401
-from registry_helpers import make_legacy_registry  # noqa: E402
+from registry_helpers import copy_records, make_legacy_registry  # noqa: E402
 
 from carmcheck.cli import app  # noqa: E402
 from carmcheck.store.registry import SCHEMA_VERSION, Registry  # noqa: E402
@@ -39,11 +39,7 @@ def db(any_db, studied):
     """The studied fleet registry (E0284 and E1272) on the backend of the test."""
     if isinstance(any_db, Path):
         return ff.copy_registry(studied.parent, any_db.parent)
-    res = _run("registry", "export", "--db", studied, "-")
-    assert res.exit_code == 0, res.output
-    with Registry.open(any_db) as reg:
-        reg.import_records(res.stdout.splitlines())
-    return any_db
+    return copy_records(studied, any_db)
 
 
 def _shown(db) -> str:

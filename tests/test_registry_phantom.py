@@ -24,6 +24,7 @@ from typer.testing import CliRunner
 sys.path.insert(0, str(Path(__file__).parent))
 import fleet_fixture as ff  # noqa: E402
 from registry_fixtures import _pg_module_url, any_db, pg_schemas, pg_url  # noqa: E402,F401
+from registry_helpers import copy_records  # noqa: E402
 
 from carmcheck.cli import app  # noqa: E402
 from carmcheck.geometry import projection  # noqa: E402
@@ -119,11 +120,7 @@ def site(calibrated, any_db, tmp_path: Path, ingested):
     if isinstance(any_db, Path):
         db = ff.copy_registry(calibrated["db"].parent, any_db.parent)
     else:
-        res = _run("registry", "export", "--db", calibrated["db"], "-")
-        assert res.exit_code == 0, res.output
-        with Registry.open(any_db) as reg:
-            reg.import_records(res.stdout.splitlines())
-        db = any_db
+        db = copy_records(calibrated["db"], any_db)
     return {**calibrated, "db": db, "tmp": tmp_path}
 
 

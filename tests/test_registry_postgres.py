@@ -9,7 +9,6 @@ CARMCHECK_TEST_POSTGRES_RESTART, the command that restarts that server (.ci/post
 from __future__ import annotations
 
 import datetime as dt
-import io
 import json
 import logging
 import os
@@ -37,6 +36,7 @@ from registry_helpers import (  # noqa: E402
     PG_RESTART_ENV,
     TX_MARK,
     command_consistency_problems,
+    copy_records,
     pg_connect,
     postgres_base_url,
     worker_command,
@@ -248,13 +248,8 @@ def test_schema_2_is_read_as_it_is_then_upgraded(pg_schemas) -> None:
 
 def _studied_postgres(tmp_path_factory, url: str) -> str:
     """The studied fleet registry (SQLite, tests/fleet_fixture.py) moved into ``url``."""
-    src = ff.cached_studied_registry(tmp_path_factory, trials=5) / "registry.sqlite"
-    buf = io.StringIO()
-    with Registry.open(src, readonly=True) as reg:
-        reg.export_records(buf)
-    with Registry.open(url) as reg:
-        reg.import_records(buf.getvalue().splitlines())
-    return url
+    return copy_records(ff.cached_studied_registry(tmp_path_factory, trials=5)
+                        / "registry.sqlite", url)
 
 
 def test_server_restart_fails_the_commands_in_flight_cleanly(pg_schemas, tmp_path: Path,
@@ -326,3 +321,19 @@ def test_server_restart_fails_the_commands_in_flight_cleanly(pg_schemas, tmp_pat
                                         *map(str, pairs[0])), capture_output=True, text=True,
                          timeout=120)
     assert res.returncode == 0, res.stderr
+
+
+def test_a_registry_open_across_a_restart_connects_again(pg_url: str) -> None:
+    """Between two uses (perturb computing, say) nothing is in flight: it waits for the server."""
+    restart = os.environ.get(PG_RESTART_ENV, "").strip()
+    if not restart:
+        pytest.skip(f"set {PG_RESTART_ENV} to the command that restarts the test server")
+    with Registry.open(pg_url) as reg:
+        reg.upsert_device(SERIAL)
+        subprocess.run(shlex.split(restart), check=True, stdout=subprocess.DEVNULL,
+                       stderr=subprocess.DEVNULL, timeout=120)
+        assert [d.serial for d in reg.devices()] == [SERIAL]  # a read of its own, read again
+        subprocess.run(shlex.split(restart), check=True, stdout=subprocess.DEVNULL,
+                       stderr=subprocess.DEVNULL, timeout=120)
+        sid = reg.add_study(SERIAL, {"n": 1}, verdict="PASS", bound_focal_px=1.0, criteria={})
+        assert reg.study(sid).result == {"n": 1}

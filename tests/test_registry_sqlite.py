@@ -5,7 +5,6 @@ used, run as user nobody)."""
 
 from __future__ import annotations
 
-import hashlib
 import os
 import sqlite3
 import sys
@@ -14,7 +13,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from registry_helpers import HEAD_TABLES, make_legacy_registry  # noqa: E402
+from registry_helpers import HEAD_TABLES, add_cal, make_legacy_registry, sha  # noqa: E402
 
 from carmcheck.store.registry import (  # noqa: E402
     SCHEMA_VERSION,
@@ -23,27 +22,6 @@ from carmcheck.store.registry import (  # noqa: E402
     resolve_db_path,
     resolve_location,
 )
-
-PH = {"phantom_name": "carmcheck-default", "phantom_sha256": "ab" * 32}
-
-
-def sha(text: str) -> str:
-    return hashlib.sha256(text.encode()).hexdigest()
-
-
-def view_result(f: float = 4800.0, cx: float = 512.0, cy: float = 510.0) -> dict:
-    return {"f_px": f, "cx_px": cx, "cy_px": cy, "f_mm": f * 0.21,
-            "std": {"f_px": 2.0, "cx_px": 1.5, "cy_px": 1.4}, "rms_px": 0.25, "images": 2,
-            "dropped": []}
-
-
-def add_cal(reg: Registry, serial: str = "E0284", view: str = "AP", *, key: str = "a",
-            no_baseline: bool = False, created_at=None, **res) -> int:
-    ids = [reg.add_acquisition(serial, f"/x/{key}{i}.dcm", sha(f"{serial}{view}{key}{i}"),
-                               view=view)[0] for i in range(2)]
-    return reg.add_calibration(serial, view, view_result(**res), acquisition_ids=ids,
-                               no_baseline=no_baseline, created_at=created_at, **PH)
-
 
 @pytest.fixture
 def db(tmp_path: Path) -> Path:

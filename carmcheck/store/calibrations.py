@@ -143,8 +143,7 @@ class CalibrationsAPI:
                 created_at=self._stamp(created_at), result=payload,
             ))
             cal_id = int(res_ins.inserted_primary_key[0])
-            self._x(cal_acq_t.insert(),
-                    [{"calibration_id": cal_id, "acquisition_id": a} for a in acq_ids])
+            self._insert_links(cal_acq_t, "calibration_id", cal_id, "acquisition_id", acq_ids)
         return cal_id
 
     def calibration(self, calibration_id: int) -> CalibrationRecord | None:

@@ -24,7 +24,7 @@ from sqlalchemy.pool import NullPool
 
 from carmcheck.store.location import Location
 
-__all__ = ["BUSY_TIMEOUT_S", "BUSY_RETRIES", "sqlite_engine", "postgres_engine", "driver_message",
+__all__ = ["BUSY_TIMEOUT_S", "BUSY_RETRIES", "RECONNECT_S", "sqlite_engine", "postgres_engine", "driver_message",
            "is_busy", "is_disconnect", "WRITE_LOCK_SQL"]
 
 #: how long a writer waits for another one before giving up (SQLite's busy handler, PostgreSQL's
@@ -32,6 +32,9 @@ __all__ = ["BUSY_TIMEOUT_S", "BUSY_RETRIES", "sqlite_engine", "postgres_engine",
 BUSY_TIMEOUT_S = 30.0
 #: then this many further attempts with exponential backoff
 BUSY_RETRIES = 5
+#: how long a command that lost its server between two uses of the registry (a restart) tries
+#: to connect again before it gives up
+RECONNECT_S = 20.0
 #: the writers' lock on PostgreSQL: 0x43415243 ("CARC") and the schema
 WRITE_LOCK_SQL = "SELECT pg_advisory_xact_lock(1128354371, hashtext(current_schema()))"
 CONNECT_TIMEOUT_S = 10

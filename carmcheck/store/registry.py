@@ -46,20 +46,8 @@ from carmcheck.store.location import (
 )
 from carmcheck.store.migrate import MIGRATIONS, SCHEMA_VERSION
 from carmcheck.store.privacy import PatientDataError, assert_no_patient_keys
-from carmcheck.store.records import (
-    AcquisitionRecord,
-    CalibrationChange,
-    CalibrationRecord,
-    CheckRecord,
-    DeviceRecord,
-    History,
-    HistoryCalibration,
-    HistoryCheck,
-    HistoryPromotion,
-    HistoryStudy,
-    PromotionRecord,
-    StudyRecord,
-)
+from carmcheck.store import records
+from carmcheck.store.records import *  # noqa: F403 - the record models are part of this API
 from carmcheck.store.acquisitions import AcquisitionsAPI
 from carmcheck.store.calibrations import CalibrationsAPI
 from carmcheck.store.exchange import ExchangeAPI
@@ -78,18 +66,7 @@ __all__ = [
     "RegistryError",
     "PatientDataError",
     "Location",
-    "DeviceRecord",
-    "AcquisitionRecord",
-    "CalibrationRecord",
-    "PromotionRecord",
-    "StudyRecord",
-    "CheckRecord",
-    "CalibrationChange",
-    "HistoryCalibration",
-    "HistoryPromotion",
-    "HistoryStudy",
-    "HistoryCheck",
-    "History",
+    *records.__all__,
     "resolve_location",
     "resolve_db_path",
     "default_db_path",

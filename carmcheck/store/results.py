@@ -71,9 +71,7 @@ class ResultsAPI:
                 result=payload,
             ))
             study_id = int(res.inserted_primary_key[0])
-            if cal_ids:
-                self._x(stu_cal_t.insert(),
-                        [{"study_id": study_id, "calibration_id": c} for c in cal_ids])
+            self._insert_links(stu_cal_t, "study_id", study_id, "calibration_id", cal_ids)
         return study_id
 
     def study(self, study_id: int) -> StudyRecord | None:
@@ -164,12 +162,8 @@ class ResultsAPI:
                 result=payload,
             ))
             check_id = int(res.inserted_primary_key[0])
-            if acq_ids:
-                self._x(chk_acq_t.insert(),
-                        [{"check_id": check_id, "acquisition_id": a} for a in acq_ids])
-            if cal_ids:
-                self._x(chk_cal_t.insert(),
-                        [{"check_id": check_id, "calibration_id": c} for c in cal_ids])
+            self._insert_links(chk_acq_t, "check_id", check_id, "acquisition_id", acq_ids)
+            self._insert_links(chk_cal_t, "check_id", check_id, "calibration_id", cal_ids)
         return check_id
 
     def check(self, check_id: int) -> CheckRecord | None:

@@ -312,15 +312,21 @@ class RegistrySession:
                 raise
             return tx
 
-        try:
-            return self._retry_busy(begin, what="write lock")
-        except sa.exc.DBAPIError as exc:
-            if not is_disconnect(exc):
-                raise
-            # the server restarted since the last use: nothing is in flight, connect again once
-            with contextlib.suppress(sa.exc.DBAPIError):
-                conn.rollback()
-            return self._retry_busy(begin, what="write lock")
+        return self._reconnecting(lambda: self._retry_busy(begin, what="write lock"))
+
+    def _reconnecting(self, fn: Any) -> Any:
+        """Run ``fn`` (which starts from no transaction); when the server went away since the
+        last use (a restart, say), connect again and retry for up to ``RECONNECT_S``: nothing of
+        this command is in flight, so it can wait for the server rather than fail."""
+        deadline = time.monotonic() + engine.RECONNECT_S
+        while True:
+            try:
+                return fn()
+            except sa.exc.DBAPIError as exc:
+                if not is_disconnect(exc) or time.monotonic() > deadline:
+                    raise
+                _rollback(self._conn)  # a broken connection is replaced on its next use
+                time.sleep(0.25)
 
     @contextlib.contextmanager
     def transaction(self) -> Iterator[Any]:
@@ -465,19 +471,22 @@ class RegistrySession:
         self._check_process()
         if isinstance(stmt, str):
             stmt = sa.text(stmt)
-        for attempt in (0, 1):
-            try:
-                rows = self._conn.execute(stmt).mappings().all()
-                break
-            except sa.exc.DBAPIError as exc:
-                if self._depth:
-                    raise  # transaction() reports it
-                _rollback(self._conn)
-                if attempt == 0 and is_disconnect(exc) and not self._read_depth:
-                    continue  # the server restarted between two reads: read again
-                raise RegistryError(
-                    f"cannot read registry {self.location.display}: "
-                    f"{driver_message(exc, self.location)}") from exc
+
+        def read() -> list[Any]:
+            return self._conn.execute(stmt).mappings().all()
+
+        try:
+            if self._depth or self._read_depth:
+                rows = read()  # inside a transaction: a lost connection ends it
+            else:
+                rows = self._reconnecting(read)  # a read of its own is read again
+        except sa.exc.DBAPIError as exc:
+            if self._depth:
+                raise  # transaction() reports it
+            _rollback(self._conn)
+            raise RegistryError(
+                f"cannot read registry {self.location.display}: "
+                f"{driver_message(exc, self.location)}") from exc
         if not self._read_depth and not self._depth:
             self._end_read()
         return rows
@@ -497,6 +506,12 @@ class RegistrySession:
             for r in rows:
                 out[int(r[key])].append(int(r[other]))
         return out
+
+    def _insert_links(self, table: Any, key: str, value: int, other: str,
+                      ids: list[int]) -> None:
+        """The rows of a link table joining ``key = value`` to each of ``ids``."""
+        if ids:
+            self._x(table.insert(), [{key: value, other: i} for i in ids])
 
     def _require_ids(self, table: Any, ids: list[int], what: str) -> None:
         """Every id is a row of ``table`` (checked before anything is written)."""
