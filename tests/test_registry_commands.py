@@ -101,6 +101,16 @@ def test_promote_a_no_baseline_calibration(db, tmp_path: Path, monkeypatch) -> N
     res = _run("history", SERIAL, "--db", db)
     assert "Baseline promotions (carmcheck registry promote)" in res.stdout
     assert "service 2026-11" in res.stdout
+    # a check compares against the promoted baseline, and says the study was made on another
+    ap, lat = ff.write_pair(tmp_path / "chk", SERIAL, when=dt.datetime(2026, 12, 1, 9), seed=71)
+    res = _run("check", "--db", db, "--json", ap, lat)
+    assert res.exit_code in (0, 1), res.output
+    doc = json.loads(res.stdout)
+    with Registry.open(db, readonly=True) as reg:
+        study = reg.latest_study(SERIAL).id
+        assert reg.checks(SERIAL)[-1].calibration_ids == sorted(new.values())
+    assert (f"the tolerance study {study} predates the current baseline; rerun carmcheck "
+            f"perturb --serial {SERIAL}") in doc["notes"]
     res = _run("registry", "promote", new["AP"], "--db", db, "--json")
     assert res.exit_code == 0
     assert json.loads(res.stdout) == [{"calibration_id": new["AP"], "promoted": False,

@@ -116,7 +116,9 @@ def check_pair(reg: Any, serial: str, acq: dict, *, phantom_file: Path | None,
     result = run_check(serial, obs["AP"], obs["LAT"], phantom, baseline_views(recs), bound,
                        criteria=CheckCriteria(max_rmse_mm=max_rmse_mm))
     base_at = max(r.created_at for r in recs.values())
-    if study.created_at < base_at:
+    # a promoted baseline may be older than the study and still not the one it was made on
+    if study.created_at < base_at or not {r.id for r in recs.values()} <= set(
+            study.calibration_ids):
         result = result.model_copy(update={"notes": result.notes + [
             f"the tolerance study {study.id} predates the current baseline; rerun carmcheck "
             f"perturb --serial {serial}"]})
