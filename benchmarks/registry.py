@@ -238,7 +238,7 @@ def eight_checks(db: object, pairs: list, *, restart: str | None = None,
     logs = Path(tempfile.mkdtemp(prefix="checks-"))
     files = [(open(logs / f"out{k}", "w+"), open(logs / f"err{k}", "w+"))  # noqa: SIM115
              for k in range(len(argvs))]
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), _children_cpu()
     procs = [subprocess.Popen(a, stdout=o, stderr=e, text=True)
              for a, (o, e) in zip(argvs, files)]
     restarted_at = None
@@ -266,6 +266,7 @@ def eight_checks(db: object, pairs: list, *, restart: str | None = None,
         o.close()
         e.close()
     shutil.rmtree(logs, ignore_errors=True)
+    cpu = _children_cpu() - cpu0
     ends_s = [ends.get(k, float("nan")) for k in range(len(procs))]
     codes = [p.returncode for p in procs]
     with Registry.open(db, readonly=True) as reg:
@@ -276,6 +277,7 @@ def eight_checks(db: object, pairs: list, *, restart: str | None = None,
                        if c not in (0, 1) and e.strip()})
     result = {
         "processes": len(procs), "exit_codes": codes, "wall_s": max(ends_s),
+        "cpu_per_process_s": cpu / len(procs),
         "per_process_s": ends_s, "restart_after_s": restarted_at,
         "checks_stored": counts["checks"] - before["checks"],
         "checks_reported_stored": sum(c in (0, 1) for c in codes),
@@ -352,7 +354,8 @@ def main() -> None:
                 report["checks"][name] = r
                 print(f"  {name}: 8 checks at once: exits {r['exit_codes']}, {r['wall_s']:.1f} s "
                       f"wall (per process {min(r['per_process_s']):.1f}-"
-                      f"{max(r['per_process_s']):.1f} s); checks stored {r['checks_stored']}, "
+                      f"{max(r['per_process_s']):.1f} s, CPU {r['cpu_per_process_s']:.2f} s "
+                      f"each); checks stored {r['checks_stored']}, "
                       f"acquisitions created {r['acquisitions_created']}, duplicate sha256 "
                       f"{r['duplicate_sha256']}, verify {r['verify'] or 'sound'}, half-written "
                       f"{r['half_written'] or 'none'}")
