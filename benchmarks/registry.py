@@ -3,7 +3,7 @@
 
 Run from the repository root with carmcheck installed, and a server for the PostgreSQL half::
 
-    eval "$(bash .ci/postgres start)"        # CARMCHECK_TEST_POSTGRES(_RESTART), a throw-away server
+    eval "$(bash .ci/postgres start)"     # CARMCHECK_TEST_POSTGRES(_RESTART): a throw-away server
     python benchmarks/registry.py [--runs 30] [--writers 8] [--json out.json]
     bash .ci/postgres stop
 
@@ -323,17 +323,17 @@ def main() -> None:
               f"{o['import']['cpu_s'] * 1e3:.0f} ms CPU, {o['import']['modules']} modules; "
               f"after the imports of check ({CHECK_IMPORTS}): +"
               f"{o['import_after_check_deps']['cpu_s'] * 1e3:.0f} ms CPU")
+        def said(flag: bool) -> str:
+            return "imported" if flag else "not imported"
+
         for name in backends:
-            b = o[name]
-            print(f"  {name}: create + migrate {b['create_and_migrate']['wall_s'] * 1e3:.0f} ms "
-                  f"({b['create_and_migrate']['cpu_s'] * 1e3:.0f} ms CPU, Alembic "
-                  f"{'imported' if b['create_and_migrate']['alembic_imported'] else 'not'}); "
-                  f"open existing in a new process "
-                  f"{b['open_existing_in_new_process']['wall_s'] * 1e3:.0f} ms "
-                  f"({b['open_existing_in_new_process']['cpu_s'] * 1e3:.0f} ms CPU, Alembic "
-                  f"{'imported' if b['open_existing_in_new_process']['alembic_imported'] else 'not imported'}"
-                  f", psycopg {'imported' if b['open_existing_in_new_process']['psycopg_imported'] else 'not imported'}); "
-                  f"again in-process {b['open_existing_in_process']['wall_s'] * 1e3:.1f} ms")
+            new, old = o[name]["create_and_migrate"], o[name]["open_existing_in_new_process"]
+            print(f"  {name}: create + migrate {new['wall_s'] * 1e3:.0f} ms "
+                  f"({new['cpu_s'] * 1e3:.0f} ms CPU, Alembic {said(new['alembic_imported'])}); "
+                  f"open existing in a new process {old['wall_s'] * 1e3:.0f} ms "
+                  f"({old['cpu_s'] * 1e3:.0f} ms CPU, Alembic {said(old['alembic_imported'])}, "
+                  f"psycopg {said(old['psycopg_imported'])}); again in-process "
+                  f"{o[name]['open_existing_in_process']['wall_s'] * 1e3:.1f} ms")
         report["transactions"] = tx = transactions(backends, args.runs)
         for name, r in tx.items():
             print(f"  {name}: calibrate+perturb+check transaction {_ms(r['batch_tx_s'])}; "

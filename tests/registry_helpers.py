@@ -1,4 +1,5 @@
-"""Helpers for the registry's crash and concurrency tests (issue 8 items 2 and 3).
+"""Helpers for the registry tests: workers, crash and consistency checks, fixtures' records,
+0.1.0's schema for upgrade tests, and the PostgreSQL server of the run.
 
 Run as a script, this is the *worker* a test starts in a subprocess (or, faster, in a child forked
 from the test process: :class:`Forked`):
@@ -8,13 +9,15 @@ from the test process: :class:`Forked`):
     python tests/registry_helpers.py same_file DB WORKER GO_FILE
     python tests/registry_helpers.py cli ARGS...           # carmcheck ARGS on fake images
 
-It prints ``ready`` once the registry is open, ``begin <batch>`` before each transaction and
-``committed <batch>`` after each commit returns, so the parent knows which results must be in the file after it kills the worker.
+The crash worker prints ``ready`` once the registry is open, ``begin <batch>`` before each
+transaction and ``committed <batch>`` after each commit returns, so the parent knows which
+results must be in the registry after it kills the worker.
 
-Imported, it offers what CLI-level versions of these tests reuse: :func:`kill_at_random_moments`
-(start any command, SIGKILL it at a seeded random moment, collect what it said it committed) and
-:func:`consistency_problems` (integrity, foreign keys and whole-or-nothing invariants, checked with
-plain sqlite3 so a registry bug cannot hide itself).
+Imported, it offers :func:`kill_at_random_moments` (start a worker, SIGKILL it at a seeded random
+moment, collect what it said it committed), :func:`consistency_problems` and
+:func:`command_consistency_problems` (integrity, foreign keys and whole-or-nothing invariants,
+checked with plain sqlite3 or psycopg so a registry bug cannot hide itself), and
+:class:`PgSchemas` (a schema per test module on the server of ``CARMCHECK_TEST_POSTGRES``).
 """
 
 from __future__ import annotations

@@ -142,7 +142,7 @@ def test_export_import_from_the_command_line(db, tmp_path: Path) -> None:
     out = tmp_path / "site.jsonl"
     res = _run("registry", "export", out, "--db", db)
     assert res.exit_code == 0, res.output
-    assert res.stderr.startswith(f"carmcheck registry export: ") and f"to {out}" in res.stderr
+    assert res.stderr.startswith("carmcheck registry export: ") and f"to {out}" in res.stderr
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".site")] == []
     res = _run("registry", "export", out, "--db", db)
     assert res.exit_code == 3 and res.stderr == (
@@ -151,7 +151,7 @@ def test_export_import_from_the_command_line(db, tmp_path: Path) -> None:
     target = tmp_path / "new" / "registry.sqlite"
     res = _run("registry", "import", out, "--db", target)
     assert res.exit_code == 0, res.output
-    assert res.stdout.startswith(f"imported ") and f"into {target}: 2 devices," in res.stdout
+    assert res.stdout.startswith("imported ") and f"into {target}: 2 devices," in res.stdout
     res = _run("registry", "import", out, "--db", target)
     assert res.exit_code == 3 and "already holds records" in res.stderr
     res = _run("registry", "import", tmp_path / "absent.jsonl", "--db", target)

@@ -3,8 +3,8 @@ and leaves no half-written result; the registry still opens. On both backends: f
 the client dies mid-transaction and the server must roll it back.
 
 The worker (tests/registry_helpers.py, in a child forked from the test process) writes a
-calibrate + perturb + check worth of rows per transaction in a loop. Set CARMCHECK_CRASH_KILLS to kill more often than the default (e.g. 200
-for a thorough run; PostgreSQL gets half as many).
+calibrate + perturb + check worth of rows per transaction in a loop. Set CARMCHECK_CRASH_KILLS
+to kill more often than the default (e.g. 200 for a thorough run; PostgreSQL gets half as many).
 """
 
 from __future__ import annotations

@@ -192,7 +192,8 @@ def export_command(
 
     to_stdout = str(file) == "-"
     if not to_stdout and file.exists() and not force:
-        raise InputError(f"{file} exists", hint="choose another FILE, or pass --force to replace it")
+        raise InputError(f"{file} exists",
+                         hint="choose another FILE, or pass --force to replace it")
     if not to_stdout and not (file.parent if str(file.parent) else Path(".")).is_dir():
         raise InputError(f"the directory of {file} does not exist", hint="choose another FILE")
     with Registry.open(db, readonly=True) as reg:
@@ -236,7 +237,8 @@ def import_command(
     try:
         fh = file.open(encoding="utf-8")
     except OSError as exc:
-        raise InputError(f"cannot read {file}: {exc.strerror or exc}", hint="check the path") from exc
+        raise InputError(f"cannot read {file}: {exc.strerror or exc}",
+                         hint="check the path") from exc
     with fh, Registry.open(db) as reg:
         try:
             counts = reg.import_records(fh, source=str(file))

@@ -24,8 +24,8 @@ from sqlalchemy.pool import NullPool
 
 from carmcheck.store.location import Location
 
-__all__ = ["BUSY_TIMEOUT_S", "BUSY_RETRIES", "RECONNECT_S", "sqlite_engine", "postgres_engine", "driver_message",
-           "is_busy", "is_disconnect", "WRITE_LOCK_SQL"]
+__all__ = ["BUSY_TIMEOUT_S", "BUSY_RETRIES", "RECONNECT_S", "WRITE_LOCK_SQL", "sqlite_engine",
+           "postgres_engine", "driver_message", "is_busy", "is_disconnect"]
 
 #: how long a writer waits for another one before giving up (SQLite's busy handler, PostgreSQL's
 #: lock_timeout on the advisory lock)

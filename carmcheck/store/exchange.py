@@ -94,8 +94,9 @@ class ExchangeAPI:
                 try:
                     doc = json.loads(line)
                 except ValueError as exc:
-                    raise RegistryError(f"{where} is not JSON ({exc})",
-                                        hint="give a file written by 'carmcheck registry export'")
+                    raise RegistryError(
+                        f"{where} is not JSON ({exc})",
+                        hint="give a file written by 'carmcheck registry export'") from None
                 if header is None:
                     header = _check_header(doc, where)
                     continue

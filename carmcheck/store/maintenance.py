@@ -68,14 +68,13 @@ class MaintenanceAPI:
             problems += [f"calibration {r['id']} has no acquisitions" for r in self._q(
                 sa.select(cal_t.c.id).where(cal_t.c.id.not_in(
                     sa.select(cal_acq_t.c.calibration_id))))]
-            problems += [
-                f"promotion {r['id']} names calibration {r['calibration_id']} of another serial "
-                "or view"
-                for r in ([] if not self._has(pro_t.name) else self._q(sa.select(pro_t.c.id, pro_t.c.calibration_id)
-                                 .join(cal_t, cal_t.c.id == pro_t.c.calibration_id)
-                                 .where(sa.or_(cal_t.c.serial != pro_t.c.serial,
-                                               cal_t.c.view != pro_t.c.view))))
-            ]
+            if self._has(pro_t.name):
+                mismatched = (sa.select(pro_t.c.id, pro_t.c.calibration_id)
+                              .join(cal_t, cal_t.c.id == pro_t.c.calibration_id)
+                              .where(sa.or_(cal_t.c.serial != pro_t.c.serial,
+                                            cal_t.c.view != pro_t.c.view)))
+                problems += [f"promotion {r['id']} names calibration {r['calibration_id']} of "
+                             "another serial or view" for r in self._q(mismatched)]
             problems += self._payload_problems()
             return problems
 
