@@ -571,25 +571,26 @@ def release_together(go: Path, workers: int, *, procs=(), timeout_s: float = 120
 
 
 def batch_seconds(db, *, runs: int = 3) -> float:
-    """How long one :func:`write_batch` (with the crash worker's pauses) takes here and now, in a
-    throw-away copy of the kind of registry ``db`` is."""
+    """How long the first :func:`write_batch` (with the crash worker's pauses) of a new
+    connection takes here and now, as a killed worker's first batch does (a new PostgreSQL
+    session warms its caches on it), in a throw-away copy of the kind of registry ``db`` is."""
     import tempfile
 
     from carmcheck.store.registry import Registry
 
+    times = []
     with tempfile.TemporaryDirectory() as tmp:
         target = Path(tmp) / "timing.sqlite" if isinstance(db, Path) else db
         rng = random.Random(0)
-        with Registry.open(target) as reg:
-            times = []
-            for i in range(runs):
+        for i in range(runs):
+            with Registry.open(target) as reg:
                 t = time.perf_counter()
                 write_batch(reg, f"timing{i}", rng, pause_s=0.004)
                 times.append(time.perf_counter() - t)
-            if not isinstance(db, Path):  # leave the PostgreSQL schema empty again
-                with reg.transaction():
-                    for table in DELETE_ORDER:
-                        reg._conn.exec_driver_sql(f"DELETE FROM {table}")
+        if not isinstance(db, Path):  # leave the PostgreSQL schema empty again
+            with Registry.open(target) as reg, reg.transaction():
+                for table in DELETE_ORDER:
+                    reg._conn.exec_driver_sql(f"DELETE FROM {table}")
     return sorted(times)[len(times) // 2]
 
 

@@ -44,10 +44,10 @@ def test_sigkill_at_random_moments_leaves_whole_results(new_db) -> None:
     db = new_db(0)
     sqlite = isinstance(db, Path)
     kills = KILLS if sqlite else max(8, KILLS // 2)
-    # the kills come within about two batches of the start, however fast the machine is now
+    # the kills come within about three batches of the start, however fast the machine is now
     runs = kill_at_random_moments(
         lambda i: Forked("crash", db, 1000 + i), db, kills=kills, seed=20261213,
-        max_delay_s=2.0 * batch_seconds(db),
+        max_delay_s=3.0 * batch_seconds(db),
     )
     committed = [b for r in runs for b in r["committed"]]
     # every run was really killed, by us, and said nothing on stderr before
