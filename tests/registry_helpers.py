@@ -54,8 +54,10 @@ class Forked:
     parent opened (a server connection, a SQLite file) is finalised in it.
     """
 
-    def __init__(self, mode: str, *args: object) -> None:
+    def __init__(self, mode: str, *args: object, env: dict | None = None) -> None:
         import traceback
+
+        self.argv = [mode, *map(str, args)]
 
         out_r, out_w = os.pipe()
         err_r, err_w = os.pipe()
@@ -69,6 +71,7 @@ class Forked:
                 os.dup2(err_w, 2)
                 sys.stdout = open(1, "w", buffering=1, closefd=False)  # noqa: SIM115
                 sys.stderr = open(2, "w", buffering=1, closefd=False)  # noqa: SIM115
+                os.environ.update(env or {})
                 _run_mode(mode, [str(a) for a in args])
             except SystemExit as exc:
                 code = exc.code if isinstance(exc.code, int) else 1
@@ -654,23 +657,23 @@ COMMIT_MARK = "carmcheck-test: committed"
 
 
 def kill_cli_at_random_moments(
-    argv_for_run, *, runs: int, seed: int, max_start_delay_s: float = 2.5,
+    args_for_run, *, runs: int, seed: int, max_start_delay_s: float = 0.5,
     max_tx_delay_s: float = 0.1, env: dict | None = None, timeout_s: float = 120.0,
 ) -> list[dict]:
-    """SIGKILL ``cli``-mode runs (see :func:`_cli`): even runs at uniform(0, max_tx_delay_s)
-    after their transaction began, odd runs at uniform(0, max_start_delay_s) after start.
+    """SIGKILL ``carmcheck ARGS`` runs (``cli`` mode, :func:`_cli`, forked: :class:`Forked`):
+    even runs at uniform(0, max_tx_delay_s) after their transaction began, odd runs at
+    uniform(0, max_start_delay_s) after start.
 
-    Returns per run: ``argv``, ``delay_s``, ``at_transaction``, ``began`` / ``committed`` (the
-    markers seen), ``returncode``, ``stdout``, ``stderr``.
+    Returns per run: ``argv`` (the carmcheck arguments), ``delay_s``, ``at_transaction``,
+    ``began`` / ``committed`` (the markers seen), ``returncode``, ``stdout``, ``stderr``.
     """
     rng = random.Random(seed)
     out_runs = []
     for i in range(runs):
-        argv = argv_for_run(i)
+        argv = [str(a) for a in args_for_run(i)]
         at_tx = i % 2 == 0
         delay = rng.uniform(0, max_tx_delay_s if at_tx else max_start_delay_s)
-        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                env=env)
+        proc = Forked("cli", *argv, env=env)
         seen: list[str] = []
         try:
             if at_tx:

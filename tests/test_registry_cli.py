@@ -22,6 +22,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 import fleet_fixture as ff  # noqa: E402
 from registry_helpers import (  # noqa: E402
+    Forked,
     command_consistency_problems,
     copy_records,
     kill_cli_at_random_moments,
@@ -78,9 +79,8 @@ def test_commands_killed_at_random_moments(base: Path, tmp_path: Path) -> None:
                    "--trials", "5"],
         lambda i: ["calibrate", "--db", str(db), *map(str, cal_files)],
     ]
-    env = dict(os.environ, CARMCHECK_TEST_TX_PAUSE_S="0.03")
     runs = kill_cli_at_random_moments(
-        lambda i: worker_command("cli", *commands[i % 3](i)), runs=RUNS, seed=88, env=env,
+        lambda i: commands[i % 3](i), runs=RUNS, seed=88, env={"CARMCHECK_TEST_TX_PAUSE_S": "0.03"},
     )
     for r in runs:  # killed, or finished cleanly before the kill: never a traceback
         assert r["returncode"] in (-9, 0), r["stderr"][-2000:]
@@ -92,7 +92,7 @@ def test_commands_killed_at_random_moments(base: Path, tmp_path: Path) -> None:
     after = _counts(db)
     table = {"check": "checks", "perturb": "studies", "calibrate": "calibrations"}
     for kind, name in table.items():
-        mine = [r for r in runs if r["argv"][3] == kind]
+        mine = [r for r in runs if r["argv"][0] == kind]
         rows = after[name] - before[name]
         per = 2 if kind == "calibrate" else 1  # a calibrate stores AP and LAT
         committed = sum(r["committed"] or r["returncode"] == 0 for r in mine)
@@ -101,7 +101,7 @@ def test_commands_killed_at_random_moments(base: Path, tmp_path: Path) -> None:
     with Registry.open(db) as reg:  # still opens for writing, and is sound
         assert reg.verify() == []
     res = subprocess.run(worker_command("cli", "history", SERIAL, "--db", str(db), "--json"),
-                         capture_output=True, text=True, timeout=60)
+                         capture_output=True, text=True, timeout=60)  # a fresh interpreter
     assert res.returncode == 0, res.stderr
     assert len(json.loads(res.stdout)["checks"]) == after["checks"]
 
@@ -127,10 +127,9 @@ def test_eight_commands_at_once(base_db: str, tmp_path: Path) -> None:
     argvs += [["perturb", "--json", "--db", str(db), "--serial", SERIAL, "--focal", "500",
                "--trials", "5", "--seed", str(s)] for s in range(n // 2)]
     # each write holds the lock a little longer than it would, so that the eight collide
-    env = dict(os.environ, CARMCHECK_TEST_TX_PAUSE_S="0.05")
+    env = {"CARMCHECK_TEST_TX_PAUSE_S": "0.05"}
     t0 = time.perf_counter()
-    procs = [subprocess.Popen(worker_command("cli", *a), stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True, env=env) for a in argvs]
+    procs = [Forked("cli", *a, env=env) for a in argvs]
     outs = [p.communicate(timeout=300) for p in procs]
     elapsed = time.perf_counter() - t0
     for p, (out, err) in zip(procs, outs):

@@ -35,11 +35,11 @@ from registry_helpers import (  # noqa: E402
     COMMIT_MARK,
     PG_RESTART_ENV,
     TX_MARK,
+    Forked,
     command_consistency_problems,
     copy_records,
     pg_connect,
     postgres_base_url,
-    worker_command,
 )
 
 from carmcheck.store.location import resolve_location  # noqa: E402
@@ -265,11 +265,8 @@ def test_server_restart_fails_the_commands_in_flight_cleanly(pg_schemas, tmp_pat
     # transaction pauses, so that the restart finds some inside, some queued on the lock
     pairs = [ff.write_pair(tmp_path / f"p{i}", SERIAL, when=dt.datetime(2026, 6, 1, 9)
                            + dt.timedelta(days=i), seed=300 + 10 * i) for i in range(4)]
-    env = dict(os.environ, CARMCHECK_TEST_TX_PAUSE_S="0.2")
-    procs = [subprocess.Popen(worker_command("cli", "check", "--json", "--db", url,
-                                             *map(str, p)),
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-             for p in pairs]
+    env = {"CARMCHECK_TEST_TX_PAUSE_S": "0.2"}
+    procs = [Forked("cli", "check", "--json", "--db", url, *p, env=env) for p in pairs]
     lines: list[list[str]] = [[] for _ in procs]
 
     def read(k: int) -> None:
@@ -290,7 +287,10 @@ def test_server_restart_fails_the_commands_in_flight_cleanly(pg_schemas, tmp_pat
         pytest.fail("the checks never got going: " + repr(lines))
     subprocess.run(shlex.split(restart), check=True, stdout=subprocess.DEVNULL,
                    stderr=subprocess.DEVNULL, timeout=120)
-    outs = [p.communicate(timeout=180)[0] for p in procs]
+    outs = []
+    for p in procs:  # stderr is read by the threads; a check's JSON fits in the pipe
+        p.wait(timeout=180)
+        outs.append(p.stdout.read())
     for t in readers:
         t.join(timeout=10)
     codes = [p.returncode for p in procs]
@@ -317,10 +317,9 @@ def test_server_restart_fails_the_commands_in_flight_cleanly(pg_schemas, tmp_pat
         assert codes.count(0) <= new <= stored
         assert reg.verify() == []
     # and the registry works again
-    res = subprocess.run(worker_command("cli", "check", "--json", "--db", url,
-                                        *map(str, pairs[0])), capture_output=True, text=True,
-                         timeout=120)
-    assert res.returncode == 0, res.stderr
+    again = Forked("cli", "check", "--json", "--db", url, *pairs[0])
+    _, err = again.communicate(timeout=120)
+    assert again.returncode == 0, err
 
 
 def test_a_registry_open_across_a_restart_connects_again(pg_url: str) -> None:
