@@ -1,7 +1,7 @@
 """pytest fixtures of the registry tests: a registry on either backend.
 
-``any_db`` is a registry that does not exist yet, once as a SQLite file and once as a PostgreSQL
-schema on the server of ``CARMCHECK_TEST_POSTGRES`` (tests/registry_helpers.py). Without that
+``any_db`` is an empty registry at the current schema, once as a SQLite file and once as a
+PostgreSQL schema on the server of ``CARMCHECK_TEST_POSTGRES`` (tests/registry_helpers.py). Without that
 variable the PostgreSQL cases are not generated (:data:`BACKENDS` is SQLite alone) and
 tests/test_registry_postgres.py, skipped as a whole, says in one line how to run them. A module's
 PostgreSQL cases share one schema, emptied before each test (``pg_url``); ``pg_schemas.fresh()``
@@ -42,9 +42,26 @@ def pg_url(pg_schemas, _pg_module_url) -> str:
     return pg_schemas.reset(_pg_module_url)
 
 
+@pytest.fixture(scope="module")
+def _sqlite_template(tmp_path_factory) -> Path:
+    """An empty registry at the current schema, made once per module (creating and migrating
+    one costs about as much as a small test)."""
+    from carmcheck.store.registry import Registry
+
+    path = tmp_path_factory.mktemp("template") / "registry.sqlite"
+    Registry.open(path).close()
+    return path
+
+
 @pytest.fixture(params=BACKENDS)
 def any_db(request, tmp_path):
-    """A registry that does not exist yet: a SQLite file path, or a PostgreSQL URL."""
+    """An empty registry at the current schema: a SQLite file path (a copy of the module's
+    template), or a PostgreSQL URL (the module's schema, emptied)."""
     if request.param == "sqlite":
-        return tmp_path / "reg" / "registry.sqlite"
+        import shutil
+
+        path = tmp_path / "reg" / "registry.sqlite"
+        path.parent.mkdir()
+        shutil.copy2(request.getfixturevalue("_sqlite_template"), path)
+        return path
     return request.getfixturevalue("pg_url")

@@ -21,7 +21,9 @@ import pytest
 from pydantic import BaseModel
 
 sys.path.insert(0, str(Path(__file__).parent))
-from registry_fixtures import any_db, pg_schemas, pg_url, _pg_module_url  # noqa: E402,F401
+from registry_fixtures import (  # noqa: E402,F401
+    _pg_module_url, _sqlite_template, any_db, pg_schemas, pg_url,
+)
 from registry_helpers import PH, add_cal, sha, view_result  # noqa: E402
 
 from carmcheck.store.registry import (  # noqa: E402

@@ -15,7 +15,9 @@ from typer.testing import CliRunner
 
 sys.path.insert(0, str(Path(__file__).parent))
 import fleet_fixture as ff  # noqa: E402
-from registry_fixtures import _pg_module_url, any_db, pg_schemas, pg_url  # noqa: E402,F401
+from registry_fixtures import (  # noqa: E402,F401
+    _pg_module_url, _sqlite_template, any_db, pg_schemas, pg_url,
+)
 from registry_helpers import copy_records, make_legacy_registry  # noqa: E402
 
 from carmcheck.cli import app  # noqa: E402

@@ -8,7 +8,9 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from registry_fixtures import _pg_module_url, any_db, pg_schemas, pg_url  # noqa: E402,F401
+from registry_fixtures import (  # noqa: E402,F401
+    _pg_module_url, _sqlite_template, any_db, pg_schemas, pg_url,
+)
 
 from carmcheck.store.registry import MIGRATIONS, SCHEMA_VERSION, Registry  # noqa: E402
 
