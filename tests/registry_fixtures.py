@@ -1,11 +1,11 @@
 """pytest fixtures of the registry tests: a registry on either backend.
 
 ``any_db`` is an empty registry at the current schema, once as a SQLite file and once as a
-PostgreSQL schema on the server of ``CARMCHECK_TEST_POSTGRES`` (tests/registry_helpers.py). Without that
-variable the PostgreSQL cases are not generated (:data:`BACKENDS` is SQLite alone) and
-tests/test_registry_postgres.py, skipped as a whole, says in one line how to run them. A module's
-PostgreSQL cases share one schema, emptied before each test (``pg_url``); ``pg_schemas.fresh()``
-gives a test its own.
+PostgreSQL schema on the server of ``CARMCHECK_TEST_POSTGRES`` (tests/registry_helpers.py).
+Without that variable the PostgreSQL cases are not generated (:data:`BACKENDS` is SQLite alone)
+and tests/test_registry_postgres.py, skipped as a whole, says in one line how to run them. A
+module's PostgreSQL cases share one schema, emptied before each test (``pg_url``);
+``pg_schemas.fresh()`` gives a test its own.
 """
 
 from __future__ import annotations
