@@ -200,12 +200,15 @@ def calibrate_command(
 
     from carmcheck.geometry.calibrate import calibrate_view
     from carmcheck.cli.output import notice, progress
-    from carmcheck.cli.qa_records import read_phantom
     from carmcheck.qa.ingest import ingest_image
+    from carmcheck.cli.phantom import load_phantom_file
+    from carmcheck.qa.records import phantom_file_text
     from carmcheck.store.registry import Registry
 
-    # the phantom file's text is stored with the calibrations: later commands use it
-    phantom, phantom_text, phantom_format = read_phantom(phantom_file)
+    # a coplanar phantom is handled below: several tilted images per view, or a refusal
+    phantom = load_phantom_file(phantom_file, notices=False)
+    # the file's text is stored with the calibrations: later commands use this very phantom
+    phantom_text, phantom_format = phantom_file_text(phantom_file, phantom)
     jobs: list[tuple[Path, str | None]] = []
     for p in expand_inputs(list(files or [])):
         jobs.append((p, None))
