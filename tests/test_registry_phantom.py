@@ -233,3 +233,19 @@ def test_a_unit_with_another_phantom_is_matched_again_with_its_own(site, ingeste
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["rmse_mm"] < 0.05
     assert ingested == ["carmcheck-default"] * 2 + ["in-house helix"] * 2
+
+
+def test_the_node_path_matches_again_with_the_baseline_phantom(site, ingested) -> None:
+    """The DICOM node reads each image with the bundled phantom before it knows the serial:
+    check_ingested matches the pair again with the serial's baseline phantom."""
+    from carmcheck.qa.routine import CheckDone, check_ingested, ingest_file
+
+    ap, lat = _pair(site["tmp"] / "node", site["ph"], when=dt.datetime(2026, 4, 7, 9), seed=941)
+    files = {v: ingest_file(p) for v, p in (("AP", ap), ("LAT", lat))}  # as the node's readers
+    assert ingested == ["carmcheck-default"] * 2
+    with Registry.open(site["db"]) as reg:
+        outcome = check_ingested(reg, {v: f.acquisition for v, f in files.items()}, serial=None,
+                                 phantom_file=None, max_rmse_mm=0.5)
+    assert isinstance(outcome, CheckDone), outcome
+    assert outcome.result.verdict == "PASS" and outcome.result.rmse_mm < 0.05
+    assert ingested == ["carmcheck-default"] * 2 + ["in-house helix"] * 2
