@@ -22,10 +22,14 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 import fleet_fixture as ff  # noqa: E402
 from registry_helpers import (  # noqa: E402
+    Forked,
     command_consistency_problems,
+    copy_records,
     kill_cli_at_random_moments,
     worker_command,
 )
+
+from registry_fixtures import BACKENDS, pg_schemas  # noqa: E402,F401
 
 from carmcheck.store.registry import Registry  # noqa: E402
 
@@ -49,7 +53,7 @@ def base(tmp_path_factory) -> Path:
     return root
 
 
-def _counts(db: Path) -> dict:
+def _counts(db) -> dict:
     with Registry.open(db, readonly=True) as reg:
         return reg.counts()
 
@@ -75,9 +79,8 @@ def test_commands_killed_at_random_moments(base: Path, tmp_path: Path) -> None:
                    "--trials", "5"],
         lambda i: ["calibrate", "--db", str(db), *map(str, cal_files)],
     ]
-    env = dict(os.environ, CARMCHECK_TEST_TX_PAUSE_S="0.03")
     runs = kill_cli_at_random_moments(
-        lambda i: worker_command("cli", *commands[i % 3](i)), runs=RUNS, seed=88, env=env,
+        lambda i: commands[i % 3](i), runs=RUNS, seed=88, env={"CARMCHECK_TEST_TX_PAUSE_S": "0.03"},
     )
     for r in runs:  # killed, or finished cleanly before the kill: never a traceback
         assert r["returncode"] in (-9, 0), r["stderr"][-2000:]
@@ -89,7 +92,7 @@ def test_commands_killed_at_random_moments(base: Path, tmp_path: Path) -> None:
     after = _counts(db)
     table = {"check": "checks", "perturb": "studies", "calibrate": "calibrations"}
     for kind, name in table.items():
-        mine = [r for r in runs if r["argv"][3] == kind]
+        mine = [r for r in runs if r["argv"][0] == kind]
         rows = after[name] - before[name]
         per = 2 if kind == "calibrate" else 1  # a calibrate stores AP and LAT
         committed = sum(r["committed"] or r["returncode"] == 0 for r in mine)
@@ -98,24 +101,35 @@ def test_commands_killed_at_random_moments(base: Path, tmp_path: Path) -> None:
     with Registry.open(db) as reg:  # still opens for writing, and is sound
         assert reg.verify() == []
     res = subprocess.run(worker_command("cli", "history", SERIAL, "--db", str(db), "--json"),
-                         capture_output=True, text=True, timeout=60)
+                         capture_output=True, text=True, timeout=60)  # a fresh interpreter
     assert res.returncode == 0, res.stderr
     assert len(json.loads(res.stdout)["checks"]) == after["checks"]
 
 
-def test_eight_commands_at_once(base: Path, tmp_path: Path) -> None:
+@pytest.fixture(params=BACKENDS)
+def base_db(request, base: Path, tmp_path: Path) -> str:
+    """A copy of the base registry on the backend of the test."""
     db = ff.copy_registry(base, tmp_path / "reg")
+    if request.param == "sqlite":
+        return str(db)
+    return copy_records(db, request.getfixturevalue("pg_schemas").fresh())
+
+
+def test_eight_commands_at_once(base_db: str, tmp_path: Path) -> None:
+    db = base_db
+    # eight on SQLite; four on PostgreSQL, whose eight writers are the registry-level test's
+    # (tests/test_registry_concurrency.py) and eight real checks benchmarks/registry.py's
+    n = 4 if db.startswith("postgresql") else 8
     before = _counts(db)
     pairs = [ff.write_pair(tmp_path / f"chk{i}", SERIAL, when=dt.datetime(2026, 3, 1, 9) +
-                           dt.timedelta(days=i), seed=900 + 10 * i) for i in range(4)]
+                           dt.timedelta(days=i), seed=900 + 10 * i) for i in range(n // 2)]
     argvs = [["check", "--json", "--db", str(db), *map(str, p)] for p in pairs]
     argvs += [["perturb", "--json", "--db", str(db), "--serial", SERIAL, "--focal", "500",
-               "--trials", "5", "--seed", str(s)] for s in range(4)]
+               "--trials", "5", "--seed", str(s)] for s in range(n // 2)]
     # each write holds the lock a little longer than it would, so that the eight collide
-    env = dict(os.environ, CARMCHECK_TEST_TX_PAUSE_S="0.05")
+    env = {"CARMCHECK_TEST_TX_PAUSE_S": "0.05"}
     t0 = time.perf_counter()
-    procs = [subprocess.Popen(worker_command("cli", *a), stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True, env=env) for a in argvs]
+    procs = [Forked("cli", *a, env=env) for a in argvs]
     outs = [p.communicate(timeout=300) for p in procs]
     elapsed = time.perf_counter() - t0
     for p, (out, err) in zip(procs, outs):
@@ -123,8 +137,8 @@ def test_eight_commands_at_once(base: Path, tmp_path: Path) -> None:
         assert "locked" not in err and "busy" not in err and "carmcheck: error" not in err, err
     assert command_consistency_problems(db) == []
     after = _counts(db)
-    assert after["checks"] - before["checks"] == 4
-    assert after["studies"] - before["studies"] == 4
+    assert after["checks"] - before["checks"] == n // 2
+    assert after["studies"] - before["studies"] == n // 2
     with Registry.open(db, readonly=True) as reg:
         stored_checks = [c.result for c in reg.checks(SERIAL)]
         stored_studies = [s.result for s in reg.studies(SERIAL)]

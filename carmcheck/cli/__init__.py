@@ -20,7 +20,7 @@ del app  # noqa: F821
 
 #: the command modules, in the order of ``carmcheck --help``
 COMMAND_MODULES = ("simulate", "phantom", "render", "detect", "calibrate", "history", "perturb",
-                   "check", "report", "serve", "demo")
+                   "check", "report", "registry", "serve", "demo")
 #: commands that run other commands in-process: they need every module
 _RUN_OTHERS = ("demo",)
 

@@ -158,7 +158,8 @@ def calibrate_command(
         metavar="SERIAL", show_default=False,
     ),
     phantom_file: Optional[Path] = typer.Option(
-        None, "--phantom", help="Phantom definition (JSON/YAML); default: the bundled phantom.",
+        None, "--phantom", help="Phantom definition (JSON/YAML); default: the bundled phantom. "
+        "Stored with the calibration: perturb and check use it from then on.",
         metavar="FILE", dir_okay=False, show_default=False,
     ),
     pixel_spacing: Optional[float] = typer.Option(
@@ -201,10 +202,13 @@ def calibrate_command(
     from carmcheck.cli.output import notice, progress
     from carmcheck.qa.ingest import ingest_image
     from carmcheck.cli.phantom import load_phantom_file
+    from carmcheck.qa.records import phantom_file_text
     from carmcheck.store.registry import Registry
 
     # a coplanar phantom is handled below: several tilted images per view, or a refusal
     phantom = load_phantom_file(phantom_file, notices=False)
+    # the file's text is stored with the calibrations: later commands use this very phantom
+    phantom_text, phantom_format = phantom_file_text(phantom_file, phantom)
     jobs: list[tuple[Path, str | None]] = []
     for p in expand_inputs(list(files or [])):
         jobs.append((p, None))
@@ -314,7 +318,8 @@ def calibrate_command(
                 stored[v] = reg.add_calibration(
                     the_serial, v, cals[v],
                     acquisition_ids=[acq_ids[a.sha256] for a in by_view[v]],
-                    phantom_name=phantom.name, phantom_sha256=ph_sha, no_baseline=no_baseline,
+                    phantom_name=phantom.name, phantom_sha256=ph_sha, phantom_text=phantom_text,
+                    phantom_format=phantom_format, no_baseline=no_baseline,
                 )
         db_path = reg.path
 

@@ -68,17 +68,20 @@ def _check_dir(folder: Path, *, serial: str | None, phantom_file: Path | None,
     from carmcheck.cli.output import console, emit_json, notice, progress
     from carmcheck.parallel import effective_jobs, parallel_map
     from carmcheck.qa.pairing import FileInfo, pair_files
-    from carmcheck.qa.routine import CheckRefused, check_ingested, ingest_file, one_line, phantom_of
+    from carmcheck.qa.records import ingest_phantom
+    from carmcheck.qa.routine import CheckRefused, check_ingested, ingest_file, one_line
     from carmcheck.store.registry import Registry
 
     t0 = time.perf_counter()
-    phantom_of(phantom_file)  # a phantom file that cannot be read stops here, before any image
+    # a phantom file that cannot be read stops here, before any image; without one, the images
+    # are matched with the registry's phantom (and again with their baseline's if another)
+    with Registry.open(db) as reg:
+        phantom = ingest_phantom(reg, phantom_file, serial)
     files = list_tree(folder)
     n_jobs = effective_jobs(jobs, len(files))
     with progress(len(files), "reading images", enabled=not as_json) as advance:
         ingested = parallel_map(
-            functools.partial(ingest_file, phantom_file=phantom_file,
-                              pixel_spacing_mm=pixel_spacing),
+            functools.partial(ingest_file, phantom=phantom, pixel_spacing_mm=pixel_spacing),
             files, jobs=n_jobs, on_result=lambda _: advance(),
         )
     skipped = [f for f in ingested if f.not_an_image]
@@ -105,7 +108,7 @@ def _check_dir(folder: Path, *, serial: str | None, phantom_file: Path | None,
             else:
                 outcome = check_ingested(
                     reg, {"AP": ap.acquisition, "LAT": lat.acquisition}, serial=pair.serial,
-                    phantom_file=phantom_file, max_rmse_mm=max_rmse_mm,
+                    phantom_file=phantom_file, max_rmse_mm=max_rmse_mm, phantom=phantom,
                 )
             if isinstance(outcome, CheckRefused):
                 entry.update(verdict="ERROR", error=outcome.error, check_id=None, result=None)
@@ -163,7 +166,7 @@ def check_command(
     ),
     phantom_file: Optional[Path] = typer.Option(
         None, "--phantom", metavar="FILE", dir_okay=False,
-        help="Phantom of the baseline (default: the bundled phantom).",
+        help="Phantom of the baseline (default: the one stored with the baseline).",
     ),
     max_rmse_mm: str = typer.Option("0.5", "--max-rmse-mm", metavar="MM",
                                     help="Criterion: 3D RMSE of the pair."),

@@ -1,14 +1,20 @@
 """Glue between registry records and the pure inputs of perturb, check, report and the node.
 
 Registry records (:mod:`carmcheck.store.registry`) become :class:`carmcheck.qa.check.BaselineView`,
-:class:`carmcheck.qa.check.ViewObservation` and :class:`carmcheck.qa.check.StudyBound`; the phantom
-of a baseline is verified. The registry is passed in (a :class:`carmcheck.store.registry.Registry`,
+:class:`carmcheck.qa.check.ViewObservation` and :class:`carmcheck.qa.check.StudyBound`. The phantom
+goes with the baseline: ``calibrate`` stores the phantom file's text with each calibration
+(:func:`phantom_file_text`), and perturb, check and the node parse it back with
+:func:`carmcheck.match.phantom.parse_phantom` (:func:`load_phantom_for`) unless ``--phantom`` is
+given, which must then be the same phantom. The registry is passed in (a :class:`carmcheck.store.registry.Registry`,
 or anything with its public reading methods): this module imports no store.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
+import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +28,10 @@ __all__ = [
     "observation_from_record",
     "observation_from_acquisition",
     "study_bound",
+    "phantom_file_text",
+    "stored_phantom",
     "load_phantom_for",
+    "ingest_phantom",
     "known_serials_hint",
 ]
 
@@ -71,21 +80,122 @@ def require_baselines(reg: Any, serial: str) -> dict[str, Any]:
     return recs
 
 
+def phantom_file_text(phantom_file: Path | None, phantom: Any) -> tuple[str, str]:
+    """``(text, fmt)`` of the file ``phantom`` was loaded from (``--phantom``, or the bundled
+    one): what ``calibrate`` stores with each calibration, ``fmt`` "json" or "yaml".
+
+    Raises
+    ------
+    InputError
+        The file cannot be read, or no longer holds ``phantom`` (it changed meanwhile).
+    """
+    from carmcheck.match.phantom import default_phantom_path, parse_phantom
+
+    path = Path(phantom_file) if phantom_file is not None else default_phantom_path()
+    fmt = "yaml" if path.suffix.lower() in {".yaml", ".yml"} else "json"
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise InputError(f"cannot read phantom file {path}: {exc.strerror or exc}",
+                         hint="check the path") from exc
+    with _quiet():
+        same = parse_phantom(text, fmt=fmt, source=str(path)).sha256() == phantom.sha256()
+    if not same:  # the file changed since it was loaded: store nothing uncertain
+        raise InputError(f"phantom file {path} changed while it was read", hint="run it again")
+    return text, fmt
+
+
+@contextlib.contextmanager
+def _quiet() -> Iterator[None]:
+    """Parsing a phantom again does not repeat its load warnings (coplanar, ...) to the user."""
+    from carmcheck.match.phantom import PhantomWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PhantomWarning)
+        yield
+
+
+def stored_phantom(rec: Any):
+    """The phantom stored with a calibration record, parsed with today's parser; None when the
+    record predates the registry keeping phantom files."""
+    from carmcheck.match.phantom import parse_phantom
+
+    if rec.phantom_text is None:
+        return None
+    with _quiet():
+        return parse_phantom(rec.phantom_text, fmt=rec.phantom_format,
+                             source=f"stored with calibration {rec.id}")
+
+
+def _baseline_phantom(rec: Any):
+    """The phantom of one baseline: stored with it, or the bundled one when its hash says so."""
+    from carmcheck.match.phantom import default_phantom
+
+    phantom = stored_phantom(rec)
+    if phantom is not None:
+        return phantom
+    if rec.phantom_sha256 == default_phantom().sha256():
+        return default_phantom()
+    raise InputError(
+        f"the {rec.view} baseline of {rec.serial} (calibration {rec.id}) was stored before the "
+        f"registry kept phantom files; it records phantom {rec.phantom_name!r} (sha256 "
+        f"{rec.phantom_sha256[:12]}...)",
+        hint="pass that phantom's file with --phantom FILE",
+    )
+
+
 def load_phantom_for(phantom_file: Path | None, baselines: dict[str, Any]):
-    """The phantom to use (``--phantom`` or the bundled one), checked against the baseline's."""
+    """The phantom of the serial's baselines; ``--phantom`` must be the same phantom (exit 3)."""
+    from carmcheck.match.phantom import load_phantom
+
+    if phantom_file is not None:
+        phantom = load_phantom(phantom_file)
+        sha = phantom.sha256()
+        for v, rec in baselines.items():
+            stored = stored_phantom(rec)
+            ref = stored.sha256() if stored is not None else rec.phantom_sha256
+            if ref != sha:
+                raise InputError(
+                    f"the {v} baseline (calibration {rec.id}) was calibrated with phantom "
+                    f"{rec.phantom_name!r} (sha256 {ref[:12]}...), not with {phantom.name!r} "
+                    f"from {phantom_file} (sha256 {sha[:12]}...)",
+                    hint=("drop --phantom to use the baseline's phantom" if stored is not None
+                          else "pass the phantom file the baseline was calibrated with")
+                    + f", or calibrate {rec.serial} again with --phantom {phantom_file}",
+                )
+        return phantom
+    phantoms = {v: _baseline_phantom(rec) for v, rec in baselines.items()}
+    if len({p.sha256() for p in phantoms.values()}) > 1:
+        names = ", ".join(f"{v} {p.name!r} (calibration {baselines[v].id})"
+                          for v, p in phantoms.items())
+        serial = next(iter(baselines.values())).serial
+        raise InputError(
+            f"the baselines of {serial} were calibrated with different phantoms: {names}",
+            hint=f"calibrate {serial} again with one phantom, or promote matching calibrations "
+            "with carmcheck registry promote",
+        )
+    return next(iter(phantoms.values()))
+
+
+def ingest_phantom(reg: Any, phantom_file: Path | None, serial: str | None = None):
+    """The phantom to match images with before their serial is known: ``--phantom``, else the
+    baseline phantom of ``serial``, else the one stored with the registry's latest calibration,
+    else the bundled one. :func:`carmcheck.qa.routine.check_ingested` matches the images again
+    with the serial's baseline phantom when it turns out to be another."""
     from carmcheck.match.phantom import default_phantom, load_phantom
 
-    phantom = load_phantom(phantom_file) if phantom_file is not None else default_phantom()
-    sha = phantom.sha256()
-    for v, rec in baselines.items():
-        if rec.phantom_sha256 and rec.phantom_sha256 != sha:
-            raise InputError(
-                f"the {v} baseline was calibrated with phantom {rec.phantom_name!r} "
-                f"(sha256 {rec.phantom_sha256[:12]}...), not with {phantom.name!r} "
-                f"(sha256 {sha[:12]}...)",
-                hint="pass the phantom of the baseline with --phantom FILE",
-            )
-    return phantom
+    if phantom_file is not None:
+        return load_phantom(phantom_file)
+    if serial is not None:
+        recs = reg.baselines(serial)
+        if recs:
+            try:
+                return load_phantom_for(None, recs)
+            except InputError:
+                pass  # the check says what is wrong once it knows the serial
+    latest = reg.latest_calibration()
+    found = stored_phantom(latest) if latest is not None else None
+    return found if found is not None else default_phantom()
 
 
 def observation_from_record(rec: Any) -> ViewObservation:

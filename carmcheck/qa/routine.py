@@ -3,7 +3,7 @@
 ``carmcheck check`` (a pair, or every pair of a folder) and the DICOM node (``carmcheck serve``)
 run this one path: ingest both files (load, detect, match), decide which is AP and which LAT and
 refuse swaps and twins, read the serial's baseline, tolerance study and phantom from the
-registry, run :func:`carmcheck.qa.check.run_check`, and store both acquisitions and the check in
+registry (images matched with another phantom than the baseline's are matched again with it), run :func:`carmcheck.qa.check.run_check`, and store both acquisitions and the check in
 one transaction.
 
 The registry is passed in (a :class:`carmcheck.store.registry.Registry`, or anything with its
@@ -34,7 +34,6 @@ __all__ = [
     "Outcome",
     "phantom_of",
     "ingest_file",
-    "ingest_pair",
     "validate_pair",
     "store_check",
     "check_ingested",
@@ -106,25 +105,29 @@ Outcome = CheckDone | CheckRefused
 
 
 def phantom_of(phantom_file: Path | str | None):
-    """The phantom to ingest with: ``--phantom FILE`` or the bundled one."""
+    """``--phantom FILE``'s phantom, or the bundled one (what images are matched with before
+    their serial, and so their baseline's phantom, is known; :func:`check_ingested` matches
+    them again when the baseline's is another)."""
     from carmcheck.match.phantom import default_phantom, load_phantom
 
     return load_phantom(Path(phantom_file)) if phantom_file is not None else default_phantom()
 
 
 def ingest_file(path: Path | str, *, phantom_file: Path | str | None = None,
-                pixel_spacing_mm: float | None = None) -> FileIngest:
+                pixel_spacing_mm: float | None = None, phantom: Any = None) -> FileIngest:
     """Load, detect and match one file; never raises for a file that cannot be used.
 
-    Raises only for a ``phantom_file`` that cannot be read. A top-level function of picklable arguments: ``check DIR --jobs N`` and the node map it over
-    worker processes.
+    Matched with ``phantom`` (a Phantom) when given, else with ``phantom_file``'s. Raises only for
+    a ``phantom_file`` that cannot be read. A top-level function of picklable arguments:
+    ``check DIR --jobs N`` and the node map it over worker processes.
     """
     from carmcheck.errors import NotAnImageError
     from carmcheck.image.load import load_image
     from carmcheck.qa import ingest
 
     p = str(path)
-    phantom = phantom_of(phantom_file)  # a bad phantom file is the caller's error, not the image's
+    if phantom is None:  # a bad phantom file is the caller's error, not the image's
+        phantom = phantom_of(phantom_file)
     try:
         acq = ingest.ingest_image(p, phantom=phantom, pixel_spacing_mm=pixel_spacing_mm)
     except CarmcheckError as exc:
@@ -138,24 +141,8 @@ def ingest_file(path: Path | str, *, phantom_file: Path | str | None = None,
     return FileIngest(path=p, readable=True, acquisition=acq)
 
 
-def ingest_pair(ap_path: Path, lat_path: Path, *, phantom: Any, serial: str | None,
-                pixel_spacing: float | None) -> tuple[str, dict[str, Acquisition]]:
-    """Ingest both images, then :func:`validate_pair`.
-
-    Returns
-    -------
-    serial : str
-    acquisitions : dict
-        ``{"AP": Acquisition, "LAT": Acquisition}`` (matched).
-    """
-    from carmcheck.qa import ingest
-
-    acq = {v: ingest.ingest_image(p, phantom=phantom, pixel_spacing_mm=pixel_spacing)
-           for v, p in (("AP", ap_path), ("LAT", lat_path))}
-    return validate_pair(acq, serial=serial), acq
-
-
-def validate_pair(acq: dict[str, Acquisition], *, serial: str | None) -> str:
+def validate_pair(acq: dict[str, Acquisition], *, serial: str | None,
+                  matched: bool = True) -> str:
     """Which image is which: refuse twins, swaps and one view twice; both matched; one serial.
 
     Parameters
@@ -164,6 +151,8 @@ def validate_pair(acq: dict[str, Acquisition], *, serial: str | None) -> str:
         ``{"AP": Acquisition, "LAT": Acquisition}`` as the caller gave them.
     serial : str, optional
         ``--serial``: the device when the files carry none.
+    matched : bool
+        False: every check but the matching (the serial is known before the phantom is).
 
     Returns
     -------
@@ -197,7 +186,8 @@ def validate_pair(acq: dict[str, Acquisition], *, serial: str | None) -> str:
                 hint="give the AP image first and the LAT image second",
             )
     for v in ("AP", "LAT"):
-        acq[v].require_matched()
+        if matched:
+            acq[v].require_matched()
     serials = {a.meta.serial for a in acq.values() if a.meta.serial}
     if serial is None:
         if len(serials) > 1:
@@ -263,7 +253,9 @@ def store_check(reg: Any, serial: str, acq: dict[str, Acquisition], *,
     result = run_check(serial, obs["AP"], obs["LAT"], phantom, baseline_views(recs), bound,
                        criteria=CheckCriteria(max_rmse_mm=max_rmse_mm))
     base_at = max(r.created_at for r in recs.values())
-    if study.created_at < base_at:
+    # a promoted baseline may be older than the study and still not the one it was made on
+    if study.created_at < base_at or not {r.id for r in recs.values()} <= set(
+            study.calibration_ids):
         result = result.model_copy(update={"notes": result.notes + [
             f"the tolerance study {study.id} predates the current baseline; rerun carmcheck "
             f"perturb --serial {serial}"]})
@@ -297,9 +289,34 @@ def _done(serial: str, result: CheckResult, check_id: int) -> CheckDone:
                      status=EXIT_FAIL if result.verdict == "FAIL" else EXIT_OK)
 
 
+def _matched_with_baseline_phantom(reg: Any, serial: str, acq: dict[str, Acquisition], *,
+                                   phantom_file: Path | None, phantom: Any) -> dict:
+    """``acq`` (matched with ``phantom``), or matched again with the serial's baseline phantom
+    when that is another (images of one unit matched with another unit's phantom)."""
+    from carmcheck.qa import ingest
+    from carmcheck.qa.records import load_phantom_for
+
+    recs = reg.baselines(serial)
+    if len(recs) < 2:
+        return acq  # store_check says what is missing
+    own = load_phantom_for(phantom_file, recs)
+    used = phantom if phantom is not None else phantom_of(phantom_file)
+    if own.sha256() == used.sha256():
+        return acq
+    log.debug("check %s: matching again with the baseline's phantom %r", serial, own.name)
+    return {v: ingest.ingest_image(
+        a.path, phantom=own,
+        pixel_spacing_mm=a.pixel_spacing_mm if a.spacing_source == "option" else None)
+        for v, a in acq.items()}
+
+
 def check_ingested(reg: Any, acq: dict[str, Acquisition], *, serial: str | None,
-                   phantom_file: Path | None, max_rmse_mm: float) -> Outcome:
+                   phantom_file: Path | None, max_rmse_mm: float,
+                   phantom: Any = None) -> Outcome:
     """:func:`validate_pair` then :func:`store_check` on two ingested images.
+
+    ``phantom`` is the phantom the images were matched with (default: ``phantom_file``'s, or the
+    bundled one); when the serial's baseline phantom is another, they are matched again with it.
 
     Returns
     -------
@@ -312,6 +329,9 @@ def check_ingested(reg: Any, acq: dict[str, Acquisition], *, serial: str | None,
         The registry cannot be read or written.
     """
     try:
+        the_serial = validate_pair(acq, serial=serial, matched=False)
+        acq = _matched_with_baseline_phantom(reg, the_serial, acq, phantom_file=phantom_file,
+                                             phantom=phantom)
         the_serial = validate_pair(acq, serial=serial)
     except (InputError, AnalysisError) as exc:
         return CheckRefused.of(exc, serial)
@@ -337,13 +357,17 @@ def check_files(reg: Any, ap_path: Path, lat_path: Path, *, serial: str | None,
     RegistryError
         The registry cannot be read or written.
     """
+    from carmcheck.qa import ingest
+    from carmcheck.qa.records import ingest_phantom
+
+    phantom = ingest_phantom(reg, phantom_file, serial)  # the serial is known after the header
     try:
-        _, acq = ingest_pair(ap_path, lat_path, phantom=phantom_of(phantom_file), serial=serial,
-                             pixel_spacing=pixel_spacing_mm)
+        acq = {v: ingest.ingest_image(p, phantom=phantom, pixel_spacing_mm=pixel_spacing_mm)
+               for v, p in (("AP", ap_path), ("LAT", lat_path))}
     except (InputError, AnalysisError) as exc:
         return CheckRefused.of(exc, serial)
     return check_ingested(reg, acq, serial=serial, phantom_file=phantom_file,
-                          max_rmse_mm=max_rmse_mm)
+                          max_rmse_mm=max_rmse_mm, phantom=phantom)
 
 
 def stored_check(reg: Any, serial: str, ap_sha256: str, lat_sha256: str) -> CheckDone | None:
